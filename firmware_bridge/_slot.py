@@ -7,10 +7,19 @@ every ``reopen_s`` while it is down (the request waits in the slot meanwhile), h
 request to the sink, and wakes the sink after ``_idle_s`` without one so it can keep the hand's
 failsafe fed. ``close`` sets the stopping flag, wakes the thread and joins it; the thread then
 sends the closing safe pose.
+
+Freshness is the writer thread's business, not the caller's: when no new joint targets have
+arrived for ``stale_s`` (the safe-pose timeout, 250 ms by default) the thread sends the safe
+pose by itself, whatever the process's main loop is doing (blocked in a read, hung, dying).
+Targets that waited longer than ``stale_s`` in the slot (behind a stuck or unplugged port) are
+never sent: the safe pose goes instead. The idle message (a heartbeat) only follows fresh
+targets, so a hand's own failsafe trips when the targets stop.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -21,6 +30,8 @@ from .protocol import MSG_JOINT_TARGETS, MSG_SAFE_POSE
 from .sink import SinkBase, check_angles
 
 __all__ = ["SAFE", "TARGETS", "SlotSink"]
+
+logger = logging.getLogger(__name__)
 
 # Request kinds in the slot: the protocol v1 message types, which the serial sink sends as is.
 TARGETS = MSG_JOINT_TARGETS
@@ -39,23 +50,31 @@ class SlotSink(SinkBase, ABC):
     n_joints : int
         Joint angles per ``write``.
     counters : tuple of str
-        The sink's ``stats`` keys; ``dropped`` and ``connected`` (0 or 1) are added.
+        The sink's ``stats`` keys; ``dropped``, ``stale_safe_poses`` (safe poses the writer
+        sent because the targets stopped) and ``connected`` (0 or 1) are added.
+    stale_s : float
+        Targets older than this are stale: the writer thread sends the safe pose instead.
     """
 
     port: str
     reopen_s: float
     _label: str  # names the sink in the error of a write or safe_pose before open
 
-    def __init__(self, n_joints: int, counters: tuple[str, ...]) -> None:
-        super().__init__((*counters, "dropped", "connected"))
+    def __init__(self, n_joints: int, counters: tuple[str, ...], stale_s: float = 0.25) -> None:
+        if not (isinstance(stale_s, (int, float)) and math.isfinite(stale_s) and stale_s > 0):
+            raise ValueError(f"stale_s must be a positive number of seconds, got {stale_s!r}")
+        super().__init__((*counters, "dropped", "stale_safe_poses", "connected"))
+        self.stale_s = float(stale_s)
         self._cond = threading.Condition()
         self._pending = np.zeros(n_joints, dtype=np.float64)  # guarded by _cond
         self._kind: int | None = None  # guarded by _cond
         self._stopping = False  # guarded by _cond
+        self._targets_at = 0.0  # monotonic time of the newest write(), guarded by _cond
         self._thread: threading.Thread | None = None
         # Owned by the writer thread.
         self._last_tx = 0.0
         self._next_open = 0.0
+        self._fresh = False  # the hand holds targets that are not yet stale
 
     # ------------------------------------------------------------------ public API
 
@@ -68,6 +87,7 @@ class SlotSink(SinkBase, ABC):
                 self._bump("dropped")
             self._pending[...] = a
             self._kind = TARGETS
+            self._targets_at = time.monotonic()
             self._cond.notify()
 
     def safe_pose(self) -> None:
@@ -99,6 +119,7 @@ class SlotSink(SinkBase, ABC):
         with self._cond:
             self._stopping = False
             self._kind = None
+        self._fresh = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -123,9 +144,16 @@ class SlotSink(SinkBase, ABC):
     def _idle_s(self) -> float:
         """After this long without sending, the writer thread calls ``_serve(None)``."""
 
+    #: Whether the idle message also goes out while the hand is in its safe pose (a LEAP
+    #: hand's refresh keeps the safe goal under its bus watchdog); a heartbeat must not.
+    _idle_when_safe = False
+
     @abstractmethod
     def _link_up(self) -> bool:
         """True while the port is open (writer thread)."""
+
+    def _drop_link(self) -> None:
+        """Close the link after an unexpected error (writer thread); it is reopened later."""
 
     @abstractmethod
     def _try_open(self) -> bool:
@@ -158,14 +186,51 @@ class SlotSink(SinkBase, ABC):
                     # Pending requests stay in the slot until the port is back.
                     self._cond.wait(max(0.0, self._next_open - time.monotonic()))
                     continue
-                if self._kind is None:
-                    self._cond.wait(max(0.0, self._last_tx + self._idle_s - time.monotonic()))
+                if self._kind is None and not self._stale(time.monotonic()):
+                    self._cond.wait(self._wait_s(time.monotonic()))
                     if self._stopping:
                         break
+                stale = self._stale(time.monotonic())
                 kind, self._kind = self._kind, None
                 if kind == TARGETS:
-                    self._take_targets(self._pending)
-            if kind is None and time.monotonic() - self._last_tx < self._idle_s:
-                continue
-            self._serve(kind)
+                    if stale:
+                        kind = SAFE  # they waited too long in the slot: never send them
+                    else:
+                        self._take_targets(self._pending)
+                elif kind is None and stale:
+                    kind = SAFE
+            if kind is None:
+                if time.monotonic() - self._last_tx < self._idle_s:
+                    continue
+                if not (self._fresh or self._idle_when_safe):
+                    continue
+            elif stale and kind == SAFE:
+                self._bump("stale_safe_poses")
+            self._fresh = kind == TARGETS or (kind is None and self._fresh)
+            try:
+                self._serve(kind)
+            except Exception:  # noqa: BLE001 - the thread that makes the hand safe must live
+                logger.exception("%s on %s: unexpected error while sending; reopening the "
+                                 "link", self._label, self.port)
+                self._drop_link()
+                self._next_open = time.monotonic() + self.reopen_s
         self._shutdown()
+
+    def _stale(self, now: float) -> bool:
+        """Whether the newest targets are older than ``stale_s`` (under ``_cond``).
+
+        Only while the hand holds targets, or targets wait in the slot: once the safe pose
+        went out nothing is stale any more.
+        """
+        holding = self._fresh or self._kind == TARGETS
+        return holding and now - self._targets_at >= self.stale_s
+
+    def _wait_s(self, now: float) -> float | None:
+        """How long the idle writer may sleep: until the idle message or the staleness is
+        due, or (None) until a request or the stop wakes it."""
+        due = []
+        if self._fresh or self._idle_when_safe:
+            due.append(self._last_tx + self._idle_s)
+        if self._fresh:
+            due.append(self._targets_at + self.stale_s)
+        return max(0.0, min(due) - now) if due else None

@@ -13,7 +13,9 @@ Startup (``open``), for motor ids 0-15:
 Goal positions then go out as one Sync Write (address 116, 4 bytes per motor) from a
 background thread: ``write`` only stores the newest request (newest wins) and never blocks.
 The thread re-sends the last goal every ``refresh_s`` (a quarter of the watchdog period) so
-the watchdog only fires when this process really stops. After a bus error (U2D2 unplugged) it
+the watchdog only fires when this process really stops. When no new targets came for
+``stale_s`` (the safe-pose timeout) the thread itself makes the safe pose the goal, whatever
+the main loop does, and from then on refreshes that goal. After a bus error (U2D2 unplugged) it
 reconnects every ``reopen_s`` and configures the motors again (torque stays on when the motors
 kept their operating mode). ``close`` sends the safe pose, waits ``close_settle_s`` for the hand
 to open, then turns the torque off (``torque_off_on_exit``) or disarms the watchdog so the
@@ -170,11 +172,14 @@ class LeapHandSink(SlotSink):
         Time between the closing safe pose and the torque off.
     ids : sequence of int
         Motor ids in LEAP joint order (0..15).
+    stale_s : float
+        Make the safe pose the goal when no new targets came for this long (0.25 s; the
+        daemon passes ``guard.safe_after_ms``).
 
     Notes
     -----
     ``stats`` counts frames_sent (sync writes), targets_sent, refreshes_sent, safe_poses_sent,
-    write_errors, reopens, dropped, connected (0 or 1).
+    write_errors, reopens, dropped, stale_safe_poses, connected (0 or 1).
     """
 
     _label = "LEAP hand"
@@ -195,6 +200,7 @@ class LeapHandSink(SlotSink):
         reopen_s: float = 0.5,
         close_settle_s: float = 0.3,
         ids: Sequence[int] = tuple(range(N_LEAP_JOINTS)),
+        stale_s: float = 0.25,
     ) -> None:
         sdk = _sdk()
         if not isinstance(port, str) or not port:
@@ -269,6 +275,7 @@ class LeapHandSink(SlotSink):
                 "write_errors",
                 "reopens",
             ),
+            stale_s,
         )
 
     # ------------------------------------------------------------------ public API
@@ -335,6 +342,9 @@ class LeapHandSink(SlotSink):
         if not ok:
             raise LeapHandError(f"cannot open LEAP hand port {self.port} at {self.baud} baud")
         return port
+
+    def _drop_link(self) -> None:
+        self._close_port()
 
     def _close_port(self) -> None:
         port, self._port = self._port, None
@@ -463,6 +473,10 @@ class LeapHandSink(SlotSink):
     @property
     def _idle_s(self) -> float:
         return self.refresh_s
+
+    # The refresh re-sends the current goal, which after stale targets is the safe pose: it
+    # keeps the motors moving to it under the bus watchdog.
+    _idle_when_safe = True
 
     def _link_up(self) -> bool:
         return self._port is not None

@@ -2,14 +2,20 @@
 
 :class:`SerialHandSink` keeps the newest request in a single slot (a bounded queue of size 1,
 newest wins) and sends it from a background writer thread, so ``write`` and ``safe_pose``
-never wait for the port. When nothing was sent for ``heartbeat_s`` it sends a heartbeat, which
-keeps the firmware's 250 ms failsafe from tripping while the host is alive but has no new
-targets. When the port fails (unplugged, write timeout) the thread closes it and tries to
-reopen it every ``reopen_s``; the newest joint targets or safe-pose request waits in the slot
-and is sent first after the reconnect. On ``close`` the safe pose is sent before the port is
-released.
+never wait for the port. While fresh targets flow and nothing was sent for ``heartbeat_s``
+it sends a heartbeat; once no new targets have come for ``stale_s`` (the safe-pose timeout) it
+sends the safe pose itself and stops heartbeating, so the firmware's 250 ms failsafe trips
+too, even when the process's main loop is stuck. When the port fails (unplugged, write
+timeout) the thread closes it and tries to reopen it every ``reopen_s``; the newest request
+waits in the slot and is sent first after the reconnect (targets that went stale meanwhile
+become the safe pose). On ``close`` the safe pose is sent before the port is released.
 
-After every (re)open the sink sends a lone 0x00 so the receiver drops any half-received frame.
+A hand never reads a queue of old targets: output still waiting in the operating system is
+discarded (``reset_output_buffer``) after a write timeout or error, on every (re)open, before
+the closing safe pose, and before a frame whenever more than two frames are still queued; each
+discard is followed by a lone 0x00 so the receiver drops the frame it may have been cut in.
+Bytes the hand's side has already received (its own receive buffer; 4 KiB on a
+pseudo-terminal) are beyond the sender's reach.
 """
 
 from __future__ import annotations
@@ -61,13 +67,18 @@ class SerialHandSink(SlotSink):
         Joints per frame (15, the bundle's joint count).
     close_timeout_s : float
         Longest time ``close`` waits for the writer thread to send the safe pose.
+    stale_s : float
+        Send the safe pose (and stop heartbeating) when no new targets came for this long
+        (the daemon passes ``guard.safe_after_ms``; 0.25 s).
 
     Notes
     -----
     ``open`` does not fail when the port is missing: the sink logs a warning and keeps trying,
     so a hand plugged in later is picked up. ``connected`` and ``stats`` tell the state;
     ``stats`` counts frames_sent, targets_sent, heartbeats_sent, safe_poses_sent, write_errors,
-    open_errors, reopens, dropped (requests superseded before sending), connected (0 or 1).
+    open_errors, reopens, discards (times queued output was thrown away), dropped (requests
+    superseded before sending), stale_safe_poses (safe poses sent because targets stopped),
+    connected (0 or 1).
     """
 
     _label = "serial hand sink"
@@ -81,6 +92,7 @@ class SerialHandSink(SlotSink):
         write_timeout_s: float = 0.25,
         n_joints: int = N_JOINTS,
         close_timeout_s: float = 2.0,
+        stale_s: float = 0.25,
     ) -> None:
         if not isinstance(port, str) or not port:
             raise ValueError(f"port must be a non-empty device path, got {port!r}")
@@ -113,7 +125,9 @@ class SerialHandSink(SlotSink):
                 "write_errors",
                 "open_errors",
                 "reopens",
+                "discards",
             ),
+            stale_s,
         )
         self._last_t: int | None = None  # guarded by _cond
 
@@ -177,6 +191,7 @@ class SerialHandSink(SlotSink):
             else:
                 logger.debug("serial hand %s: reopen failed: %s", self.port, exc)
             return False
+        self._discard(ser)  # nothing queued before this session may reach the hand
         try:
             ser.write(b"\x00")  # receiver drops any partial frame
         except (serial.SerialException, OSError) as exc:
@@ -195,6 +210,30 @@ class SerialHandSink(SlotSink):
         self._opened_once = True
         self._set_connected(True)
         return True
+
+    def _discard(self, ser: Any) -> bool:
+        """Throw away output the OS still holds for the port; False if the port refused."""
+        import termios
+
+        import serial
+
+        try:
+            ser.reset_output_buffer()
+        except (serial.SerialException, OSError, ValueError, termios.error) as exc:
+            logger.debug("serial hand %s: discarding queued output failed: %s", self.port, exc)
+            return False
+        self._bump("discards")
+        return True
+
+    def _backlog(self) -> int:
+        """Bytes the OS still holds for the port (0 where the driver cannot tell)."""
+        try:
+            return int(self._ser.out_waiting or 0)
+        except Exception:  # noqa: BLE001 - a driver without TIOCOUTQ: no backlog known
+            return 0
+
+    def _drop_link(self) -> None:
+        self._close_port()
 
     def _close_port(self) -> None:
         import serial
@@ -217,6 +256,8 @@ class SerialHandSink(SlotSink):
         else:
             frame = encode_frame(kind, self._seq)
         self._seq = next_seq(self._seq)
+        if self._backlog() > 2 * len(frame) and self._discard(self._ser):
+            frame = b"\x00" + frame  # the frame being sent may have been cut: resynchronise
         try:
             written = self._ser.write(frame)
             if written is not None and written != len(frame):
@@ -230,6 +271,7 @@ class SerialHandSink(SlotSink):
                 self.reopen_s,
             )
             self._warned_down = True
+            self._discard(self._ser)  # what is queued is old by the time the port moves again
             self._close_port()
             self._next_open = time.monotonic() + self.reopen_s
             return False
@@ -265,10 +307,34 @@ class SerialHandSink(SlotSink):
         if self._ser is None:
             self._try_open()  # one last attempt so the safe pose can go out
         if self._ser is not None:
-            if self._send(SAFE):
+            # old targets queued in the OS must not reach the hand after its safe pose
+            self._discard(self._ser)
+            if self._send_resync() and self._send(SAFE):
                 logger.info("serial hand %s: safe pose sent, closing", self.port)
+            else:
+                logger.error(
+                    "serial hand %s: could not send the safe pose within %.2f s; the hand's "
+                    "own failsafe (no valid frame for 250 ms) applies",
+                    self.port,
+                    self.write_timeout_s,
+                )
         else:
             logger.warning(
-                "serial hand %s: closing without safe pose (port unavailable)", self.port
+                "serial hand %s: closing without safe pose (port unavailable); the hand's own "
+                "failsafe applies",
+                self.port,
             )
         self._close_port()
+
+    def _send_resync(self) -> bool:
+        """A lone 0x00 after a discard: the receiver drops the frame it may be inside."""
+        import serial
+
+        if self._ser is None:
+            return False
+        try:
+            self._ser.write(b"\x00")
+        except (serial.SerialException, OSError):
+            self._close_port()
+            return False
+        return True

@@ -37,6 +37,7 @@ class PtyHand:
         self.slave_path = os.ttyname(self.slave)
         self.reader = FrameReader()
         self.messages: list[Message] = []
+        self.arrivals: list[float] = []  # time.monotonic() at which each message was read
         self.n_bytes = 0
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -50,8 +51,13 @@ class PtyHand:
         """Begin draining the pty (after a test let it fill up)."""
         self._reading.set()
 
-    def fill(self) -> int:
-        """Write junk into the sink's direction until the pty is full; returns the byte count.
+    def pause(self) -> None:
+        """Stop draining the pty (a hand that stops reading); :meth:`start_reading` resumes."""
+        self._reading.clear()
+        time.sleep(0.05)  # let a read in progress finish
+
+    def fill(self, byte: bytes = b"\x55") -> int:
+        """Write ``byte`` into the sink's direction until the pty is full; returns the count.
 
         A sink that opens the port afterwards blocks on its first write until
         :meth:`start_reading` drains it.
@@ -67,12 +73,12 @@ class PtyHand:
                 for block in (256, 1):
                     try:
                         while True:
-                            n += os.write(fd, b"\x55" * block)
+                            n += os.write(fd, byte * block)
                     except BlockingIOError:
                         pass
                 time.sleep(0.02)
                 try:
-                    n += os.write(fd, b"\x55")
+                    n += os.write(fd, byte)
                     quiet = 0
                 except BlockingIOError:
                     quiet += 1
@@ -91,9 +97,12 @@ class PtyHand:
                 data = os.read(self.master, 65536)
             except OSError:
                 return
+            now = time.monotonic()
             with self._cond:
                 self.n_bytes += len(data)
-                self.messages.extend(self.reader.feed(data))
+                new = self.reader.feed(data)
+                self.messages.extend(new)
+                self.arrivals.extend([now] * len(new))
                 self._cond.notify_all()
 
     def wait_for(self, predicate, timeout: float = 5.0) -> bool:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -66,14 +67,29 @@ def test_targets_arrive_newest_wins_and_seq_is_contiguous(hand):
     assert hand.reader.seq_gaps == 0 and hand.reader.bad_frames == 0
 
 
-def test_heartbeats_when_idle(hand):
-    sink = SerialHandSink(hand.slave_path, heartbeat_s=0.02)
+def test_heartbeats_only_while_targets_are_fresh(hand):
+    """Heartbeats mean "fresh targets are flowing": none before the first targets, a few
+    while they are fresh, then the safe pose (sent by the writer thread itself) and silence,
+    so the firmware's own 250 ms failsafe trips too."""
+    sink = SerialHandSink(hand.slave_path, heartbeat_s=0.02, stale_s=0.25)
     with sink:
-        assert hand.wait_for(lambda m: len(of_type(m, P.MSG_HEARTBEAT)) >= 3, TIMEOUT)
+        time.sleep(0.3)
+        assert of_type(hand.snapshot(), P.MSG_HEARTBEAT) == []  # no targets yet: silence
         sink.write(1, angles(120.0))
-        assert hand.wait_for(lambda m: len(of_type(m, P.MSG_JOINT_TARGETS)) == 1, TIMEOUT)
-        n = len(hand.snapshot())
-        assert hand.wait_for(lambda m: len(m) >= n + 2, TIMEOUT)  # heartbeats resume
+        t_write = time.monotonic()
+        assert hand.wait_for(lambda m: len(of_type(m, P.MSG_SAFE_POSE)) == 1, TIMEOUT)
+        t_safe = time.monotonic()
+        msgs = hand.snapshot()
+        kinds = [m.msg_type for m in msgs]
+        # targets, then heartbeats for stale_s, then the safe pose
+        assert kinds[0] == P.MSG_JOINT_TARGETS and kinds[-1] == P.MSG_SAFE_POSE
+        assert set(kinds[1:-1]) == {P.MSG_HEARTBEAT} and len(kinds) - 2 >= 5
+        assert 0.2 <= t_safe - t_write <= 1.0
+        time.sleep(0.4)
+        assert len(hand.snapshot()) == len(msgs)  # no heartbeat after the safe pose
+        assert sink.stats["stale_safe_poses"] == 1
+        sink.write(2, angles(130.0))  # fresh targets again: heartbeats resume
+        assert hand.wait_for(lambda m: m[-1].msg_type == P.MSG_HEARTBEAT, TIMEOUT)
     assert hand.wait_for(lambda m: m[-1].msg_type == P.MSG_SAFE_POSE, TIMEOUT)
     msgs = hand.snapshot()
     assert all(m.joints_centideg == () for m in of_type(msgs, P.MSG_HEARTBEAT))
@@ -169,13 +185,17 @@ def test_unplug_and_replug_through_a_symlink(tmp_path, pty_hand_cls, wait_until)
     hand2.close()
 
 
-def test_write_does_not_block_while_the_port_is_stuck(pty_hand_cls):
-    """The pty is full before the sink opens, so its writer thread is stuck in a write."""
+def test_write_does_not_block_while_the_port_is_stuck(pty_hand_cls, wait_until):
+    """The pty fills up after the sink opened (a hand that stopped reading), so the writer
+    thread is stuck in a write. (Filled before the open, the sink would discard the queue.)"""
     stuck = pty_hand_cls(reading=False)
-    sink = SerialHandSink(stuck.slave_path, heartbeat_s=0.05, write_timeout_s=30.0)
+    # stale_s: long enough that the targets waiting behind the stuck port stay fresh
+    sink = SerialHandSink(stuck.slave_path, heartbeat_s=0.05, write_timeout_s=30.0,
+                          stale_s=60.0)
     try:
-        assert stuck.fill() > 0
         sink.open()
+        assert wait_until(lambda: sink.connected)
+        assert stuck.fill(b"\x00") > 0  # empty frames: the stuck frame is not merged with junk
 
         def many_writes():
             for i in range(100):
@@ -192,7 +212,7 @@ def test_write_does_not_block_while_the_port_is_stuck(pty_hand_cls):
         targets = of_type(stuck.snapshot(), P.MSG_JOINT_TARGETS)
         assert len(targets) == 100 - stats["dropped"]
         assert targets[-1].joints_centideg == newest
-        assert stuck.reader.errors == {"overflow": 1}  # the junk that filled the pty
+        assert stuck.reader.errors == {} and stuck.reader.bad_frames == 0
     finally:
         stuck.start_reading()
         sink.close()
