@@ -1,8 +1,10 @@
 """Health of the loop and the board: latency per stage, overruns, CPU temperature,
-frequency and throttling, and the one-line summary.
+frequency and throttling, and the one-line summary (``rss`` there is the current resident
+set size, with the peak since start in parentheses).
 
 On a Raspberry Pi the temperature comes from ``/sys/class/thermal``, the
-frequency from cpufreq and the throttling flags from ``vcgencmd get_throttled``;
+frequency from cpufreq and the throttling flags from ``vcgencmd get_throttled``
+(``/usr/bin/vcgencmd``, an absolute path);
 where a file or the command is absent the value is reported as "unavailable",
 never invented.  The sysfs root is a parameter so tests use a fake tree.
 """
@@ -10,7 +12,6 @@ never invented.  The sysfs root is a parameter so tests use a fake tree.
 import logging
 import os
 import resource
-import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -20,6 +21,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 UNAVAILABLE = "unavailable"
+VCGENCMD = "/usr/bin/vcgencmd"  # where Raspberry Pi OS installs it
 THROTTLE_BITS = {0: "under-voltage", 1: "frequency capped", 2: "throttled",
                  3: "soft temperature limit"}
 
@@ -59,12 +61,16 @@ class SystemProbe:
     root : str or Path
         Filesystem root of ``sys/`` (``/`` on a device; a fake tree in tests).
     vcgencmd : str or None
-        Path of ``vcgencmd``; found on PATH by default, None to skip it.
+        Path of ``vcgencmd``; by default :data:`VCGENCMD` when it exists (an absolute path,
+        never a search of PATH: the service must not run whatever ``vcgencmd`` comes first
+        there), None to skip it; tests pass a fake.
     """
 
     def __init__(self, root="/", vcgencmd="auto"):
         self.root = Path(root)
-        self.vcgencmd = shutil.which("vcgencmd") if vcgencmd == "auto" else vcgencmd
+        if vcgencmd == "auto":
+            vcgencmd = VCGENCMD if os.access(VCGENCMD, os.X_OK) else None
+        self.vcgencmd = vcgencmd
         self._zone = self._find_cpu_zone()
 
     def _read(self, rel):
@@ -136,19 +142,37 @@ def describe_throttled(bits):
     return " ".join(parts)
 
 
+def _status_mb(key):
+    """A ``/proc/self/status`` memory line (``VmRSS``, ``VmHWM``) in MB, or None."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def rss_mb():
+    """Current resident set size of this process in MB (``VmRSS``; psutil where no /proc)."""
+    v = _status_mb("VmRSS")
+    if v is None:
+        import psutil
+
+        v = psutil.Process(os.getpid()).memory_info().rss / 2**20
+    return v
+
+
 def peak_rss_mb():
     """Peak resident set size of this process in MB.
 
     ``VmHWM`` of /proc is per address space; ``ru_maxrss`` (the fallback) survives an
     exec and so reports a forking parent's peak too.
     """
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except (OSError, ValueError, IndexError):
-        pass
+    v = _status_mb("VmHWM")
+    if v is not None:
+        return v
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -235,6 +259,7 @@ class Monitor:
             f"{UNAVAILABLE if temp is None else f'{temp:.1f} C'} | freq "
             f"{UNAVAILABLE if freq is None else f'{freq:.0f} MHz'} | throttled "
             f"{describe_throttled(self.system['throttled'])} | cpu {self.cpu_percent:.0f}% | "
-            f"rss {peak_rss_mb():.0f} MB | dropped {self.dropped_samples} | skipped windows "
-            f"{self.skipped_windows} | stalls {self.stalls}"
+            f"rss {rss_mb():.0f} MB (peak {peak_rss_mb():.0f} MB) | dropped "
+            f"{self.dropped_samples} | skipped windows {self.skipped_windows} | stalls "
+            f"{self.stalls}"
         )

@@ -78,6 +78,24 @@ def _import_mne():
     return mne
 
 
+def check_recording_path(path):
+    """Raise :class:`UserError` unless ``path`` is an existing file (saying what it is)."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"recording {path} is a directory; a recording file is expected "
+                        f"(e.g. {path / 'Subject_01.fif'})")
+    if not path.is_file():
+        raise UserError(f"recording {path} does not exist; check the path")
+    return path
+
+
+def _not_fif(path, exc):
+    size = path.stat().st_size if path.exists() else 0
+    what = "it is empty" if size == 0 else f"{type(exc).__name__}: {exc}"
+    return UserError(f"{path} is not a readable FIF recording ({what}); check that the file "
+                     "is complete (an interrupted copy truncates it) or write it again")
+
+
 def read_recording(path):
     """Read an EMG-FK FIF recording.
 
@@ -92,21 +110,21 @@ def read_recording(path):
     Raises
     ------
     UserError
-        The file is missing, unreadable, or lacks the EMG or angle channels
-        (the message lists the channels it has).
+        The path is missing or a directory, the file is not a readable FIF file (empty,
+        truncated, another format), or it lacks the EMG or angle channels (the message
+        lists the channels it has).
     """
     mne = _import_mne()
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"recording {path} does not exist")
+    check_recording_path(path)
     try:
         with warnings.catch_warnings():
             # the dataset's names (Subject_01.fif) do not follow MNE's *_raw.fif convention
             warnings.simplefilter("ignore", RuntimeWarning)
             raw = mne.io.read_raw_fif(path, preload=False, verbose="ERROR")
-    except Exception as exc:  # mne raises many types for a bad file
-        raise UserError(f"cannot read {path} as a FIF recording: {exc}") from exc
-    names = list(raw.ch_names)
+            names = list(raw.ch_names)
+    except Exception as exc:  # mne raises many types (even AttributeError) for a bad file
+        raise _not_fif(path, exc) from exc
     missing = [n for n in EMG_NAMES + ANGLE_NAMES if n not in names]
     if missing:
         raise UserError(
@@ -115,10 +133,14 @@ def read_recording(path):
             f"It has {len(names)} channels: {', '.join(names[:40])}"
             f"{' ...' if len(names) > 40 else ''}"
         )
-    emg = raw.get_data(picks=list(EMG_NAMES))
-    angles = raw.get_data(picks=list(ANGLE_NAMES))
     imu_names = tuple(n for n in names if re.match(r"(?i)(gyro|acc)", n))
-    imu = raw.get_data(picks=list(imu_names)) if imu_names else None
+    try:
+        # the header can be intact and the data truncated: the samples are read here
+        emg = raw.get_data(picks=list(EMG_NAMES))
+        angles = raw.get_data(picks=list(ANGLE_NAMES))
+        imu = raw.get_data(picks=list(imu_names)) if imu_names else None
+    except Exception as exc:  # as above: a truncated data block fails in many ways
+        raise _not_fif(path, exc) from exc
     ann = [(float(a["onset"]) - raw.first_time, float(a["duration"]), str(a["description"]))
            for a in raw.annotations]
     return Recording(

@@ -118,7 +118,34 @@ def quantize_int8(src, dst):
         root.setLevel(level)
 
 
-def write_bundle(run_dir, out_dir, quantize=None, progress=None):
+def check_bundle_out(out_dir, overwrite=False):
+    """Raise :class:`UserError` unless ``out_dir`` can take a bundle (before any work).
+
+    A file, or a directory with content that is not a bundle, is always refused (replacing
+    it would delete something else); an existing bundle is replaced only with ``overwrite``.
+    """
+    out_dir = Path(out_dir)
+    for parent in out_dir.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"--out {out_dir}: {parent} is a file, not a directory")
+            break
+    if not out_dir.exists():
+        return out_dir
+    if not out_dir.is_dir():
+        raise UserError(f"--out {out_dir} is a file; a bundle is a directory: choose another "
+                        "--out")
+    if (out_dir / "manifest.json").is_file():
+        if not overwrite:
+            raise UserError(f"--out {out_dir} already holds a bundle; pass --force to replace "
+                            "it or choose another --out")
+    elif any(out_dir.iterdir()):
+        raise UserError(f"--out {out_dir} exists and is not a bundle; choose another --out "
+                        "(an empty or new directory)")
+    return out_dir
+
+
+def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False):
     """Write a verified bundle from a training run.
 
     Parameters
@@ -126,8 +153,10 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None):
     run_dir : path
         Directory written by ``trr-export train``.
     out_dir : path
-        Bundle directory to create (replaced if it exists and is a bundle).
+        Bundle directory to create; an existing bundle there is replaced only with
+        ``overwrite`` (checked before the export starts, see :func:`check_bundle_out`).
     quantize : {None, "int8"}
+    overwrite : bool
 
     Returns
     -------
@@ -140,8 +169,7 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None):
                         "'trr-export train'")
     if quantize not in (None, "int8"):
         raise UserError(f"--quantize must be int8, got {quantize!r}")
-    if out_dir.exists() and not (out_dir / "manifest.json").is_file() and any(out_dir.iterdir()):
-        raise UserError(f"{out_dir} exists and is not a bundle; choose another --out")
+    check_bundle_out(out_dir, overwrite)
     run, net, (x_val, y_val) = load_run(run_dir)
     if run["fitted"] is None:
         raise UserError(f"run {run_dir} is a {run['kind']} model, which the device cannot run; "

@@ -28,6 +28,8 @@ from export.train import MODEL_KINDS, FeatureMaker, TrainConfig, train_model
 
 log = logging.getLogger(__name__)
 MEAN_MODEL = "mean"
+PARTIAL = "partial_results.csv"
+REPORT_FILES = ("results.csv", "report.md", "per_joint.png", PARTIAL)
 
 
 def metrics(pred, y):
@@ -50,8 +52,11 @@ def _fold_parts(emg, ang, t_test, context):
     return parts
 
 
-def intra_subject(rec, kinds, folds, cfg, progress=None):
+def intra_subject(rec, kinds, folds, cfg, progress=None, done=None):
     """Concatenated test predictions of every fold for each model kind.
+
+    ``done``, a list, receives ``(fold, kind, y, pred)`` as each fold's model finishes (what
+    an interrupted evaluation keeps).
 
     Returns
     -------
@@ -61,8 +66,13 @@ def intra_subject(rec, kinds, folds, cfg, progress=None):
     say = progress or (lambda _m: None)
     spec = FeatureMaker("trr").spec
     n_seq = (rec.n_times - spec.context) // spec.hop + 1
+    if folds < 2:
+        raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds (each "
+                        "fold's model trains on the others)")
     if n_seq < 2 * folds:
-        raise UserError(f"{rec.name} is too short for {folds} folds")
+        need = (spec.context + (2 * folds - 1) * spec.hop) / spec.fs
+        raise UserError(f"{rec.name} is {rec.n_times / rec.fs:.1f} s long; {folds} folds need "
+                        f"at least {need:.1f} s: use fewer --folds or a longer recording")
     t_all = spec.context - 1 + spec.hop * np.arange(n_seq)
     preds = {k: [] for k in (*kinds, MEAN_MODEL)}
     ys = []
@@ -78,14 +88,19 @@ def intra_subject(rec, kinds, folds, cfg, progress=None):
             idx = np.searchsorted(ends, t_test)
             assert np.array_equal(ends[idx], t_test)
             preds[kind].append(p[idx])
+            if done is not None:
+                done.append((k + 1, kind, y, p[idx]))
             say(f"{rec.name} fold {k + 1}/{folds} {kind}: best epoch "
                 f"{trained.history['best_epoch']}, fold MAE "
                 f"{np.abs(p[idx] - y).mean():.2f} deg")
     return np.concatenate(ys), {k: np.concatenate(v) for k, v in preds.items()}
 
 
-def leave_one_subject_out(recs, i, kinds, cfg, progress=None):
-    """Predictions on subject ``i`` of models trained on the others (per-subject z-score)."""
+def leave_one_subject_out(recs, i, kinds, cfg, progress=None, done=None):
+    """Predictions on subject ``i`` of models trained on the others (per-subject z-score).
+
+    ``done``, a list, receives ``(i + 1, kind, y, pred)`` as each model finishes.
+    """
     say = progress or (lambda _m: None)
     rng = np.random.default_rng(cfg.seed + i)
     others = [j for j in range(len(recs)) if j != i]
@@ -105,20 +120,45 @@ def leave_one_subject_out(recs, i, kinds, cfg, progress=None):
                               zscore="per-subject")
         ends, p = trained.predict(rec.emg)
         preds[kind] = p[np.searchsorted(ends, t)]
+        if done is not None:
+            done.append((i + 1, kind, y, preds[kind]))
         say(f"loso {rec.name} (validation {recs[val].name}) {kind}: MAE "
             f"{np.abs(preds[kind] - y).mean():.2f} deg")
     return y, preds
 
 
+def check_report_dir(out_dir, overwrite=False):
+    """Raise :class:`UserError` unless ``out_dir`` can take a report (call before the work)."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"--out {out_dir} is a file; a report is a directory: choose another "
+                        "--out")
+    for parent in out_dir.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"--out {out_dir}: {parent} is a file, not a directory")
+            break
+    clash = [n for n in REPORT_FILES if (out_dir / n).exists()]
+    if clash and not overwrite:
+        raise UserError(f"--out {out_dir} already holds {', '.join(clash)}; pass --force to "
+                        "overwrite or choose another --out")
+    return out_dir
+
+
 def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=None,
-             progress=None):
+             progress=None, overwrite=False):
     """Run a protocol and write ``results.csv``, ``report.md`` and ``per_joint.png``.
+
+    The output directory is checked before any training (existing report files need
+    ``overwrite``).  On Ctrl-C the finished folds (intra) or subjects (loso) are written to
+    ``partial_results.csv`` and a KeyboardInterrupt saying where is raised.
 
     Returns
     -------
     summary : dict
         ``summary[kind] = {"nmse": (mean, std), "mae": (mean, std)}`` over subjects.
     """
+    out_dir = check_report_dir(out_dir, overwrite)
     cfg = cfg or TrainConfig()
     unknown = [k for k in kinds if k not in MODEL_KINDS]
     if unknown:
@@ -126,17 +166,33 @@ def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=No
                         f"{', '.join(MODEL_KINDS)}")
     if protocol not in ("intra", "loso"):
         raise UserError(f"--protocol must be intra or loso, got {protocol!r}")
+    if protocol == "intra" and folds < 2:
+        raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds")
     recs = [read_recording(f) for f in list_recordings(data_dir, subjects)]
     rows = []  # (kind, subject, metrics)
-    for i, rec in enumerate(recs):
-        if protocol == "intra":
-            y, preds = intra_subject(rec, kinds, folds, cfg, progress)
-        else:
-            y, preds = leave_one_subject_out(recs, i, kinds, cfg, progress)
-        for kind, p in preds.items():
-            rows.append((kind, rec.name, metrics(p, y)))
-    out_dir = Path(out_dir)
+    finished = []  # (subject, fold, kind, metrics) of every finished fold
+    try:
+        for i, rec in enumerate(recs):
+            done = []
+            try:
+                if protocol == "intra":
+                    y, preds = intra_subject(rec, kinds, folds, cfg, progress, done)
+                else:
+                    y, preds = leave_one_subject_out(recs, i, kinds, cfg, progress, done)
+            finally:
+                finished += [(rec.name, k, kind, metrics(p, yk)) for k, kind, yk, p in done]
+            for kind, p in preds.items():
+                rows.append((kind, rec.name, metrics(p, y)))
+    except KeyboardInterrupt:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / PARTIAL
+        _write_partial(path, finished, protocol)
+        unit = "fold" if protocol == "intra" else "subject"
+        raise KeyboardInterrupt(f"{len(finished)} finished {unit} result(s) kept in {path}"
+                                if finished else f"no {unit} had finished; nothing written "
+                                f"but the empty {path}") from None
     out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / PARTIAL).unlink(missing_ok=True)  # a stale one, replaced under overwrite
     order = [*kinds, MEAN_MODEL]
     summary = _summarise(rows, order)
     _write_csv(out_dir / "results.csv", rows, protocol)
@@ -158,6 +214,17 @@ def _summarise(rows, order):
             "nmse_joints": np.mean([x["nmse"] for x in m], axis=0),
         }
     return summary
+
+
+def _write_partial(path, finished, protocol):
+    """Per-fold metrics of the finished folds of an interrupted evaluation."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["protocol", "model", "subject", "fold", "metric", "overall", *JOINT_NAMES])
+        for subject, fold, kind, m in finished:
+            for name in ("nmse", "mae"):
+                w.writerow([protocol, kind, subject, fold, name, f"{m[name].mean():.5f}",
+                            *(f"{v:.5f}" for v in m[name])])
 
 
 def _write_csv(path, rows, protocol):

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from edge.errors import UserError
 from edge.features import (
     FeatureSpec,
     FeatureState,
@@ -41,6 +42,8 @@ CHECKPOINT = "checkpoint.pt"
 RUN_FILE = "run.json"
 VALIDATION = "validation.npz"
 LIMIT_MARGIN_DEG = 5.0
+MIN_SEQUENCES = 20
+RUN_FILES = (CHECKPOINT, RUN_FILE, VALIDATION)
 
 
 @dataclass
@@ -150,6 +153,24 @@ def contiguous_validation(n, fraction, rng, margin):
     return idx[keep], val
 
 
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during training after at least one finished epoch.
+
+    Attributes
+    ----------
+    history : dict
+        As :func:`fit_network` returns it, with ``interrupted=True``; the network holds the
+        best weights so far.
+    trained : Trained or None
+        Set by :func:`train_model`: the model as far as it got, ready for :func:`save_run`.
+    """
+
+    def __init__(self, history):
+        super().__init__(f"training interrupted after {history['epochs_run']} epoch(s)")
+        self.history = history
+        self.trained = None
+
+
 def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None):
     """Train ``net`` in place with early stopping; the best weights are restored.
 
@@ -162,6 +183,12 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None):
     Returns
     -------
     history : dict
+
+    Raises
+    ------
+    TrainingInterrupted
+        On Ctrl-C after at least one finished epoch, with the best weights so far restored
+        in ``net`` (a Ctrl-C during the first epoch is a plain KeyboardInterrupt).
     """
     gen = torch.Generator().manual_seed(cfg.seed)
     xt, yt = torch.from_numpy(x_tr), torch.from_numpy(y_tr.astype(np.float32))
@@ -172,44 +199,55 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None):
     loss_fn = torch.nn.HuberLoss(delta=cfg.huber_delta)
     best, best_state, best_epoch, stale = math.inf, None, 0, 0
     history = {"train_loss": [], "val_loss": [], "lr": []}
-    for epoch in range(1, cfg.epochs + 1):
-        t0 = time.perf_counter()
-        net.train()
-        order = torch.randperm(len(xt), generator=gen)
-        total = 0.0
-        for i in range(0, len(order), batch):
-            b = order[i : i + batch]
-            opt.zero_grad()
-            loss = loss_fn(net(xt[b]), yt[b])
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip_norm)
-            opt.step()
-            total += loss.item() * len(b)
-        train_loss = total / len(xt)
-        net.eval()
-        with torch.no_grad():
-            val_loss = sum(loss_fn(net(xv[i : i + 2048]), yv[i : i + 2048]).item()
-                           * len(xv[i : i + 2048]) for i in range(0, len(xv), 2048)) / len(xv)
-        sched.step(val_loss)
-        lr = opt.param_groups[0]["lr"]
-        history["train_loss"].append(train_loss)
-        history["val_loss"].append(val_loss)
-        history["lr"].append(lr)
-        improved = val_loss < best - 1e-7
-        if improved:
-            best, best_epoch, stale = val_loss, epoch, 0
-            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-        else:
-            stale += 1
-        if progress:
-            progress(f"epoch {epoch:3d}/{cfg.epochs}  train {train_loss:.4f}  val {val_loss:.4f}"
-                     f"  lr {lr:.1e}  {time.perf_counter() - t0:.1f}s{'  *' if improved else ''}")
-        if stale >= cfg.patience:
+    epoch = 0
+    try:
+        for epoch in range(1, cfg.epochs + 1):
+            t0 = time.perf_counter()
+            net.train()
+            order = torch.randperm(len(xt), generator=gen)
+            total = 0.0
+            for i in range(0, len(order), batch):
+                b = order[i : i + batch]
+                opt.zero_grad()
+                loss = loss_fn(net(xt[b]), yt[b])
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip_norm)
+                opt.step()
+                total += loss.item() * len(b)
+            train_loss = total / len(xt)
+            net.eval()
+            with torch.no_grad():
+                val_loss = sum(loss_fn(net(xv[i : i + 2048]), yv[i : i + 2048]).item()
+                               * len(xv[i : i + 2048]) for i in range(0, len(xv), 2048)) / len(xv)
+            sched.step(val_loss)
+            lr = opt.param_groups[0]["lr"]
+            history["train_loss"].append(train_loss)
+            history["val_loss"].append(val_loss)
+            history["lr"].append(lr)
+            improved = val_loss < best - 1e-7
+            if improved:
+                best, best_epoch, stale = val_loss, epoch, 0
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+            else:
+                stale += 1
             if progress:
-                progress(f"early stop: no improvement for {cfg.patience} epochs")
-            break
+                progress(f"epoch {epoch:3d}/{cfg.epochs}  train {train_loss:.4f}  "
+                         f"val {val_loss:.4f}  lr {lr:.1e}  {time.perf_counter() - t0:.1f}s"
+                         f"{'  *' if improved else ''}")
+            if stale >= cfg.patience:
+                if progress:
+                    progress(f"early stop: no improvement for {cfg.patience} epochs")
+                break
+    except KeyboardInterrupt:
+        if best_state is None:
+            raise  # not one finished epoch: nothing worth keeping
+        net.load_state_dict(best_state)
+        history.update(best_epoch=best_epoch, best_val_loss=best,
+                       epochs_run=len(history["val_loss"]), interrupted=True)
+        raise TrainingInterrupted(history) from None
     net.load_state_dict(best_state)
-    history.update(best_epoch=best_epoch, best_val_loss=best, epochs_run=epoch)
+    history.update(best_epoch=best_epoch, best_val_loss=best, epochs_run=epoch,
+                   interrupted=False)
     return history
 
 
@@ -266,6 +304,13 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     Returns
     -------
     Trained
+
+    Raises
+    ------
+    UserError
+        Too few sequences in the training parts (the message gives the lengths).
+    TrainingInterrupted
+        Ctrl-C after the first epoch; its ``trained`` holds the best weights so far.
     """
     seed_everything(cfg.seed)
     maker = FeatureMaker(kind, zscore).fit([e for e, _ in train_parts])
@@ -275,8 +320,15 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
         xs.append(x)
         ys.append(ang[:, ends].T)
     x_all, y_all = np.concatenate(xs), np.concatenate(ys)
-    if len(x_all) < 20:
-        raise ValueError(f"only {len(x_all)} training sequences: the recordings are too short")
+    spec = maker.spec
+    if len(x_all) < MIN_SEQUENCES:
+        seconds = sum(e.shape[1] for e, _ in train_parts) / spec.fs
+        need = (spec.context + (MIN_SEQUENCES - 1) * spec.hop) / spec.fs
+        raise UserError(
+            f"only {len(x_all)} training sequences from {seconds:.1f} s of recording in "
+            f"{len(train_parts)} part(s); training needs at least {MIN_SEQUENCES} (one "
+            f"recording of at least {need:.1f} s; a sequence spans {spec.context / spec.fs:g} "
+            "s): use longer recordings")
     if val_parts:
         vx, vy = [], []
         for emg, ang in val_parts:
@@ -296,21 +348,53 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
         net.inputs.mean.copy_(torch.from_numpy(last.mean(0)))
         net.inputs.std.copy_(torch.from_numpy(np.maximum(last.std(0), 1e-6)))
     batch = cfg.batch or (256 if MODEL_KINDS[kind]["arch"] == "trr" else 512)
-    history = fit_network(net, x_tr, (y_tr - y_mean) / y_std, x_val, (y_val - y_mean) / y_std,
-                          cfg, batch, progress)
-    history.update(n_train=len(x_tr), n_val=len(x_val))
-    return Trained(kind, net, maker, y_mean.astype(np.float32), y_std.astype(np.float32),
-                   history, x_val, y_val.astype(np.float32),
-                   lower=np.floor(y_all.min(axis=0) - LIMIT_MARGIN_DEG),
-                   upper=np.ceil(y_all.max(axis=0) + LIMIT_MARGIN_DEG))
+
+    def trained(history):
+        history.update(n_train=len(x_tr), n_val=len(x_val))
+        return Trained(kind, net, maker, y_mean.astype(np.float32), y_std.astype(np.float32),
+                       history, x_val, y_val.astype(np.float32),
+                       lower=np.floor(y_all.min(axis=0) - LIMIT_MARGIN_DEG),
+                       upper=np.ceil(y_all.max(axis=0) + LIMIT_MARGIN_DEG))
+
+    try:
+        history = fit_network(net, x_tr, (y_tr - y_mean) / y_std, x_val,
+                              (y_val - y_mean) / y_std, cfg, batch, progress)
+    except TrainingInterrupted as exc:
+        exc.trained = trained(exc.history)
+        raise
+    return trained(history)
 
 
 # --------------------------------------------------------------------------- runs on disk
 
 
-def save_run(trained, out, subjects, cfg, extra=None):
-    """Write a training run: state_dict checkpoint, JSON pipeline state, validation block."""
+def check_run_dir(out, overwrite=False):
+    """Raise :class:`UserError` if ``out`` cannot take a run (call before training).
+
+    ``out`` must not be a file; an existing run's files in it need ``overwrite``.
+    """
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; a run is a directory: choose another --out")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"--out {out}: {parent} is a file, not a directory")
+            break
+    clash = [n for n in RUN_FILES if (out / n).exists()]
+    if clash and not overwrite:
+        raise UserError(f"--out {out} already holds a run ({', '.join(clash)}); pass --force "
+                        "to overwrite it or choose another --out")
+    return out
+
+
+def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
+    """Write a training run: state_dict checkpoint, JSON pipeline state, validation block.
+
+    ``training.interrupted`` in ``run.json`` says whether training was stopped by Ctrl-C
+    (the weights are then the best of the finished epochs).
+    """
+    out = check_run_dir(out, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     torch.save(trained.net.state_dict(), out / CHECKPOINT)
     maker = trained.maker
@@ -334,6 +418,7 @@ def save_run(trained, out, subjects, cfg, extra=None):
             "n_train": trained.history["n_train"],
             "n_val": trained.history["n_val"],
             "n_parameters": nets.n_parameters(trained.net),
+            "interrupted": bool(trained.history.get("interrupted", False)),
             **(extra or {}),
         },
         "history": {k: trained.history[k] for k in ("train_loss", "val_loss", "lr")},

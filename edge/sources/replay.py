@@ -13,9 +13,9 @@ EMG_ROWS = slice(0, 8)
 
 def read_emg(path):
     """EMG ``(8, n_times)`` in µV and fs of a ``.fif`` recording or an SDK ``.csv`` file."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"recording {path} does not exist")
+    from edge.recordings import check_recording_path
+
+    path = check_recording_path(path)
     if path.suffix.lower() == ".fif":
         from edge.recordings import read_recording
 

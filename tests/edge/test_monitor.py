@@ -1,4 +1,5 @@
 import os
+import re
 import stat
 
 import numpy as np
@@ -80,3 +81,36 @@ def test_stats_percentiles_match_numpy():
 def test_peak_rss_is_this_process():
     assert 10 < peak_rss_mb() < 8000
     assert os.path.exists("/proc/self/status")
+
+
+def test_vcgencmd_is_an_absolute_path_not_a_path_search(tmp_path, monkeypatch):
+    import edge.monitor
+
+    # a vcgencmd first on PATH must not be run by the default probe
+    trap = tmp_path / "vcgencmd"
+    trap.write_text("#!/bin/sh\necho throttled=0x1\n")
+    trap.chmod(trap.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv("PATH", f"{tmp_path}{os.pathsep}{os.environ.get('PATH', '')}")
+    monkeypatch.setattr(edge.monitor, "VCGENCMD", str(tmp_path / "absent" / "vcgencmd"))
+    assert SystemProbe(tmp_path).vcgencmd is None
+    assert SystemProbe(tmp_path).throttled() is None
+    # the absolute default is used when it exists; an explicit path still overrides it
+    monkeypatch.setattr(edge.monitor, "VCGENCMD", str(trap))
+    assert SystemProbe(tmp_path).vcgencmd == str(trap)
+    assert os.path.isabs(edge.monitor.VCGENCMD)
+
+
+def test_summary_reports_current_and_peak_rss(fake_pi):
+    from edge.monitor import rss_mb
+
+    now = rss_mb()
+    assert 10 < now <= peak_rss_mb() + 1
+    big = np.ones(60 * 2**20 // 8)  # ~60 MB, touched: resident now
+    grown = rss_mb()
+    assert grown > now + 40
+    del big
+    m = Monitor(SystemProbe(fake_pi, vcgencmd=None), summary_every_s=0)
+    line = m.summary(0.0)
+    cur, peak = re.search(r"rss (\d+) MB \(peak (\d+) MB\)", line).groups()
+    assert int(peak) >= int(grown) - 1
+    assert int(cur) <= int(peak)

@@ -48,7 +48,7 @@ def test_missing_channels_listed(tmp_path):
 def test_not_a_fif_file(tmp_path):
     bad = tmp_path / "Subject_01.fif"
     bad.write_bytes(b"not a fif")
-    with pytest.raises(UserError, match="cannot read"):
+    with pytest.raises(UserError, match="is not a readable FIF recording"):
         read_recording(bad)
     with pytest.raises(UserError, match="does not exist"):
         read_recording(tmp_path / "nope.fif")
@@ -72,7 +72,7 @@ def run_cli(*args):
 
 def test_synth_cli_is_deterministic(tmp_path):
     for d in ("a", "b"):
-        r = run_cli("synth", "--out", str(tmp_path / d), "--subjects", "2", "--minutes", "0.1",
+        r = run_cli("synth", "--out", str(tmp_path / d), "--count", "2", "--minutes", "0.1",
                     "--seed", "7", "--offset-ms", "40")
         assert r.returncode == 0, r.stderr
         assert "wrote" in r.stdout
@@ -88,9 +88,10 @@ def test_synth_cli_is_deterministic(tmp_path):
 
 
 @pytest.mark.parametrize("args,msg", [
-    (["--subjects", "0"], "--subjects must be >= 1"),
-    (["--minutes", "-1"], "--minutes must be > 0"),
-    (["--subjects", "two"], "invalid int value"),
+    (["--count", "0"], "argument --count: must be at least 1, got 0"),
+    (["--minutes", "-1"], "argument --minutes: must be greater than 0"),
+    (["--count", "two"], "argument --count: expected a whole number, got 'two'"),
+    (["--subjects", "2"], "is now --count N"),
 ])
 def test_synth_cli_bad_flags(tmp_path, args, msg):
     r = run_cli("synth", "--out", str(tmp_path), *args)
