@@ -21,8 +21,11 @@ def _load(bundle_path, quantized=False):
 
 
 def cmd_run(args):
+    from edge.bundle import load_bundle
     from edge.config import load_config
     from edge.daemon import Daemon
+    from edge.model import Model
+    from edge.validate import validate
 
     cfg = load_config(args.config, {"bundle": args.bundle, "source": args.source,
                                     "hand": args.hand, "rate_hz": args.rate,
@@ -31,8 +34,12 @@ def cmd_run(args):
     if args.summary_every is not None:
         cfg.monitor.summary_every_s = args.summary_every
     logging.getLogger().setLevel(cfg.log_level.upper() if not args.verbose else logging.DEBUG)
-    bundle, model = _load(cfg.bundle, cfg.quantized)
-    daemon = Daemon(cfg, bundle, model)
+    if not cfg.bundle:
+        raise UserError("no bundle: pass --bundle DIR or set 'bundle:' in the config")
+    bundle = load_bundle(cfg.bundle)
+    # the validation `check` runs, before the model is loaded (Daemon runs it again)
+    validate(cfg, bundle)
+    daemon = Daemon(cfg, bundle, Model(bundle, quantized=cfg.quantized))
     daemon.install_signals()
     log.info("%s", bundle.summary())
     log.info("source %s -> hand %s at %g Hz (a prediction every %d samples)", cfg.source,
@@ -43,18 +50,31 @@ def cmd_run(args):
 def cmd_replay(args):
     import numpy as np
 
+    from edge.cliutil import input_file, output_file, save_npz
     from edge.config import load_config
+    from edge.monitor import Monitor, SystemProbe
     from edge.pipeline import Pipeline, step_for_rate
     from edge.sources.replay import ReplaySource
+    from edge.validate import validate
 
+    out = output_file(args.out, args.force, suffix=".npz")
+    input_file(args.input)
     cfg = load_config(args.config)
     bundle, model = _load(args.bundle, args.int8)
+    validate(cfg, bundle, source=False, hand=False)  # replay has its own source, no hand
     source = ReplaySource(args.input, realtime=False, chunk=args.chunk)
     bundle.check_source(source.fs, source.n_channels)
     step = step_for_rate(bundle.spec, args.rate)
+    n, context = source.emg.shape[1], bundle.spec.context
+    if n < context:
+        raise UserError(f"{args.input} is {n / source.fs:.2f} s long ({n} samples); a "
+                        f"prediction needs at least {context / source.fs:.2f} s ({context} "
+                        "samples, one sequence of windows): use a longer recording")
     ts, raws = [], []
+    # a Monitor counts the windows skipped over the whole run (no summary line, no probe)
+    monitor = Monitor(SystemProbe(vcgencmd=None), summary_every_s=0)
     pipe = Pipeline(bundle, model, step, saturation=cfg.stream.saturation_uv,
-                    settle=cfg.stream.settle_samples,
+                    settle=cfg.stream.settle_samples, monitor=monitor,
                     on_prediction=lambda t, raw, _g: (ts.append(t), raws.append(raw.copy())))
     source.start()
     while not source.finished:
@@ -62,91 +82,116 @@ def cmd_replay(args):
         if chunk.shape[1]:
             pipe.push(chunk)
     angles = np.stack(raws) if raws else np.zeros((0, bundle.n_joints), np.float32)
-    np.savez(args.out, angles=angles, t=np.asarray(ts, dtype=np.int64))
-    skipped = int((~pipe.features.valid).sum())
-    print(f"{len(ts)} predictions at {args.rate:g} Hz written to {args.out}"
+    save_npz(out, angles=angles, t=np.asarray(ts, dtype=np.int64))
+    skipped = monitor.skipped_windows
+    print(f"{len(ts)} predictions at {args.rate:g} Hz written to {out}"
           f"{f'; {skipped} windows skipped' if skipped else ''}")
 
 
 def cmd_check(args):
+    """Verify a bundle and/or a config with the validation `run` uses (edge.validate)."""
     from edge.config import load_config
+    from edge.validate import validate
 
-    if args.config:
-        cfg = load_config(args.config)
-        print(f"config {args.config}: ok (source {cfg.source}, hand {cfg.hand}, "
-              f"{cfg.rate_hz:g} Hz)")
-        bundle_path = args.bundle or cfg.bundle
-    else:
-        bundle_path = args.bundle
+    cfg = load_config(args.config) if args.config else None
+    bundle_path = args.bundle or (cfg.bundle if cfg is not None else None)
     if not bundle_path:
-        if args.config:
-            return 0
-        raise UserError("nothing to check: pass --bundle DIR and/or --config FILE")
+        if cfg is None:
+            raise UserError("nothing to check: pass --bundle DIR and/or --config FILE")
+        print(f"config {args.config}: ok (source {cfg.source}, hand {cfg.hand}, "
+              f"{cfg.rate_hz:g} Hz); without a bundle the rate, guard.safe_pose and the "
+              "hand's joint order are not checked: add --bundle DIR")
+        return 0
     bundle, _ = _load(bundle_path)
     if bundle.int8_path is not None:
         _load(bundle_path, quantized=True)
-    if args.config:
-        from edge.pipeline import step_for_rate
-
-        step_for_rate(bundle.spec, cfg.rate_hz)
+    if cfg is not None:
+        validate(cfg, bundle)
+        print(f"config {args.config}: ok (source {cfg.source}, hand {cfg.hand}, "
+              f"{cfg.rate_hz:g} Hz)")
     print(bundle.summary())
     print(f"ok: {len(bundle.manifest['files'])} files verified against the manifest")
 
 
 def cmd_record_playback(args):
+    from edge.cliutil import input_file, output_file
     from edge.sources.recording_file import write_playback_file
 
-    n = write_playback_file(args.input, args.out)
-    print(f"{n} samples written to {args.out} (the SDK's file format, armband row layout); "
-          f"stream it with --source playback:{args.out}")
+    out = output_file(args.out, args.force, flag="OUT")
+    input_file(args.input, flag="INPUT")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    n = write_playback_file(args.input, out)
+    print(f"{n} samples written to {out} (the SDK's file format, armband row layout); "
+          f"stream it with --source playback:{out}")
 
 
 def build_parser():
+    from edge.cliutil import (
+        add_command,
+        add_force,
+        add_tool_options,
+        int_at_least,
+        positive_float,
+        rate_hz,
+    )
+
     p = ArgumentParser(prog=PROG, description="TRR Edge device runtime: EMG in, finger "
                        "joint angles out.")
-    p.add_argument("-v", "--verbose", action="count", default=0)
+    add_tool_options(p)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    r = sub.add_parser("run", help="run the daemon",
-                       description="Stream EMG from a source through the bundle's model to a "
-                       "hand. Flags override the config file.")
-    r.add_argument("--config", help="YAML config (see docs/config.md)")
-    r.add_argument("--bundle", help="bundle directory")
-    r.add_argument("--source", help="synthetic (default), mindrove, playback:FILE.csv, "
-                   "replay:REC.fif")
-    r.add_argument("--hand", help="none (default), stdout, serial:PORT[,BAUD], leap:PORT")
-    r.add_argument("--rate", type=float, help="predictions per second: 10 (default), 20, 50")
-    r.add_argument("--telemetry", help="append per-prediction timings to this JSONL file")
-    r.add_argument("--duration", type=float, help="stop after this many seconds")
-    r.add_argument("--summary-every", type=float, help="seconds between summary lines")
+    r = add_command(sub, "run", help="run the daemon",
+                    description="Stream EMG from a source through the bundle's model to a "
+                    "hand. Flags override the config file.")
+    r.add_argument("--config", help="YAML config, see docs/config.md (default: none, the "
+                   "built-in settings)")
+    r.add_argument("--bundle", help="bundle directory (default: the config's 'bundle:')")
+    r.add_argument("--source", help="synthetic, mindrove, playback:FILE.csv, replay:REC.fif "
+                   "(default: the config's, else synthetic)")
+    r.add_argument("--hand", help="none, stdout, serial:PORT[,BAUD], leap:PORT "
+                   "(default: the config's, else none)")
+    r.add_argument("--rate", type=rate_hz, help="predictions per second: 10, 20 or 50 "
+                   "(default: the config's, else 10)")
+    r.add_argument("--telemetry", help="append per-prediction timings to this JSONL file "
+                   "(default: none)")
+    r.add_argument("--duration", type=positive_float,
+                   help="stop after this many seconds (default: run until stopped)")
+    r.add_argument("--summary-every", type=positive_float,
+                   help="seconds between summary lines (default: the config's, else 10)")
     r.set_defaults(func=cmd_run)
 
-    rp = sub.add_parser("replay", help="run a recording through the device path",
-                        description="Push a recording through the daemon's processing path as "
-                        "fast as possible; writes an npz with 'angles' (model output, degrees) "
-                        "and 't' (sample index of each prediction's newest window's last "
-                        "sample), as 'trr-export predict' does.")
-    rp.add_argument("--bundle", required=True)
+    rp = add_command(sub, "replay", help="run a recording through the device path",
+                     description="Push a recording through the daemon's processing path as "
+                     "fast as possible; writes an npz with 'angles' (model output, degrees) "
+                     "and 't' (sample index of each prediction's newest window's last "
+                     "sample), as 'trr-export predict' does.")
+    rp.add_argument("--bundle", required=True, help="bundle directory")
     rp.add_argument("--input", required=True, help="recording: .fif (needs mne) or SDK .csv")
-    rp.add_argument("--out", required=True, help="output .npz")
-    rp.add_argument("--rate", type=float, default=10.0, help="10 (default), 20 or 50 Hz")
-    rp.add_argument("--chunk", type=int, default=25, help="samples per chunk (25)")
-    rp.add_argument("--config", help="YAML config (stream options)")
+    rp.add_argument("--out", required=True, help="output file, must end in .npz")
+    rp.add_argument("--rate", type=rate_hz, default=10.0,
+                    help="predictions per second: 10, 20 or 50")
+    rp.add_argument("--chunk", type=int_at_least(1), default=25,
+                    help="samples per chunk pushed through the pipeline")
+    rp.add_argument("--config", help="YAML config for the stream options (default: none, "
+                    "the built-in settings)")
     rp.add_argument("--int8", action="store_true", help="use the quantised model")
+    add_force(rp, "an existing --out")
     rp.set_defaults(func=cmd_replay)
 
-    c = sub.add_parser("check", help="verify a bundle and/or a config",
-                       description="Verify a bundle (hashes, schema, model) and a config; "
-                       "print a summary (exit 0) or the problem (exit 1).")
-    c.add_argument("--bundle")
-    c.add_argument("--config")
+    c = add_command(sub, "check", help="verify a bundle and/or a config",
+                    description="Verify a bundle (hashes, schema, model) and a config; "
+                    "print a summary (exit 0) or the problem (exit 1).")
+    c.add_argument("--bundle", help="bundle directory to verify (default: the config's "
+                   "'bundle:', if any)")
+    c.add_argument("--config", help="YAML config to validate (default: none)")
     c.set_defaults(func=cmd_check)
 
-    w = sub.add_parser("record-playback", help="write a recording in the SDK's file format",
-                       description="Convert a recording (.fif) to the SDK's file format with "
-                       "the armband's row layout, for --source playback:FILE.")
-    w.add_argument("input", help="recording (.fif)")
-    w.add_argument("out", help="output file (.csv)")
+    w = add_command(sub, "record-playback", help="write a recording in the SDK's file format",
+                    description="Convert a recording (.fif) to the SDK's file format with "
+                    "the armband's row layout, for --source playback:FILE.")
+    w.add_argument("input", metavar="INPUT", help="recording (.fif)")
+    w.add_argument("out", metavar="OUT", help="output file (.csv)")
+    add_force(w, "an existing OUT")
     w.set_defaults(func=cmd_record_playback)
     return p
 

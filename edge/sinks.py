@@ -152,40 +152,70 @@ def plugin_sinks():
 def open_sink(text, bundle=None, config=None):
     """Build a sink from its string (``none``, ``stdout``, ``serial:PORT[,BAUD]``, ``leap:PORT``).
 
-    Plug-in factories are called as ``factory(argument, bundle=..., config=...)``.
+    The sink is built, not opened: ``trr-edge check`` calls this too (through
+    :func:`edge.validate.validate`) and discards the result, so a factory must check its
+    argument and options without touching hardware; ``open()`` is where a port opens.
+    Plug-in factories are called as ``factory(argument, bundle=..., config=...)``; a
+    ``ValueError`` from one is a bad hand string or option and becomes a :class:`UserError`.
     """
-    kind, _, arg = text.partition(":")
-    if kind == "none":
-        return NullSink()
-    if kind == "stdout":
-        return StdoutSink()
+    if not isinstance(text, str):
+        raise UserError(f"hand must be a string (none, stdout, serial:PORT[,BAUD], "
+                        f"leap:PORT), got {type(text).__name__}")
+    kind, sep, arg = text.partition(":")
+    if kind in ("none", "stdout"):
+        if sep:
+            raise UserError(f"hand {text!r}: {kind} takes no argument; write '{kind}'")
+        return NullSink() if kind == "none" else StdoutSink()
     plugins = plugin_sinks()
     if kind in plugins:
-        if not arg:
+        if not arg.strip():
             raise UserError(f"hand {kind} needs a port: --hand {kind}:/dev/ttyUSB0")
-        return plugins[kind].load()(arg, bundle=bundle, config=config)
+        try:
+            return plugins[kind].load()(arg, bundle=bundle, config=config)
+        except ValueError as exc:
+            raise UserError(f"hand {text!r} cannot be used: {exc}") from exc
     known = ", ".join(["none", "stdout", *(f"{k}:PORT" for k in sorted(plugins))])
     raise UserError(f"unknown hand {text!r}; use one of {known}")
 
 
 class TelemetryWriter:
-    """Per prediction, a JSON line: sample index, angles and each stage's time (ms)."""
+    """Per prediction, a JSON line: sample index, angles and each stage's time (ms).
+
+    A failing file (full disk, removed mount) is reported once and the writer disables
+    itself: telemetry is never a reason for the daemon to stop.
+    """
 
     def __init__(self, path):
         self.path = path
+        self.failed = None  # the error that disabled the writer
         try:
             self._f = open(path, "a", buffering=1)  # noqa: SIM115 - kept open for the run
         except OSError as exc:
             raise UserError(f"cannot write telemetry to {path}: {exc.strerror}") from exc
 
     def write(self, t, raw, guarded, features_ms, inference_ms, total_ms):
-        self._f.write(json.dumps({
-            "t": int(t), "time": round(time.time(), 4),
-            "angles": [round(float(a), 3) for a in guarded],
-            "raw": [round(float(a), 3) for a in raw],
-            "features_ms": round(features_ms, 4), "inference_ms": round(inference_ms, 4),
-            "total_ms": round(total_ms, 4),
-        }) + "\n")
+        if self.failed is not None:
+            return
+        try:
+            self._f.write(json.dumps({
+                "t": int(t), "time": round(time.time(), 4),
+                "angles": [round(float(a), 3) for a in guarded],
+                "raw": [round(float(a), 3) for a in raw],
+                "features_ms": round(features_ms, 4), "inference_ms": round(inference_ms, 4),
+                "total_ms": round(total_ms, 4),
+            }) + "\n")
+        except OSError as exc:
+            self.failed = exc
+            log.error("telemetry to %s failed (%s); telemetry disabled for the rest of the "
+                      "run, the hand is driven as before", self.path, exc.strerror or exc)
+            self._close_quietly()
+
+    def _close_quietly(self):
+        try:
+            self._f.close()
+        except OSError:
+            pass  # the buffered line is lost with the disk it was meant for
 
     def close(self):
-        self._f.close()
+        if self.failed is None:
+            self._close_quietly()

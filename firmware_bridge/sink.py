@@ -211,14 +211,16 @@ def _spec_error(spec: str, why: str) -> ValueError:
 
 
 def _split_port_baud(spec: str, rest: str) -> tuple[str, int | None]:
+    max_baud = 2**31 - 1  # the largest rate the OS's termios interface can carry
     port, baud = rest, None
     head, sep, tail = rest.rpartition(",")
     if sep:
-        if not tail.strip().isdigit():
-            raise _spec_error(spec, f"baud rate {tail!r} is not a positive integer")
-        port, baud = head, int(tail)
-        if baud <= 0:
-            raise _spec_error(spec, f"baud rate {tail!r} is not a positive integer")
+        digits = tail.strip()
+        # ASCII digits only: str.isdigit() also accepts superscripts that int() refuses
+        if not (digits.isascii() and digits.isdigit()) or not 0 < int(digits) <= max_baud:
+            raise _spec_error(spec, f"baud rate {tail!r} is not a positive integer "
+                              f"(at most {max_baud})")
+        port, baud = head, int(digits)
     port = port.strip()
     if not port:
         raise _spec_error(spec, "the port is empty")
@@ -247,6 +249,13 @@ def _config_value(config: Any, key: str) -> Any:
     return getattr(config, key, None)
 
 
+def _set_stale(options: dict, config: Any) -> None:
+    """The writer thread's own safe-pose timeout is the guard's (``guard.safe_after_ms``)."""
+    guard = _config_value(config, "guard")
+    if guard is not None:
+        options.setdefault("stale_s", guard.safe_after_ms / 1000.0)
+
+
 def serial_factory(argument: str, bundle: Any = None, config: Any = None) -> HandSink:
     """Plug-in factory for ``serial:PORT[,BAUD]``; ``argument`` is ``PORT[,BAUD]``.
 
@@ -261,6 +270,7 @@ def serial_factory(argument: str, bundle: Any = None, config: Any = None) -> Han
         options.setdefault("reopen_s", section.reopen_s)
         if "," not in argument:
             options.setdefault("baud", section.baud)
+    _set_stale(options, config)
     return parse_sink_spec(f"serial:{argument}", **options)
 
 
@@ -269,7 +279,14 @@ def leap_factory(argument: str, bundle: Any = None, config: Any = None) -> HandS
 
     ``bundle`` (optional) is checked like :func:`serial_factory`. ``config`` (optional) may
     carry ``leap_mapping`` (a dict for :meth:`LeapMapping.from_dict`) and ``leap_options``
-    (a dict of constructor arguments).
+    (a dict of constructor arguments). The sink is built, not opened (no port, no thread).
+
+    Raises
+    ------
+    ValueError
+        A bad argument, option or mapping.
+    edge.errors.UserError
+        The ``dynamixel-sdk`` package (extra ``hand``) is not installed.
     """
     _check_bundle_joints(bundle)
     options = dict(_config_value(config, "leap_options") or {})
@@ -281,9 +298,19 @@ def leap_factory(argument: str, bundle: Any = None, config: Any = None) -> HandS
             options.setdefault("baud", section.baud)
         if mapping is None and section.mapping is not None:
             mapping = section.mapping
+    _set_stale(options, config)
     if mapping is not None:
         options["mapping"] = mapping
-    return parse_sink_spec(f"leap:{argument}", **options)
+    from .leap import LeapHandError
+
+    try:
+        return parse_sink_spec(f"leap:{argument}", **options)
+    except LeapHandError as exc:  # the SDK is missing: the fix is an install, not a value
+        from edge.errors import UserError
+
+        raise UserError(str(exc)) from exc
+    except TypeError as exc:  # e.g. a number where the mapping wants a list or a mapping
+        raise ValueError(f"malformed LEAP mapping or options: {exc}") from exc
 
 
 def parse_sink_spec(spec: str, **options: Any) -> HandSink:

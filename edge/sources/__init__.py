@@ -2,10 +2,12 @@
 and the live synthetic generator.  All deliver chunks of shape ``(8, n)`` in µV.
 
 A source string selects one: ``synthetic``, ``mindrove``, ``playback:FILE.csv``,
-``replay:REC.fif`` (or ``.csv``).
+``replay:REC.fif`` (or ``.csv``).  :func:`parse_source` checks a string without opening
+anything (``trr-edge check`` uses it); :func:`open_source` builds the source from it.
 """
 
 import logging
+import os
 
 import numpy as np
 
@@ -37,6 +39,8 @@ class Source:
     n_channels = 8
     paced = True
     name = "source"
+    #: What to check when the source never delivers a sample (said in the log).
+    no_data_hint = "check that the source is connected and streaming"
 
     def __init__(self):
         self.finished = False
@@ -75,6 +79,49 @@ class Source:
         self.stop()
 
 
+REPLAY_SUFFIXES = (".fif", ".csv", ".tsv", ".txt")  # what edge.sources.replay.read_emg reads
+SOURCE_FORMS = "synthetic, mindrove, playback:FILE.csv or replay:REC.fif"
+
+
+def parse_source(text):
+    """Split and check a source string without opening anything; ``(kind, argument)``.
+
+    The one parser of source strings: :func:`open_source` calls it, and so does
+    :func:`edge.validate.validate` for ``trr-edge check``.  It checks the kind, that
+    ``playback:`` and ``replay:`` name an existing file (of a replayable type) and that the
+    other kinds take no argument.
+
+    Raises
+    ------
+    UserError
+    """
+    if not isinstance(text, str):
+        raise UserError(f"source must be a string ({SOURCE_FORMS}), got {type(text).__name__}")
+    kind, sep, arg = text.partition(":")
+    if kind in ("synthetic", "mindrove"):
+        if sep:
+            fix = " (a file is streamed with playback:FILE.csv)" if kind == "mindrove" else ""
+            raise UserError(f"source {text!r}: {kind} takes no argument; write '{kind}'{fix}")
+        return kind, ""
+    if kind == "playback":
+        if not arg:
+            raise UserError("playback needs a file: --source playback:FILE.csv")
+        if not os.path.isfile(arg):
+            raise UserError(f"playback file {arg} does not exist; write one with "
+                            "'trr-edge record-playback REC.fif OUT.csv'")
+        return kind, arg
+    if kind == "replay":
+        if not arg:
+            raise UserError("replay needs a recording: --source replay:REC.fif")
+        if not os.path.isfile(arg):
+            raise UserError(f"recording {arg} does not exist; give an existing .fif recording "
+                            "or SDK .csv file: --source replay:REC.fif")
+        if os.path.splitext(arg)[1].lower() not in REPLAY_SUFFIXES:
+            raise UserError(f"cannot replay {arg}: use a .fif recording or an SDK .csv file")
+        return kind, arg
+    raise UserError(f"unknown source {text!r}; use {SOURCE_FORMS}")
+
+
 def open_source(text, config=None):
     """Build a source from its string (``synthetic``, ``mindrove``, ``playback:F``, ``replay:F``).
 
@@ -87,7 +134,7 @@ def open_source(text, config=None):
     from edge.config import Config
 
     cfg = config or Config()
-    kind, _, arg = text.partition(":")
+    kind, arg = parse_source(text)
     if kind == "synthetic":
         from edge.sources.synthetic import SyntheticSource
 
@@ -97,18 +144,10 @@ def open_source(text, config=None):
         from edge.sources.mindrove import MindroveSource
 
         m = cfg.mindrove
-        if kind == "playback" and not arg:
-            raise UserError("playback needs a file: --source playback:FILE.csv")
         return MindroveSource(playback_file=arg or None, ip_address=m.ip_address,
                               ip_port=m.ip_port, timeout_s=m.timeout_s,
                               buffer_samples=m.buffer_samples,
                               package_modulo=m.package_modulo, poll_ms=m.poll_ms)
-    if kind == "replay":
-        from edge.sources.replay import ReplaySource
+    from edge.sources.replay import ReplaySource
 
-        if not arg:
-            raise UserError("replay needs a recording: --source replay:REC.fif")
-        return ReplaySource(arg, realtime=cfg.replay.realtime, chunk=cfg.replay.chunk)
-    raise UserError(
-        f"unknown source {text!r}; use synthetic, mindrove, playback:FILE.csv or replay:REC.fif"
-    )
+    return ReplaySource(arg, realtime=cfg.replay.realtime, chunk=cfg.replay.chunk)

@@ -44,7 +44,7 @@ def test_file_values(tmp_path):
     ("guard: 3\n", "'guard' must be a mapping"),
     ("guard:\n  smoothing: kalman\n", "'guard.smoothing' must be one of none, one_euro"),
     ("source: [1\n", "not valid YAML"),
-    ("rate_hz: -1\n", "rate_hz must be positive"),
+    ("rate_hz: -1\n", "config key 'rate_hz' must be > 0, got -1.0"),
 ])
 def test_bad_config_names_key_and_type(tmp_path, text, msg):
     with pytest.raises(UserError, match=None) as ei:
@@ -78,3 +78,32 @@ def test_run_with_bad_flags_exits_cleanly(capsys, tmp_path):
     assert "not a directory" in capsys.readouterr().err
     assert edge_main(["run", "--source", "bogus", "--duration", "1", "--bundle",
                       str(tmp_path)]) == 1
+
+
+@pytest.mark.parametrize("text,msg", [
+    ("rate_hz: " + "9" * 400 + "\n", "'rate_hz' must be a finite number"),  # float() overflows
+    ("rate_hz: 1.0e+999\n", "'rate_hz' must be a finite number, got inf"),
+    ("guard:\n  max_speed_dps: -.inf\n", "'guard.max_speed_dps' must be a finite number"),
+    ("rate_hz: true\n", "'rate_hz' must be a number, got True (bool)"),
+    ("0\n", "'the top level' must be a mapping of keys, got int"),
+    ("rate_hz: 10\n---\nrate_hz: 20\n", "more than one YAML document"),
+    ("guard:\n  smoothing: none\n  smoothing: one_euro\n", "'smoothing' appears twice"),
+    ("{[1, 2]: 3}\n", "a list or mapping is used as a key"),
+])
+def test_numbers_and_file_structure(tmp_path, text, msg):
+    with pytest.raises(UserError) as ei:
+        load_config(write(tmp_path, text))
+    assert msg in str(ei.value)
+
+
+def test_flag_overrides_are_held_to_the_same_rules():
+    with pytest.raises(UserError, match="'rate_hz' must be a finite number, got nan"):
+        load_config(None, {"rate_hz": float("nan")})
+    with pytest.raises(UserError, match="'duration_s' must be > 0"):
+        load_config(None, {"duration_s": -1.0})
+
+
+def test_empty_file_is_the_defaults_and_a_device_is_not_read(tmp_path):
+    assert load_config(write(tmp_path, "")).rate_hz == 10.0
+    with pytest.raises(UserError, match="not a regular file"):
+        load_config("/dev/zero")  # would never end if it were read

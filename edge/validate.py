@@ -1,0 +1,107 @@
+"""The one validation of a daemon configuration: what ``check`` accepts, ``run`` can run.
+
+:func:`validate` is called by :func:`edge.config.load_config` (without a bundle), by
+``trr-edge check``, ``run`` and ``replay`` once the bundle is loaded, and by
+:class:`edge.daemon.Daemon` itself, so a config built in code is held to the same rules.
+It raises :class:`edge.errors.UserError` with a message that starts with where the config
+came from, names the key or string at fault and says what to write instead; it returns
+None when the config can run.
+
+What it checks:
+
+- every key's type, choice and range (:func:`edge.config.check_values`,
+  :data:`edge.config.RANGES`), NaN and infinities nowhere;
+- the source string, with the parser :func:`edge.sources.open_source` itself uses
+  (:func:`edge.sources.parse_source`): a known kind, its argument, the file it names;
+- the hand string, by building the sink with :func:`edge.sinks.open_sink` exactly as the
+  daemon does, without opening it: the plug-in's own spec parser, options and mapping
+  checks run, no port is opened and no thread is started;
+- with a bundle: the rate against the bundle's hop (:func:`edge.pipeline.step_for_rate`),
+  ``guard.safe_pose`` against its joint count, ``quantized`` against its files, and the hand
+  again with the bundle (its joint order);
+- the telemetry file's directory.
+
+Nothing here connects to the armband, reads a recording or opens a port.
+"""
+
+import os
+
+from edge.config import check_values
+from edge.errors import UserError
+
+
+def _where(cfg, where):
+    return where or getattr(cfg, "where", None) or "config"
+
+
+def _again(where, exc):
+    """The same error with the config's origin in front (once)."""
+    text = str(exc)
+    return UserError(text if text.startswith(f"{where}:") else f"{where}: {text}")
+
+
+def check_guard(guard, n_joints, where="config"):
+    """``guard.safe_pose`` against the bundle's joint count (used by ``make_guard`` too)."""
+    if guard.safe_pose is not None and len(guard.safe_pose) != n_joints:
+        raise UserError(f"{where}: guard.safe_pose has {len(guard.safe_pose)} angles, the "
+                        f"bundle has {n_joints} joints; give {n_joints} angles (degrees, in "
+                        "the bundle's joint order) or null for the open hand")
+
+
+def _check_telemetry(path, where):
+    if path is None:
+        return
+    if not path or "\0" in path:
+        raise UserError(f"{where}: telemetry {path!r} is not a file name; give a path or null")
+    parent = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise UserError(f"{where}: telemetry {path} is a directory; give a file name in it")
+    if not os.path.isdir(parent):
+        raise UserError(f"{where}: telemetry directory {parent} does not exist; create it or "
+                        "point telemetry elsewhere")
+
+
+def validate(cfg, bundle=None, where=None, source=True, hand=True):
+    """Refuse anything in ``cfg`` the daemon could not run; see the module docstring.
+
+    Parameters
+    ----------
+    cfg : edge.config.Config
+    bundle : edge.bundle.Bundle, optional
+        Adds the checks that need the bundle.
+    where : str, optional
+        Origin for messages; default ``cfg.where`` (set by ``load_config``).
+    source, hand : bool
+        Check ``cfg.source`` / ``cfg.hand``; False when the caller supplies its own source
+        or sink object (``Daemon(..., source=...)``, ``replay``).
+
+    Raises
+    ------
+    UserError
+    """
+    from edge.sinks import open_sink
+    from edge.sources import parse_source
+
+    where = _where(cfg, where)
+    check_values(cfg, where)
+    if source:
+        try:
+            parse_source(cfg.source)
+        except UserError as exc:
+            raise _again(where, exc) from exc
+    _check_telemetry(cfg.telemetry, where)
+    if bundle is not None:
+        from edge.pipeline import step_for_rate
+
+        try:
+            step_for_rate(bundle.spec, cfg.rate_hz)
+            if cfg.quantized:
+                bundle.model_file(quantized=True)
+        except UserError as exc:
+            raise _again(where, exc) from exc
+        check_guard(cfg.guard, bundle.n_joints, where)
+    if hand:
+        try:
+            open_sink(cfg.hand, bundle, cfg)  # built, never opened: no port, no thread
+        except UserError as exc:
+            raise _again(where, exc) from exc
