@@ -6,9 +6,22 @@ Faults in the inputs never end the loop:
   says so, the source reconnects with back-off and the filters and windows restart;
 - a package-number gap: the filters and windows restart (1.2 s without predictions);
 - NaN, inf or saturated samples: the windows they touch are skipped and counted;
+- a source that fails again right after reconnecting: the reconnects back off
+  (``stream.reconnect_min_s`` doubling up to ``reconnect_max_s``) and the log says so once,
+  then at most every ``LOG_REPEAT_S``;
+- a source that never delivers a sample (no armband answered): said plainly, retried; a run
+  with ``duration_s`` that got no sample at all exits 1;
+- an exception of an unexpected class from the source: logged with its traceback, handled as
+  a stall;
+- a window whose numbers overflow: skipped and counted like a NaN window;
 - a failing hand sink: retried in the background (:class:`edge.sinks.ResilientSink`);
-- no prediction for ``guard.safe_after_ms``: safe pose;
+- a failing telemetry file (full disk): reported once, telemetry off;
+- no prediction for ``guard.safe_after_ms``: safe pose (and the hand sinks' writer threads
+  send it by themselves when targets stop, even while this loop is blocked);
 - SIGTERM or SIGINT: safe pose, ``STOPPING=1``, exit 0 within a second.
+
+Any other exception (a bug) still sends the safe pose first, then ends the process with its
+traceback and a non-zero status, for the service manager to restart it.
 
 ``WATCHDOG=1`` goes out only after a loop cycle completes, so a hung loop is restarted by
 systemd.
@@ -21,15 +34,18 @@ import time
 
 import numpy as np
 
-from edge.errors import UserError
 from edge.guard import Guard, OneEuro
 from edge.monitor import Monitor, SystemProbe
 from edge.notify import Notifier
 from edge.pipeline import Pipeline, step_for_rate
 from edge.sinks import ResilientSink, TelemetryWriter, open_sink
 from edge.sources import SourceError, open_source
+from edge.validate import check_guard, validate
 
 log = logging.getLogger(__name__)
+
+#: While a fault repeats, its log line is repeated at most this often (seconds).
+LOG_REPEAT_S = 10.0
 
 
 def make_guard(bundle, cfg):
@@ -39,9 +55,7 @@ def make_guard(bundle, cfg):
         smoothing = OneEuro(bundle.n_joints, g.min_cutoff, g.beta, g.d_cutoff)
     safe = None
     if g.safe_pose is not None:
-        if len(g.safe_pose) != bundle.n_joints:
-            raise UserError(f"guard.safe_pose has {len(g.safe_pose)} angles, the bundle has "
-                            f"{bundle.n_joints} joints")
+        check_guard(g, bundle.n_joints, getattr(cfg, "where", "config"))
         safe = np.asarray(g.safe_pose, dtype=float)
     return Guard(bundle.joints.lower, bundle.joints.upper, g.max_speed_dps, safe,
                  g.safe_after_ms / 1000.0, smoothing)
@@ -63,6 +77,7 @@ class Daemon:
     """
 
     def __init__(self, cfg, bundle, model, source=None, sink=None, notifier=None):
+        validate(cfg, bundle, source=source is None, hand=sink is None)  # as `check` does
         self.cfg, self.bundle, self.model = cfg, bundle, model
         self.source = source if source is not None else open_source(cfg.source, cfg)
         bundle.check_source(self.source.fs, self.source.n_channels)
@@ -82,6 +97,10 @@ class Daemon:
         self.ready = False
         self.safe = True  # the hand is in (or was sent to) the safe pose
         self.state = "starting"
+        self.samples_received = 0  # over the whole run, every reconnect included
+        self.stalls_in_a_row = 0  # stalls since the source last delivered samples
+        self._stall_log = RateLimitedLog(LOG_REPEAT_S)
+        self._t_start = None
 
     # ------------------------------------------------------------------ control
     def request_stop(self, *_):
@@ -118,7 +137,10 @@ class Daemon:
                     self.source.reconnect()
                     self.monitor.reconnects += 1
                 return True
-            except SourceError as exc:
+            except Exception as exc:  # noqa: BLE001 - SourceError, or a driver's own error
+                if not isinstance(exc, SourceError):
+                    log.error("source %s: unexpected %s while starting", self.source.name,
+                              type(exc).__name__, exc_info=True)
                 self._status(f"source {self.source.name} unavailable ({exc}); retrying in "
                              f"{delay:.1f} s")
                 # a reconnect attempt is a completed, healthy cycle of the loop
@@ -130,11 +152,35 @@ class Daemon:
 
     # ------------------------------------------------------------------ loop
     def run(self, duration_s=None):
-        """Process until stopped (or ``duration_s`` elapsed, or a fast replay ends)."""
+        """Process until stopped (or ``duration_s`` elapsed, or a fast replay ends).
+
+        Returns the exit status: 0, or 1 when a timed run received no sample at all. Every
+        way out, an unexpected exception included, goes through :meth:`_shutdown` (the safe
+        pose) first.
+        """
+        try:
+            self._loop(duration_s)
+        except BaseException as exc:
+            if not isinstance(exc, KeyboardInterrupt):
+                log.critical("unexpected %s in the processing loop: %s; hand to its safe pose, "
+                             "exiting for the service manager to restart the daemon",
+                             type(exc).__name__, exc)
+            self._shutdown()
+            raise
+        status = 0
+        if duration_s is not None and self.samples_received == 0 and \
+                not self.stop_event.is_set():
+            log.error("no EMG sample arrived in %.0f s: %s", duration_s,
+                      self.source.no_data_hint)
+            status = 1
+        self._shutdown()
+        return status
+
+    def _loop(self, duration_s):
         self.sink.open()
-        t_start = time.monotonic()
+        self._t_start = t_start = time.monotonic()
         if not self._connect(first=True):
-            return self._shutdown()
+            return
         last_data = time.monotonic()
         summary_due = False
         while not self.stop_event.is_set():
@@ -143,7 +189,10 @@ class Daemon:
                 break
             try:
                 chunk = self.source.read()
-            except SourceError as exc:
+            except Exception as exc:  # noqa: BLE001 - SourceError, or a driver's own error
+                if not isinstance(exc, SourceError):
+                    log.error("source %s: unexpected %s while reading; handled as a stall",
+                              self.source.name, type(exc).__name__, exc_info=True)
                 self._stalled(f"source error: {exc}")
                 last_data = time.monotonic()
                 continue
@@ -155,6 +204,11 @@ class Daemon:
                     self.notifier.ready(f"streaming from {self.source.name}; warming up")
                     log.info("source %s streaming; first prediction after %.1f s of signal",
                              self.source.name, self.bundle.spec.context / self.bundle.spec.fs)
+                if self.stalls_in_a_row:
+                    self._stall_log.resolved(f"stream back after {self.stalls_in_a_row} "
+                                             "stall(s)")
+                    self.stalls_in_a_row = 0
+                self.samples_received += chunk.shape[1]
                 if self.source.take_gap():
                     self.monitor.dropped_samples = self.source.dropped
                     self.pipeline.reset()
@@ -180,27 +234,73 @@ class Daemon:
             self.notifier.watchdog_ping()
         if summary_due or self.monitor.predictions:
             self._status("run total: " + self.monitor.summary(whole_run=True))
-        return self._shutdown()
 
     def _stalled(self, why):
         self.monitor.stalls += 1
+        self.stalls_in_a_row += 1
         self._go_safe(why)
         self.state = "reconnecting"
-        self._status(f"stream stalled ({why}): hand in safe pose, reconnecting")
+        if self.samples_received == 0:
+            waited = time.monotonic() - self._t_start
+            why = f"{why}; nothing received in {waited:.0f} s: {self.source.no_data_hint}"
+        text = f"stream stalled ({why}): hand in safe pose, reconnecting"
+        if self._stall_log.should_log():
+            self._status(text + self._stall_log.suffix())
+        else:
+            self.notifier.status(text)
         self.pipeline.reset()
+        # a source that fails again at once must not spin: back off before reconnecting
+        if self.stalls_in_a_row > 1:
+            r = self.cfg.stream
+            delay = min(r.reconnect_min_s * 2 ** (self.stalls_in_a_row - 2), r.reconnect_max_s)
+            self.notifier.watchdog_ping()
+            if self._sleep(delay):
+                return
         if self._connect():
             self.state = "running"
-            self._status(f"source {self.source.name} reconnected; warming up")
+            log.debug("source %s reconnected; warming up", self.source.name)
 
     def _shutdown(self):
+        if self.state == "stopped":
+            return
         self.state = "stopping"
         self.notifier.stopping()
         try:
             self.sink.safe_pose()
             self.sink.close()
         finally:
-            self.source.stop()
-            if self.telemetry is not None:
-                self.telemetry.close()
+            self.state = "stopped"
+            try:
+                self.source.stop()
+            finally:
+                if self.telemetry is not None:
+                    self.telemetry.close()
         log.info("stopped: %d predictions", self.monitor.predictions)
-        return 0
+
+
+class RateLimitedLog:
+    """Decides when a repeating fault is worth another log line: the first time, then at
+    most every ``every_s`` seconds, saying how many were not logged in between."""
+
+    def __init__(self, every_s, clock=time.monotonic):
+        self.every_s, self.clock = float(every_s), clock
+        self._last = None
+        self._quiet = 0
+
+    def should_log(self):
+        now = self.clock()
+        if self._last is None or now - self._last >= self.every_s:
+            self._last = now
+            return True
+        self._quiet += 1
+        return False
+
+    def suffix(self):
+        """Text for the line being logged: how many repeats were left out before it."""
+        n, self._quiet = self._quiet, 0
+        return f" ({n} more since the last message)" if n else ""
+
+    def resolved(self, text):
+        """The fault is over: log ``text`` and start afresh."""
+        log.info("%s%s", text, self.suffix())
+        self._last = None

@@ -428,6 +428,11 @@ def fit_state(spec, recordings, step=None, per_recording_zscore=False):
 # --------------------------------------------------------------------------- streaming form
 
 
+#: Filtered, z-scored values beyond this many standard deviations are not EMG (the daemon's
+#: "skip" mode treats them as bad samples); real signals stay orders of magnitude below.
+Z_LIMIT = 1e12
+
+
 class StreamingFeatures:
     """Streaming form of :func:`batch_features`: chunks in, window vectors out.
 
@@ -441,7 +446,9 @@ class StreamingFeatures:
         What a non-finite (or saturated) sample does: raise
         :class:`~edge.errors.InvalidSignalError`, or mark every window that
         overlaps it, or the ``settle`` samples after it, as invalid.  In "skip"
-        mode a bad sample enters the filters as 0 so their state stays finite.
+        mode a bad sample enters the filters as 0 so their state stays finite, and a
+        window whose numbers overflow (a huge finite spike with no saturation limit) is
+        skipped too and counted in ``n_numeric_failures``.
     saturation : float, optional
         Samples with ``abs(x) >= saturation`` count as bad too.
     settle : int
@@ -490,6 +497,7 @@ class StreamingFeatures:
         self._pend_n = 0
         self.last_bad = -(10**12)
         self.n_bad_samples = 0
+        self.n_numeric_failures = 0  # windows skipped because their numbers overflowed
         self._chunk_bad = _NO_BAD
         self._count = 0
 
@@ -573,22 +581,59 @@ class StreamingFeatures:
             f.process(pre, out=z[b])
         z -= self._mean
         z /= self._std
+        if self.invalid == "skip":
+            z = self._contain_overflow(z)
         self._cov.push(z, self._on_window)
         if self._chunk_bad.size:
             self.last_bad = int(self._chunk_bad[-1])
         self._processed += x.shape[1]
         return self._count
 
+    def _contain_overflow(self, z):
+        """Samples whose filtered, z-scored value is absurd (beyond ``Z_LIMIT`` standard
+        deviations, or overflowed: a finite input near the float limit with the saturation
+        check off) are bad samples like NaN ones, and the filters restart from zero state:
+        their ringing after such a sample would poison the windows for minutes. One absurd
+        sample costs some windows, never the stream."""
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.abs(z) <= Z_LIMIT)
+        if not bad.any():
+            return z
+        cols = np.flatnonzero(bad.any(axis=(0, 1))) + self._processed
+        self._chunk_bad = np.union1d(self._chunk_bad, cols)
+        self.n_bad_samples += int(cols.size)
+        self._pre.reset()
+        for f in self._bands:
+            f.reset()
+        return np.where(bad, 0.0, z)
+
     def _on_window(self, end, covs):
         i = self._count
         self._ends[i] = end
-        self._vectors[i] = tangent_vectors(covs, self.state.reference_invsqrt).reshape(-1)
         # the newest bad sample at or before this window's end taints it when it lies
         # inside the window or within the filters' settling time before it
         k = np.searchsorted(self._chunk_bad, end, side="right")
         latest_bad = self._chunk_bad[k - 1] if k else self.last_bad
         self._valid[i] = end - self.spec.window + 1 > latest_bad + self.settle
         self._count += 1
+        if self.invalid == "skip":
+            # a huge but finite window (a spike with the saturation check off) overflows
+            # the covariance or its eigendecomposition: that window is skipped, not fatal
+            try:
+                if not np.isfinite(covs).all():
+                    raise FloatingPointError("non-finite covariance")
+                with np.errstate(all="ignore"):
+                    v = tangent_vectors(covs, self.state.reference_invsqrt).reshape(-1)
+                if not np.isfinite(v).all():
+                    raise FloatingPointError("non-finite tangent vector")
+            except (np.linalg.LinAlgError, FloatingPointError):
+                self._vectors[i] = 0.0
+                self._valid[i] = False
+                self.n_numeric_failures += 1
+                return
+            self._vectors[i] = v
+        else:
+            self._vectors[i] = tangent_vectors(covs, self.state.reference_invsqrt).reshape(-1)
 
 
 class SequenceBuffer:

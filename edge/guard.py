@@ -38,6 +38,12 @@ class OneEuro:
     """
 
     def __init__(self, n, min_cutoff=1.0, beta=0.4, d_cutoff=1.0):
+        for name, value, low in (("min_cutoff", min_cutoff, "> 0"), ("d_cutoff", d_cutoff, "> 0"),
+                                 ("beta", beta, ">= 0")):
+            ok = isinstance(value, (int, float)) and math.isfinite(value) and \
+                (value > 0 if low == "> 0" else value >= 0)
+            if not ok:
+                raise ValueError(f"One-Euro {name} must be a finite number {low}, got {value!r}")
         self.min_cutoff, self.beta, self.d_cutoff = float(min_cutoff), float(beta), float(d_cutoff)
         self._x = np.zeros(n)
         self._dx = np.zeros(n)

@@ -63,7 +63,15 @@ class MindroveSource(Source):
                 raise UserError(f"playback file {playback_file} does not exist; write one with "
                                 "'trr-edge record-playback REC.fif OUT.csv'")
             self.name = "playback"
+            self.no_data_hint = (f"the SDK's playback board delivered nothing from "
+                                 f"{playback_file}; check that it is a file written by "
+                                 "'trr-edge record-playback'")
         self.ip_address, self.ip_port = ip_address, ip_port
+        if playback_file is None:
+            where = f" at {ip_address}" if ip_address else ""
+            self.no_data_hint = (f"no armband answered{where}: check that it is switched on "
+                                 "and charged and that this device is on the armband's Wi-Fi "
+                                 "network; retrying")
         self.timeout_s = timeout_s
         self.buffer_samples = int(buffer_samples)
         self.package_modulo = int(package_modulo)

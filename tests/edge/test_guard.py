@@ -49,3 +49,12 @@ def test_one_euro_smooths_noise_and_follows_a_step():
 def test_bad_limits():
     with pytest.raises(ValueError, match="lower_deg > upper_deg"):
         Guard(np.array([10.0]), np.array([5.0]))
+
+
+@pytest.mark.parametrize("kw", [{"d_cutoff": 0}, {"min_cutoff": 0}, {"min_cutoff": float("nan")},
+                                {"beta": -1}, {"d_cutoff": float("inf")}])
+def test_one_euro_refuses_parameters_that_divide_by_zero(kw):
+    from edge.guard import OneEuro
+
+    with pytest.raises(ValueError, match="One-Euro"):
+        OneEuro(15, **kw)
