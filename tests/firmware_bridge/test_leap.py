@@ -237,3 +237,24 @@ def test_watchdog_units():
 def test_constructor_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         LeapHandSink("/dev/ttyUSB0", **kwargs)
+
+
+def test_targets_that_stop_become_the_safe_goal_and_it_keeps_being_refreshed(bus, wait_until):
+    """Nothing calls the sink after the targets (the daemon's loop is stuck): the writer
+    thread makes the safe pose the goal after stale_s and keeps refreshing it under the bus
+    watchdog, so the motors go there rather than freeze where the watchdog stops them."""
+    import time
+
+    safe = LeapMapping().safe_pose_counts()
+    sink = make_sink(bus.port, watchdog_ms=100, refresh_s=0.02, stale_s=0.25)
+    with sink:
+        sink.write(0, hand_pose(150.0))
+        t0 = time.monotonic()
+        assert bus.wait_for(lambda: not np.array_equal(bus.goals(), safe), TIMEOUT)
+        assert bus.wait_for(lambda: np.array_equal(bus.goals(), safe), TIMEOUT)
+        took = time.monotonic() - t0
+        n = len(bus.goal_history)
+        assert wait_until(lambda: len(bus.goal_history) >= n + 3)  # refreshed
+        np.testing.assert_array_equal(bus.goal_history[-1], safe)
+        assert sink.stats["stale_safe_poses"] == 1
+    assert 0.2 <= took <= 0.8
