@@ -31,6 +31,8 @@ OPTIONAL_PACKAGES = {
     "onnx": "trr-edge[export]",
     "pyriemann": "trr-edge[export]",
     "matplotlib": "trr-edge[export]",
+    "mediapipe": "trr-edge[record]",
+    "cv2": "trr-edge[record]",
 }
 
 

@@ -1,4 +1,5 @@
-"""``trr-export``: the workstation commands (synth, train, bundle, predict, evaluate, demo).
+"""``trr-export``: the workstation commands (synth, train, bundle, predict, evaluate, demo,
+label-video, sync).
 
 Every command that writes checks its outputs before the work starts and replaces nothing
 without ``--force`` (see :mod:`edge.cliutil` for the shared rules).
@@ -146,6 +147,68 @@ def _add_training_data_args(p):
     p.add_argument("--seed", type=int, default=0, help="random seed")
 
 
+def cmd_label_video(args):
+    from export.labels.video import label_video, save_labels
+
+    out = output_file(args.out, args.force, suffix=".npz")
+    labels = label_video(input_file(args.video, flag="VIDEO"), progress=print)
+    save_labels(out, labels)
+    print(f"{len(labels.t)} frames ({labels.t[-1]:.1f} s): hand in "
+          f"{int(labels.detected.sum())} ({labels.share_detected:.0%}); angles written to {out}")
+
+
+def cmd_sync(args):
+    import json
+    import logging
+    from pathlib import Path
+
+    from export.labels.sync import BAD_SYNC, estimate_offset, sync_recording
+    from export.recordings import read_recording, write_recording
+
+    src = input_file(args.input, flag="IN")
+    out = output_file(args.out, args.force, suffix=".fif")
+    report_path = (output_file(args.report, args.force, flag="--report", suffix=".json")
+                   if args.report else None)
+    if out.resolve() == src.resolve():
+        raise UserError(f"--out {out} is the input; write the synchronised recording to a new "
+                        "file so that the original labels are kept")
+    if not 0 < args.min_correlation <= 1:
+        raise UserError(f"--min-correlation {args.min_correlation:g} is not a correlation; "
+                        "use a value in (0, 1], e.g. 0.2")
+    rec = read_recording(src)
+    if any(desc == BAD_SYNC for _, _, desc in rec.annotations):
+        logging.getLogger(__name__).warning(
+            "%s already has %s annotations: it looks synchronised; the estimate should be "
+            "near 0 ms", src, BAD_SYNC)
+    report = estimate_offset(rec.emg, rec.angles, rec.fs, min_correlation=args.min_correlation)
+    for i, seg in enumerate(report.segments, 1):
+        print(f"quarter {i}: {seg.offset_ms:+6.0f} ms  correlation {seg.correlation:.3f}"
+              f"{'' if seg.confident else '  (weak)'}")
+    write_recording(sync_recording(rec, report.shift_to_apply), out)
+    if report_path is not None:
+        doc = {"input": str(src), "output": str(out), **report.to_dict()}
+        try:
+            Path(report_path).parent.mkdir(parents=True, exist_ok=True)
+            Path(report_path).write_text(json.dumps(doc, indent=2) + "\n")
+        except OSError as exc:
+            raise UserError(f"cannot write {report_path}: {exc.strerror or exc}; choose "
+                            "another --report") from exc
+    if report.applied:
+        print(f"labels lag the EMG by {report.offset_ms:+.0f} ms (correlation "
+              f"{report.correlation:.3f}); shifted angles written to {out}")
+    else:
+        print(f"NOT synchronised ({report.status}): {report.reason}; the angles were written "
+              f"to {out} unshifted")
+
+
+def _add_training_data_args(p):
+    p.add_argument("--data", required=True, help="directory of .fif recordings")
+    p.add_argument("--subjects", help="comma-separated recording names, e.g. "
+                   "Subject_01,Subject_02 (default: all in --data)")
+    p.add_argument("--epochs", type=positive_int, default=200, help="maximum epochs")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+
+
 def build_parser():
     p = ArgumentParser(prog=PROG, description="TRR Edge workstation tools.")
     add_tool_options(p)
@@ -238,6 +301,34 @@ def build_parser():
     add_force(d, "leftovers of an unfinished demo in --dir/data and --dir/run (an existing "
               "--dir/bundle is always re-used)")
     d.set_defaults(func=cmd_demo)
+    lv = add_command(sub, "label-video", help="joint angles of the hand in a video",
+                     description="Run the MediaPipe Hands model (world landmarks) on every "
+                     "frame of a video and write an npz with 't' (n, seconds, the file's "
+                     "frame times), 'angles' (n x 15 interior angles in degrees, bundle "
+                     "joint order, NaN where no hand) and 'detected' (n, bool). Needs the "
+                     "record extra: pip install 'trr-edge[record]'.")
+    lv.add_argument("video", help="video file (e.g. .mp4, .avi, .gif)")
+    lv.add_argument("--out", required=True, help="output file, must end in .npz")
+    add_force(lv, "an existing --out")
+    lv.set_defaults(func=cmd_label_video)
+
+    sy = add_command(sub, "sync", help="estimate and remove the delay of the angle labels",
+                     description="Estimate the constant delay of the angles behind the EMG "
+                     "(move command of the 15-50 Hz EMG envelope against the joint speed, "
+                     "per quarter of the recording, shifts -400 ... +1000 ms in 10 ms steps) "
+                     "and write a copy with angle[t] = IN angle[t + shift]; the samples "
+                     "with no source hold the nearest label and are annotated BAD_sync. "
+                     "When the correlation is weak or the quarters disagree, nothing is shifted "
+                     "and the report says why. See docs/sync.md.")
+    sy.add_argument("input", metavar="IN", help="recording (.fif)")
+    sy.add_argument("--out", required=True, help="output recording, must end in .fif")
+    sy.add_argument("--report", help="also write the estimate as JSON (offset_ms, segments "
+                    "with offset_ms and correlation per quarter) to this .json file "
+                    "(default: none)")
+    sy.add_argument("--min-correlation", type=positive_float, default=0.2,
+                    help="peak correlation a quarter needs to count (two must, and agree)")
+    add_force(sy, "an existing --out and --report")
+    sy.set_defaults(func=cmd_sync)
     return p
 
 
