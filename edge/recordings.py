@@ -9,6 +9,12 @@ One file per subject (``Subject_01.fif`` ...), 500 Hz, channels ``EMG 1`` ...
 back as stored, never rescaled), ``Angle 1`` ... ``Angle 15`` (type misc,
 degrees, interior joint angles in :data:`edge.synthetic.JOINT_NAMES` order),
 plus gyroscope and accelerometer channels.
+
+Annotations whose description starts with ``BAD_`` (MNE's convention: ``BAD_no_hand`` where
+the camera saw no hand, ``BAD_sync`` where synchronisation held a label, ...) mark spans whose
+*labels* are not valid; the EMG there is. :meth:`Recording.bad_mask` is the one place that
+turns them (and NaN angles) into a mask over samples; training, evaluation and prediction
+scoring leave out every sequence whose target sample is bad (see :func:`bad_mask`).
 """
 
 import logging
@@ -25,6 +31,38 @@ from edge.synthetic import ANGLE_NAMES, EMG_NAMES, IMU_NAMES, JOINT_NAMES
 log = logging.getLogger(__name__)
 
 TRAINED_ANNOTATION = "model trained"
+BAD_PREFIX = "BAD_"
+
+
+def bad_mask(annotations, n_times, fs, prefix=BAD_PREFIX):
+    """Boolean mask over samples: True inside an annotation whose description starts with
+    ``prefix``.
+
+    A span covers samples ``round(onset * fs)`` up to, not including,
+    ``round((onset + duration) * fs)`` (the samples an annotation written with those sample
+    bounds names), and at least its onset sample (a zero-duration BAD mark still marks one);
+    the parts outside the recording are ignored.
+
+    Parameters
+    ----------
+    annotations : iterable of (onset_s, duration_s, description)
+        Onsets in seconds from the recording's first sample.
+    n_times : int
+    fs : float
+    prefix : str
+
+    Returns
+    -------
+    ndarray of bool, shape (n_times,)
+    """
+    mask = np.zeros(int(n_times), bool)
+    for onset, duration, desc in annotations:
+        if not str(desc).startswith(prefix):
+            continue
+        start = int(round(float(onset) * fs))
+        stop = max(int(round((float(onset) + float(duration)) * fs)), start + 1)
+        mask[max(start, 0) : max(min(stop, n_times), 0)] = True
+    return mask
 
 
 @dataclass
@@ -63,6 +101,40 @@ class Recording:
             if desc == description:
                 return int(round(onset * self.fs))
         return None
+
+    def bad_mask(self, prefix=BAD_PREFIX):
+        """Samples without a valid label: in a ``BAD_*`` span (:func:`bad_mask`) or with any
+        angle NaN or infinite.
+
+        Returns
+        -------
+        ndarray of bool, shape (n_times,)
+        """
+        mask = bad_mask(self.annotations, self.n_times, self.fs, prefix)
+        if self.angles is not None:
+            mask |= ~np.isfinite(self.angles).all(axis=0)
+        return mask
+
+    def require_labels(self, mask=None, what="training"):
+        """Raise :class:`UserError` when no sample has a valid label; returns the mask.
+
+        Parameters
+        ----------
+        mask : ndarray of bool, optional
+            :meth:`bad_mask` of this recording (computed when not given).
+        what : str
+            What needs the labels, for the message (``"training"``, ``"evaluation"`` ...).
+        """
+        mask = self.bad_mask() if mask is None else mask
+        if mask.all():
+            spans = sorted({d for _, _, d in self.annotations if str(d).startswith(BAD_PREFIX)})
+            why = (f"every sample lies in a span annotated {', '.join(spans)} or has a NaN "
+                   "angle" if spans else "its angles are all NaN")
+            raise UserError(
+                f"{self.name or 'the recording'} has no valid labels for {what}: {why}. "
+                f"Leave it out (e.g. --subjects without it) or record/label it again so that "
+                f"part of it lies outside the {BAD_PREFIX}* spans")
+        return mask
 
 
 def _import_mne():

@@ -66,8 +66,13 @@ def cmd_train(args):
         stop = rec.annotation_sample() if args.until_annotation else None
         if args.until_annotation and stop is None:
             raise UserError(f"{f} has no 'model trained' annotation; drop --until-annotation")
-        parts.append((rec.emg[:, :stop], rec.angles[:, :stop]))
-        print(f"{f.name}: {parts[-1][0].shape[1] / rec.fs / 60:.1f} min of training data")
+        # the labels in BAD_* spans (and NaN angles) are not trained on
+        bad = rec.require_labels(rec.bad_mask()[:stop], what="training")
+        parts.append((rec.emg[:, :stop], rec.angles[:, :stop], bad))
+        left_out = (f" ({bad.sum() / rec.fs / 60:.1f} min without valid labels left out)"
+                    if bad.any() else "")
+        print(f"{f.name}: {parts[-1][0].shape[1] / rec.fs / 60:.1f} min of training "
+              f"data{left_out}")
     cfg = TrainConfig(epochs=args.epochs, seed=args.seed)
     extra = {"until_annotation": bool(args.until_annotation)}
     try:
@@ -93,13 +98,48 @@ def cmd_bundle(args):
 
 
 def cmd_predict(args):
-    from export.predict import predict_recording
+    import logging
+
+    from edge.bundle import load_bundle
+    from export.predict import (
+        PLOT_JOINTS,
+        check_joints,
+        check_step,
+        parse_joints,
+        plot_prediction,
+        predict_angles,
+        score_prediction,
+    )
+    from export.recordings import read_recording
 
     out = output_file(args.out, args.force, suffix=".npz")
-    t, angles = predict_recording(args.bundle, input_file(args.input), step=args.step,
-                                  quantized=args.int8)
+    plot = output_file(args.plot, args.force, flag="--plot", suffix=".png") if args.plot \
+        else None
+    if args.joints is not None and plot is None:
+        raise UserError("--joints chooses the joints of the plot; add --plot FILE.png")
+    src = input_file(args.input)
+    bundle = load_bundle(args.bundle)
+    names = bundle.joints.names
+    check_step(bundle.spec, args.step)
+    joints = parse_joints(args.joints, names) if args.joints is not None else \
+        [j for j in PLOT_JOINTS if j in names] or list(names[:3])
+    rec = read_recording(src)
+    check_joints(names, rec)
+    t, angles = predict_angles(bundle, rec, step=args.step, quantized=args.int8)
     save_npz(out, angles=angles, t=t)
     print(f"{len(t)} predictions written to {out}")
+    score = score_prediction(rec, t, angles, names)
+    if score is None:
+        logging.getLogger(__name__).warning(
+            "%s has no valid recorded angles at any prediction (BAD_* spans or NaN angles "
+            "throughout): no MAE or NMSE", src)
+    else:
+        print(score.summary())
+        if args.verbose:
+            print("\n".join(score.table()))
+    if plot is not None:
+        plot_prediction(plot, rec, t, angles, names, joints)
+        print(f"plot of {', '.join(joints)} written to {plot}")
 
 
 def cmd_evaluate(args):
@@ -137,14 +177,6 @@ def cmd_demo(args):
             raise UserError(f"{bundle} exists and is not a bundle (no {MANIFEST}); move it "
                             "away or choose another --dir")
     return run_demo(args.dir, args.seconds, args.minutes, args.epochs)
-
-
-def _add_training_data_args(p):
-    p.add_argument("--data", required=True, help="directory of .fif recordings")
-    p.add_argument("--subjects", help="comma-separated recording names, e.g. "
-                   "Subject_01,Subject_02 (default: all in --data)")
-    p.add_argument("--epochs", type=positive_int, default=200, help="maximum epochs")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
 
 
 def cmd_label_video(args):
@@ -261,7 +293,9 @@ def build_parser():
     pr = add_command(sub, "predict", help="offline angles of a recording",
                      description="Batch features and ONNX Runtime over a whole recording; "
                      "writes an npz with 'angles' (N x 15, degrees) and 't' (N, sample "
-                     "index of the last sample of each prediction's newest window).")
+                     "index of the last sample of each prediction's newest window). With "
+                     "the recording's angles it prints MAE (deg) and NMSE over the "
+                     "predictions whose target lies outside BAD_* spans (per joint with -v).")
     pr.add_argument("--bundle", required=True, help="bundle directory")
     pr.add_argument("--input", required=True, help="recording (.fif)")
     pr.add_argument("--out", required=True, help="output file, must end in .npz")
@@ -269,7 +303,11 @@ def build_parser():
                     help="samples between predictions, a divisor of the bundle's hop "
                     "(default: the hop)")
     pr.add_argument("--int8", action="store_true", help="use the bundle's quantised model")
-    add_force(pr, "an existing --out")
+    pr.add_argument("--plot", help="also draw predicted against recorded angles over time, "
+                    "BAD_* spans shaded, to this PNG file (default: no plot)")
+    pr.add_argument("--joints", help="comma-separated joints of --plot, bundle names "
+                    "(default: Index_PIP,Middle_PIP,Thumb_MCP)")
+    add_force(pr, "an existing --out or --plot")
     pr.set_defaults(func=cmd_predict)
 
     e = add_command(sub, "evaluate", help="the paper's evaluation protocols",
@@ -301,6 +339,7 @@ def build_parser():
     add_force(d, "leftovers of an unfinished demo in --dir/data and --dir/run (an existing "
               "--dir/bundle is always re-used)")
     d.set_defaults(func=cmd_demo)
+
     lv = add_command(sub, "label-video", help="joint angles of the hand in a video",
                      description="Run the MediaPipe Hands model (world landmarks) on every "
                      "frame of a video and write an npz with 't' (n, seconds, the file's "

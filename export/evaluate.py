@@ -12,6 +12,12 @@ loso
 Metrics per joint: NMSE (MSE over the variance of the test angles) and mean
 absolute error in degrees; "overall" averages over joints.  A mean predictor
 (the training mean of each joint) is always reported as the floor.
+
+Labels in ``BAD_*`` spans (:meth:`edge.recordings.Recording.bad_mask`, with NaN angles) are
+neither trained on nor scored: the folds split the sequences whose target sample is valid,
+the models are trained with the recordings' masks (:func:`export.train.train_model`), and
+the metrics are over valid targets only.  A recording without any valid label is a
+:class:`UserError`.
 """
 
 import csv
@@ -24,7 +30,7 @@ import numpy as np
 from edge.errors import UserError
 from edge.synthetic import JOINT_NAMES
 from export.recordings import list_recordings, read_recording
-from export.train import MODEL_KINDS, FeatureMaker, TrainConfig, train_model
+from export.train import MODEL_KINDS, FeatureMaker, TrainConfig, train_model, valid_targets
 
 log = logging.getLogger(__name__)
 MEAN_MODEL = "mean"
@@ -40,16 +46,37 @@ def metrics(pred, y):
     return {"nmse": nmse, "mae": np.abs(pred - y).mean(axis=0)}
 
 
-def _fold_parts(emg, ang, t_test, context):
-    """Training segments around a test block of sequence ends ``t_test``."""
+def _fold_parts(emg, ang, bad, t_test, context):
+    """Training segments ``(emg, angles, bad)`` around a test block of sequence ends."""
     a = int(t_test[0]) - context + 1  # first sample the test block's sequences use
     b = int(t_test[-1]) + 1
     parts = []
     if a >= context:
-        parts.append((emg[:, :a], ang[:, :a]))
+        parts.append((emg[:, :a], ang[:, :a], bad[:a]))
     if emg.shape[1] - b >= context:
-        parts.append((emg[:, b:], ang[:, b:]))
+        parts.append((emg[:, b:], ang[:, b:], bad[b:]))
     return parts
+
+
+def _sequence_ends(spec, n_times):
+    """Target sample of every sequence of a recording of ``n_times`` samples."""
+    return spec.context - 1 + spec.hop * np.arange(max((n_times - spec.context) // spec.hop
+                                                       + 1, 0))
+
+
+def _valid_ends(spec, rec, bad):
+    """The sequence ends of ``rec`` whose target is a valid label."""
+    t = _sequence_ends(spec, rec.n_times)
+    return t[valid_targets(rec.angles, t, bad)]
+
+
+def _mean_targets(spec, parts):
+    """The valid targets of training parts (what the mean predictor averages)."""
+    ys = []
+    for emg, ang, bad in parts:
+        t = _sequence_ends(spec, emg.shape[1])
+        ys.append(ang[:, t[valid_targets(ang, t, bad)]].T)
+    return np.concatenate(ys)
 
 
 def intra_subject(rec, kinds, folds, cfg, progress=None, done=None):
@@ -65,22 +92,25 @@ def intra_subject(rec, kinds, folds, cfg, progress=None, done=None):
     """
     say = progress or (lambda _m: None)
     spec = FeatureMaker("trr").spec
-    n_seq = (rec.n_times - spec.context) // spec.hop + 1
     if folds < 2:
         raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds (each "
                         "fold's model trains on the others)")
-    if n_seq < 2 * folds:
+    bad = rec.require_labels(what="evaluation")
+    # the folds split the sequences that can be scored (target outside the BAD_* spans)
+    t_all = _valid_ends(spec, rec, bad)
+    if len(t_all) < 2 * folds:
         need = (spec.context + (2 * folds - 1) * spec.hop) / spec.fs
-        raise UserError(f"{rec.name} is {rec.n_times / rec.fs:.1f} s long; {folds} folds need "
-                        f"at least {need:.1f} s: use fewer --folds or a longer recording")
-    t_all = spec.context - 1 + spec.hop * np.arange(n_seq)
+        labelled = f" ({len(t_all)} sequences with a valid label)" if bad.any() else ""
+        raise UserError(f"{rec.name} is {rec.n_times / rec.fs:.1f} s long{labelled}; {folds} "
+                        f"folds need at least {need:.1f} s of labelled recording: use fewer "
+                        "--folds or a longer recording")
     preds = {k: [] for k in (*kinds, MEAN_MODEL)}
     ys = []
     for k, t_test in enumerate(np.array_split(t_all, folds)):
-        parts = _fold_parts(rec.emg, rec.angles, t_test, spec.context)
+        parts = _fold_parts(rec.emg, rec.angles, bad, t_test, spec.context)
         y = rec.angles[:, t_test].T
         ys.append(y)
-        train_y = np.concatenate([ang[:, spec.context - 1 :: spec.hop].T for _, ang in parts])
+        train_y = _mean_targets(spec, parts)
         preds[MEAN_MODEL].append(np.broadcast_to(train_y.mean(axis=0), y.shape))
         for kind in kinds:
             trained = train_model(kind, parts, replace(cfg, seed=cfg.seed + k))
@@ -110,13 +140,17 @@ def leave_one_subject_out(recs, i, kinds, cfg, progress=None, done=None):
     train = [j for j in others if j != val]
     rec = recs[i]
     spec = FeatureMaker("trr").spec
-    t = spec.context - 1 + spec.hop * np.arange((rec.n_times - spec.context) // spec.hop + 1)
+    parts = [(r.emg, r.angles, r.require_labels(what="evaluation")) for r in recs]
+    t = _valid_ends(spec, rec, parts[i][2])
+    if not len(t):
+        raise UserError(f"{rec.name}: no sequence has a valid target (every one ends in a "
+                        "BAD_* span or on a NaN angle), so it cannot be scored: leave it out "
+                        "with --subjects")
     y = rec.angles[:, t].T
-    train_y = np.concatenate([recs[j].angles[:, spec.context - 1 :: spec.hop].T for j in train])
+    train_y = _mean_targets(spec, [parts[j] for j in train])
     preds = {MEAN_MODEL: np.broadcast_to(train_y.mean(axis=0), y.shape)}
     for kind in kinds:
-        trained = train_model(kind, [(recs[j].emg, recs[j].angles) for j in train], cfg,
-                              val_parts=[(recs[val].emg, recs[val].angles)],
+        trained = train_model(kind, [parts[j] for j in train], cfg, val_parts=[parts[val]],
                               zscore="per-subject")
         ends, p = trained.predict(rec.emg)
         preds[kind] = p[np.searchsorted(ends, t)]
@@ -169,6 +203,8 @@ def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=No
     if protocol == "intra" and folds < 2:
         raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds")
     recs = [read_recording(f) for f in list_recordings(data_dir, subjects)]
+    for rec in recs:  # before any training: a recording without labels stops it all
+        rec.require_labels(what="evaluation")
     rows = []  # (kind, subject, metrics)
     finished = []  # (subject, fold, kind, metrics) of every finished fold
     try:

@@ -5,6 +5,14 @@ The recipe of the paper: Huber loss (delta 1) on standardised angles, Adam
 patience 20 restoring the best weights, learning rate halved after 5 epochs
 without improvement (down to 1e-6), validation on a contiguous random block
 of 10 % of the training sequences.  Deterministic for a seed.
+
+Labels: a training part is ``(emg, angles)`` or ``(emg, angles, bad)`` with ``bad`` the
+boolean mask over samples of :meth:`edge.recordings.Recording.bad_mask` (``BAD_*``
+annotations).  A sequence whose target sample (the last sample of its newest window) is bad
+or has a NaN angle is left out of training, validation, the angle standardisation and the
+joint limits.  Sequences whose older windows overlap a bad span are kept: the spans mark
+labels that are not valid, the EMG there is, and the model only ever learns the label at the
+target sample.  The feature state (z-score, references) is fitted on all the EMG.
 """
 
 import json
@@ -131,6 +139,50 @@ class FeatureMaker:
 
 
 # --------------------------------------------------------------------------- training
+
+
+def split_part(part):
+    """``(emg, angles, bad or None)`` of a training part given with or without its mask."""
+    if len(part) == 3:
+        return part
+    emg, ang = part
+    return emg, ang, None
+
+
+def valid_targets(angles, ends, bad=None):
+    """True for each sequence end whose label is valid: finite angles, not in ``bad``."""
+    ok = np.isfinite(angles[:, ends]).all(axis=0)
+    if bad is not None:
+        ok &= ~np.asarray(bad, bool)[ends]
+    return ok
+
+
+@dataclass
+class Sequences:
+    """The labelled sequences of a list of parts (only those with a valid target)."""
+
+    x: np.ndarray  # (n, seq_len, n_features), float32
+    y: np.ndarray  # (n, n_joints), degrees
+    part: np.ndarray  # (n,) index of the part each sequence comes from
+    ends: np.ndarray  # (n,) target sample of each sequence in its part
+    n_left_out: int  # sequences without a valid target
+
+
+def labelled_sequences(maker, parts):
+    """Sequences and targets of ``parts`` for a fitted :class:`FeatureMaker`, without the
+    sequences whose target is bad (see the module docstring)."""
+    xs, ys, which, kept, left_out = [], [], [], [], 0
+    for i, part in enumerate(parts):
+        emg, ang, bad = split_part(part)
+        ends, x = maker.sequences(emg)
+        ok = valid_targets(ang, ends, bad)
+        left_out += int((~ok).sum())
+        xs.append(x[ok])
+        ys.append(ang[:, ends[ok]].T)
+        which.append(np.full(int(ok.sum()), i))
+        kept.append(ends[ok])
+    return Sequences(np.concatenate(xs), np.concatenate(ys), np.concatenate(which),
+                     np.concatenate(kept), left_out)
 
 
 def contiguous_validation(n, fraction, rng, margin):
@@ -293,12 +345,14 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     Parameters
     ----------
     kind : str
-    train_parts : list of (emg, angles)
-        Training segments (each a contiguous piece of one recording).
+    train_parts : list of (emg, angles) or (emg, angles, bad)
+        Training segments (each a contiguous piece of one recording); ``bad``, a boolean
+        mask over the segment's samples, marks labels that are not valid (the sequences
+        whose target is bad or NaN are left out).
     cfg : TrainConfig
-    val_parts : list of (emg, angles), optional
-        Validation recordings; default a contiguous random 10 % block of the training
-        sequences.
+    val_parts : list, optional
+        Validation recordings, as ``train_parts``; default a contiguous random 10 % block of
+        the training sequences.
     zscore : {"pooled", "per-subject"}
 
     Returns
@@ -308,34 +362,35 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     Raises
     ------
     UserError
-        Too few sequences in the training parts (the message gives the lengths).
+        Too few sequences with a valid label in the training parts (the message gives the
+        lengths and how many were left out as bad), or none in the validation parts.
     TrainingInterrupted
         Ctrl-C after the first epoch; its ``trained`` holds the best weights so far.
     """
     seed_everything(cfg.seed)
-    maker = FeatureMaker(kind, zscore).fit([e for e, _ in train_parts])
-    xs, ys = [], []
-    for emg, ang in train_parts:
-        ends, x = maker.sequences(emg)
-        xs.append(x)
-        ys.append(ang[:, ends].T)
-    x_all, y_all = np.concatenate(xs), np.concatenate(ys)
+    maker = FeatureMaker(kind, zscore).fit([split_part(p)[0] for p in train_parts])
+    seqs = labelled_sequences(maker, train_parts)
+    x_all, y_all = seqs.x, seqs.y
     spec = maker.spec
     if len(x_all) < MIN_SEQUENCES:
-        seconds = sum(e.shape[1] for e, _ in train_parts) / spec.fs
+        seconds = sum(split_part(p)[0].shape[1] for p in train_parts) / spec.fs
         need = (spec.context + (MIN_SEQUENCES - 1) * spec.hop) / spec.fs
+        bad = (f" ({seqs.n_left_out} more left out: their target sample lies in a BAD_* span "
+               "or has a NaN angle)" if seqs.n_left_out else "")
         raise UserError(
-            f"only {len(x_all)} training sequences from {seconds:.1f} s of recording in "
-            f"{len(train_parts)} part(s); training needs at least {MIN_SEQUENCES} (one "
-            f"recording of at least {need:.1f} s; a sequence spans {spec.context / spec.fs:g} "
-            "s): use longer recordings")
+            f"only {len(x_all)} training sequences with a valid label{bad} from "
+            f"{seconds:.1f} s of recording in {len(train_parts)} part(s); training needs at "
+            f"least {MIN_SEQUENCES} (at least {need:.1f} s of labelled recording; a sequence "
+            f"spans {spec.context / spec.fs:g} s): use longer recordings"
+            f"{' or fewer BAD_* spans' if seqs.n_left_out else ''}")
     if val_parts:
-        vx, vy = [], []
-        for emg, ang in val_parts:
-            ends, x = maker.sequences(emg)
-            vx.append(x)
-            vy.append(ang[:, ends].T)
-        x_tr, y_tr, x_val, y_val = x_all, y_all, np.concatenate(vx), np.concatenate(vy)
+        val = labelled_sequences(maker, val_parts)
+        if not len(val.x):
+            raise UserError(
+                f"the validation recording(s) have no sequence with a valid label "
+                f"({val.n_left_out} left out: target in a BAD_* span or NaN): validate on "
+                "another recording")
+        x_tr, y_tr, x_val, y_val = x_all, y_all, val.x, val.y
     else:
         rng = np.random.default_rng(cfg.seed)
         tr, va = contiguous_validation(len(x_all), cfg.val_fraction, rng, maker.spec.seq_len)
@@ -350,7 +405,7 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     batch = cfg.batch or (256 if MODEL_KINDS[kind]["arch"] == "trr" else 512)
 
     def trained(history):
-        history.update(n_train=len(x_tr), n_val=len(x_val))
+        history.update(n_train=len(x_tr), n_val=len(x_val), n_bad=seqs.n_left_out)
         return Trained(kind, net, maker, y_mean.astype(np.float32), y_std.astype(np.float32),
                        history, x_val, y_val.astype(np.float32),
                        lower=np.floor(y_all.min(axis=0) - LIMIT_MARGIN_DEG),
@@ -417,6 +472,7 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
             "best_val_loss": trained.history["best_val_loss"],
             "n_train": trained.history["n_train"],
             "n_val": trained.history["n_val"],
+            "n_bad_left_out": trained.history.get("n_bad", 0),
             "n_parameters": nets.n_parameters(trained.net),
             "interrupted": bool(trained.history.get("interrupted", False)),
             **(extra or {}),
