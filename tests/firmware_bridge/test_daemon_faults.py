@@ -101,7 +101,8 @@ def test_blocked_source_read_the_writer_sends_the_safe_pose_and_stops_heartbeats
     assert t_safe - max(before + [t for k, t in during[:i] if k == MSG_JOINT_TARGETS]) < 0.45
     # and nothing after it while blocked: no heartbeat keeps the firmware's failsafe off
     assert kinds[i + 1:] == []
-    assert hand.snapshot()[-1].msg_type == MSG_SAFE_POSE  # and safe on stop
+    # and safe on stop (the pty's reader thread may not have read that last frame yet)
+    assert hand.wait_for(lambda m: m[-1].msg_type == MSG_SAFE_POSE, 3.0)
     hand.close()
 
 
@@ -122,7 +123,7 @@ def test_unexpected_source_exception_is_a_stall_hand_safe_then_resumes(loaded, p
     assert safe and safe[0] - src.fault_at < 0.5
     resumed = [t for m, t in msgs if m.msg_type == MSG_JOINT_TARGETS and t > safe[0]]
     assert resumed, "predictions resume after the source recovered"
-    assert msgs[-1][0].msg_type == MSG_SAFE_POSE
+    assert hand.wait_for(lambda m: m[-1].msg_type == MSG_SAFE_POSE, 3.0)  # safe on stop
     hand.close()
 
 
