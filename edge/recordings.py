@@ -152,12 +152,11 @@ def _import_mne():
 
 def check_recording_path(path):
     """Raise :class:`UserError` unless ``path`` is an existing file (saying what it is)."""
-    path = Path(path)
-    if path.is_dir():
-        raise UserError(f"recording {path} is a directory; a recording file is expected "
-                        f"(e.g. {path / 'Subject_01.fif'})")
+    from edge.cliutil import input_file
+
+    path = input_file(path, flag="recording")
     if not path.is_file():
-        raise UserError(f"recording {path} does not exist; check the path")
+        raise UserError(f"recording {path} is not a regular file; give a .fif or SDK .csv file")
     return path
 
 
