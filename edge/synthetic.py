@@ -46,13 +46,8 @@ source streams exactly the recording the offline writer would write.
 import numpy as np
 from scipy import signal
 
-JOINT_NAMES = (
-    "Thumb_CMC", "Thumb_MCP", "Thumb_IP",
-    "Index_MCP", "Index_PIP", "Index_DIP",
-    "Middle_MCP", "Middle_PIP", "Middle_DIP",
-    "Ring_MCP", "Ring_PIP", "Ring_DIP",
-    "Pinky_MCP", "Pinky_PIP", "Pinky_DIP",
-)
+from edge.joints import JOINT_NAMES  # noqa: F401 - the recordings name their angles by it
+
 EMG_NAMES = tuple(f"EMG {i}" for i in range(1, 9))
 ANGLE_NAMES = tuple(f"Angle {i}" for i in range(1, 16))
 IMU_NAMES = ("Gyro X", "Gyro Y", "Gyro Z", "Accel X", "Accel Y", "Accel Z")

@@ -10,6 +10,7 @@
 Importing the package needs numpy only; pyserial and dynamixel-sdk load with their drivers.
 """
 
-from .sink import JOINT_NAMES, N_JOINTS, HandError, HandSink, NullSink, parse_sink_spec
+from .interface import JOINT_NAMES, N_JOINTS, HandError, HandSink, NullSink
+from .sink import parse_sink_spec
 
 __all__ = ["JOINT_NAMES", "N_JOINTS", "HandError", "HandSink", "NullSink", "parse_sink_spec"]

@@ -26,8 +26,8 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from .interface import SinkBase, check_angles
 from .protocol import MSG_JOINT_TARGETS, MSG_SAFE_POSE
-from .sink import SinkBase, check_angles
 
 __all__ = ["SAFE", "TARGETS", "SlotSink"]
 

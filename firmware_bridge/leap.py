@@ -39,8 +39,8 @@ from typing import Any
 import numpy as np
 
 from ._slot import SAFE, TARGETS, SlotSink
+from .interface import N_JOINTS, HandError
 from .mapping import LEAP_SIDE_JOINTS, N_LEAP_JOINTS, LeapMapping
-from .sink import N_JOINTS, HandError
 
 logger = logging.getLogger(__name__)
 

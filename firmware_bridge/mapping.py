@@ -2,7 +2,7 @@
 
 Conventions
 -----------
-Human side (the bundle's 15 angles, :data:`firmware_bridge.sink.JOINT_NAMES`): interior joint
+Human side (the bundle's 15 angles, :data:`edge.joints.JOINT_NAMES`): interior joint
 angles in degrees; a straight finger is about 180 deg and the angle shrinks as the joint flexes.
 
 LEAP side (16 Dynamixel motors, ids 0-15): 0-11 are index, middle, ring, each
@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from .sink import JOINT_NAMES, N_JOINTS
+from .interface import JOINT_NAMES, N_JOINTS
 
 logger = logging.getLogger(__name__)
 

@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 
 from ._slot import SAFE, TARGETS, SlotSink
+from .interface import N_JOINTS
 from .protocol import MSG_HEARTBEAT, degrees_to_centideg, encode_frame, next_seq
-from .sink import N_JOINTS
 
 logger = logging.getLogger(__name__)
 
