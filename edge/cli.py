@@ -1,4 +1,9 @@
-"""``trr-edge``: the device commands (run, replay, check, record-playback)."""
+"""``trr-edge``: the device commands (run, replay, check, record-playback, deploy).
+
+``run`` reloads its config file and bundle on SIGHUP (``systemctl reload trr-edge``); the
+command-line flags given at start stay applied on every reload (see :mod:`edge.daemon`).
+``deploy`` puts a bundle in place next to the running one (:mod:`edge.deploy`).
+"""
 
 import logging
 import sys
@@ -27,12 +32,18 @@ def cmd_run(args):
     from edge.model import Model
     from edge.validate import validate
 
-    cfg = load_config(args.config, {"bundle": args.bundle, "source": args.source,
-                                    "hand": args.hand, "rate_hz": args.rate,
-                                    "telemetry": args.telemetry,
-                                    "duration_s": args.duration})
-    if args.summary_every is not None:
-        cfg.monitor.summary_every_s = args.summary_every
+    overrides = {"bundle": args.bundle, "source": args.source, "hand": args.hand,
+                 "rate_hz": args.rate, "telemetry": args.telemetry,
+                 "duration_s": args.duration}
+
+    def read_config():
+        # the same on start and on every reload: the file, then the start's flags over it
+        cfg = load_config(args.config, overrides)
+        if args.summary_every is not None:
+            cfg.monitor.summary_every_s = args.summary_every
+        return cfg
+
+    cfg = read_config()
     logging.getLogger().setLevel(cfg.log_level.upper() if not args.verbose else logging.DEBUG)
     if not cfg.bundle:
         raise UserError("no bundle: pass --bundle DIR or set 'bundle:' in the config")
@@ -40,6 +51,7 @@ def cmd_run(args):
     # the validation `check` runs, before the model is loaded (Daemon runs it again)
     validate(cfg, bundle)
     daemon = Daemon(cfg, bundle, Model(bundle, quantized=cfg.quantized))
+    daemon.config_loader = read_config  # SIGHUP: re-read, re-validate, swap or keep the old
     daemon.install_signals()
     log.info("%s", bundle.summary())
     log.info("source %s -> hand %s at %g Hz (a prediction every %d samples)", cfg.source,
@@ -125,6 +137,39 @@ def cmd_record_playback(args):
           f"stream it with --source playback:{out}")
 
 
+def cmd_deploy(args):
+    import shutil
+    import subprocess
+
+    from edge.deploy import deploy_bundle
+
+    result = deploy_bundle(args.bundle, args.to, name=args.name)
+    print(f"deployed {args.bundle} as {result.bundle_dir}; {result.current} -> "
+          f"{result.target}" + (f" (was {result.previous})" if result.previous else ""))
+    reload_cmd = ["systemctl", "reload", "trr-edge"]
+    if not args.reload:
+        print(f"the running service still uses the old bundle: run "
+              f"'sudo {' '.join(reload_cmd)}' (or pass --reload)")
+        return 0
+    if shutil.which("systemctl") is None:
+        print(f"systemctl is not available here: run '{' '.join(reload_cmd)}' on the device "
+              "(or send SIGHUP to the trr-edge run process)")
+        return 0
+    try:
+        done = subprocess.run(reload_cmd, capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise UserError(f"the bundle is deployed but '{' '.join(reload_cmd)}' failed ({exc});"
+                        " run it by hand, or restart the service") from exc
+    if done.returncode != 0:
+        why = (done.stderr or done.stdout).strip().splitlines()
+        raise UserError(f"the bundle is deployed but '{' '.join(reload_cmd)}' failed "
+                        f"({why[-1] if why else f'exit status {done.returncode}'}); run it as "
+                        "root (sudo), or restart the service")
+    print(f"reload requested ({' '.join(reload_cmd)}); 'journalctl -u trr-edge' says whether "
+          "the new bundle was taken or refused")
+    return 0
+
+
 def build_parser():
     from edge.cliutil import (
         add_command,
@@ -193,6 +238,21 @@ def build_parser():
     w.add_argument("out", metavar="OUT", help="output file (.csv)")
     add_force(w, "an existing OUT")
     w.set_defaults(func=cmd_record_playback)
+
+    dp = add_command(sub, "deploy", help="put a bundle in place for the service",
+                     description="Copy a bundle into DIR/bundles/NAME (a new directory, "
+                     "verified before it is used), then switch the DIR/current link to it in "
+                     "one rename. Existing bundles are never replaced and old ones are kept. "
+                     "The service's config names DIR/current; see docs/deploy-pi.md.")
+    dp.add_argument("bundle", metavar="BUNDLE", help="bundle directory to deploy")
+    dp.add_argument("--to", required=True, metavar="DIR",
+                    help="the device's bundle directory, holding bundles/ and current "
+                    "(e.g. /var/lib/trr-edge)")
+    dp.add_argument("--name", help="name of the new directory under DIR/bundles (default: "
+                    "the bundle's directory name and the UTC time, NAME-YYYYmmddTHHMMSSZ)")
+    dp.add_argument("--reload", action="store_true", help="then ask the running service to "
+                    "take it: 'systemctl reload trr-edge' (SIGHUP)")
+    dp.set_defaults(func=cmd_deploy)
     return p
 
 

@@ -20,6 +20,22 @@ Faults in the inputs never end the loop:
   send it by themselves when targets stop, even while this loop is blocked);
 - SIGTERM or SIGINT: safe pose, ``STOPPING=1``, exit 0 within a second.
 
+Reload (SIGHUP, ``systemctl reload trr-edge``, :meth:`Daemon.request_reload`): the signal
+handler only sets a flag; the loop, at the top of its next cycle, sends ``RELOADING=1``, puts
+the hand in its safe pose, re-reads the config (``Daemon.config_loader``: ``trr-edge run``
+re-reads its file with the start's command-line flags applied again) and the bundle it names,
+and checks both with the one validation ``check`` uses (:func:`edge.validate.validate`, then
+the source's rate and channels). If anything is refused, the old bundle, model and config keep
+running, and the log and ``STATUS=`` say why. Otherwise the new bundle's model, guard and a new
+pipeline replace the old ones: new filters, windows, sequences and guard history, so the first
+prediction of the new model comes from a full sequence of signal read after the swap and no
+sequence mixes the two. Either way ``READY=1`` ends the reload. A reload may change the bundle,
+``quantized``, ``guard`` (but ``guard.safe_after_ms``), ``rate_hz``, ``telemetry`` and
+``stream``; the keys in :data:`RESTART_ONLY` (the source, the hand and their options, the
+hand's own safe-pose timeout, the monitor, the log level) keep their running values, with a
+warning that they need ``systemctl restart trr-edge``. The load runs in the loop thread
+(~0.1-1 s): the hand sits in its safe pose meanwhile and its writer thread stays alive.
+
 Any other exception (a bug) still sends the safe pose first, then ends the process with its
 traceback and a non-zero status, for the service manager to restart it.
 
@@ -27,6 +43,7 @@ traceback and a non-zero status, for the service manager to restart it.
 systemd.
 """
 
+import copy
 import logging
 import signal
 import threading
@@ -34,6 +51,7 @@ import time
 
 import numpy as np
 
+from edge.errors import UserError
 from edge.guard import Guard, OneEuro
 from edge.monitor import Monitor, SystemProbe
 from edge.notify import Notifier
@@ -46,6 +64,31 @@ log = logging.getLogger(__name__)
 
 #: While a fault repeats, its log line is repeated at most this often (seconds).
 LOG_REPEAT_S = 10.0
+
+#: Config keys a reload does not apply: the source and the hand (and their options) are opened
+#: once, the hand's writer thread has its own copy of ``guard.safe_after_ms``, the monitor and
+#: the log level are set at start. They keep their running values until a restart.
+RESTART_ONLY = ("source", "mindrove", "synthetic", "replay", "hand", "serial", "leap",
+                "guard.safe_after_ms", "monitor", "log_level", "duration_s")
+
+
+def _get(cfg, key):
+    for part in key.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def _set(cfg, key, value):
+    *parents, last = key.split(".")
+    for part in parents:
+        cfg = getattr(cfg, part)
+    setattr(cfg, last, value)
+
+
+def bundle_identity(bundle):
+    """What names a bundle in the log: its directory (resolved) and its model's sha256."""
+    sha = bundle.manifest["files"]["model.onnx"]["sha256"]
+    return f"{bundle.model_path.parent} (model sha256 {sha[:12]})"
 
 
 def make_guard(bundle, cfg):
@@ -74,6 +117,17 @@ class Daemon:
     sink : sink, optional
         Default: from ``cfg.hand``.
     notifier : edge.notify.Notifier, optional
+
+    Attributes
+    ----------
+    config_loader : callable or None
+        Returns the config a reload applies (``trr-edge run``: its file re-read, with the
+        command-line flags of the start). None: the running config again, so a reload re-reads
+        the bundle directory it names (e.g. a ``current`` link that was re-pointed).
+    reloads : list of dict
+        One entry per reload: ``ok``, ``started`` (``time.monotonic()``), ``seconds``,
+        ``sample`` (sample index of the swap, the first sample the new pipeline sees; None when
+        refused), ``bundle`` (the one running afterwards), ``message``.
     """
 
     def __init__(self, cfg, bundle, model, source=None, sink=None, notifier=None):
@@ -93,6 +147,11 @@ class Daemon:
                                  self.telemetry, self.monitor, cfg.stream.saturation_uv,
                                  cfg.stream.settle_samples)
         self.stop_event = threading.Event()
+        self.reload_event = threading.Event()
+        self.config_loader = None
+        self.reloads = []
+        # what validate() checks on a reload: as here, only what the daemon opened itself
+        self._checks = {"source": source is None, "hand": sink is None}
         self.stall_s = cfg.stream.stall_ms / 1000.0
         self.ready = False
         self.safe = True  # the hand is in (or was sent to) the safe pose
@@ -106,9 +165,14 @@ class Daemon:
     def request_stop(self, *_):
         self.stop_event.set()
 
+    def request_reload(self, *_):
+        """Ask the loop to reload config and bundle (the SIGHUP handler: only sets a flag)."""
+        self.reload_event.set()
+
     def install_signals(self):
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self.request_stop)
+        signal.signal(signal.SIGHUP, self.request_reload)
 
     def _sleep(self, seconds):
         """Sleep in slices so a stop request is honoured within ~50 ms."""
@@ -187,6 +251,12 @@ class Daemon:
             now = time.monotonic()
             if duration_s is not None and now - t_start >= duration_s:
                 break
+            if self.reload_event.is_set():
+                self._reload()
+                # the load took a while: that is not a stall of the source
+                last_data = time.monotonic()
+                self.notifier.watchdog_ping()
+                continue
             try:
                 chunk = self.source.read()
             except Exception as exc:  # noqa: BLE001 - SourceError, or a driver's own error
@@ -234,6 +304,88 @@ class Daemon:
             self.notifier.watchdog_ping()
         if summary_due or self.monitor.predictions:
             self._status("run total: " + self.monitor.summary(whole_run=True))
+
+    # ------------------------------------------------------------------ reload
+    def _reload(self):
+        """Swap to the config and bundle on disk, or keep the running ones if they are refused.
+
+        Returns True when the new ones run.
+        """
+        self.reload_event.clear()  # a SIGHUP during the reload asks for one more
+        t0 = time.monotonic()
+        old = bundle_identity(self.bundle)
+        self.notifier.reloading(f"reloading config and bundle (running {old})")
+        # the hand waits in its safe pose: no prediction is made while the new model loads
+        self.safe = False
+        self._go_safe("reloading config and bundle")
+        try:
+            new = self._prepare_reload()
+        except Exception as exc:  # noqa: BLE001 - a reload must never end the daemon
+            if not isinstance(exc, UserError):
+                log.error("reload: unexpected %s", type(exc).__name__, exc_info=True)
+            seconds = time.monotonic() - t0
+            text = (f"reload refused, still running {old}: {exc}")
+            log.error("%s", text)
+            self.reloads.append({"ok": False, "started": t0, "seconds": seconds, "sample": None,
+                                 "bundle": old, "message": str(exc)})
+            self.notifier.ready(text)
+            return False
+        sample = self._commit_reload(new)
+        seconds = time.monotonic() - t0
+        ident = bundle_identity(self.bundle)
+        text = (f"reloaded in {seconds * 1000:.0f} ms: now running {ident}; "
+                f"{self.cfg.rate_hz:g} Hz; first prediction after "
+                f"{self.bundle.spec.context / self.bundle.spec.fs:.1f} s of new signal")
+        log.info("%s", text)
+        self.reloads.append({"ok": True, "started": t0, "seconds": seconds, "sample": sample,
+                             "bundle": ident, "message": text})
+        self.notifier.ready(text)
+        return True
+
+    def _prepare_reload(self):
+        """Read and check everything a swap needs; change nothing that is running."""
+        from edge.bundle import load_bundle
+        from edge.model import Model
+
+        cfg = self.config_loader() if self.config_loader is not None \
+            else copy.deepcopy(self.cfg)
+        where = getattr(cfg, "where", "config")
+        for key in RESTART_ONLY:
+            running = _get(self.cfg, key)
+            if _get(cfg, key) != running:
+                log.warning("%s: %s changed; the running value is kept until a restart "
+                            "(systemctl restart trr-edge)", where, key)
+                _set(cfg, key, copy.deepcopy(running))
+        if not cfg.bundle:
+            raise UserError(f"{where}: no bundle; set 'bundle:' in the config or pass --bundle")
+        bundle = load_bundle(cfg.bundle)
+        validate(cfg, bundle, **self._checks)  # as `check` does
+        bundle.check_source(self.source.fs, self.source.n_channels)
+        model = Model(bundle, quantized=cfg.quantized)
+        step = step_for_rate(bundle.spec, cfg.rate_hz)
+        guard = make_guard(bundle, cfg)
+        telemetry = self.telemetry
+        if cfg.telemetry != self.cfg.telemetry:
+            telemetry = TelemetryWriter(cfg.telemetry) if cfg.telemetry else None
+        return cfg, bundle, model, step, guard, telemetry
+
+    def _commit_reload(self, new):
+        """Run the prepared config and bundle from the next chunk on; returns that sample."""
+        cfg, bundle, model, step, guard, telemetry = new
+        if telemetry is not self.telemetry and self.telemetry is not None:
+            self.telemetry.close()
+        sample = self.pipeline.n_samples  # sample indices stay monotonic across the swap
+        self.cfg, self.bundle, self.model, self.step = cfg, bundle, model, step
+        self.guard, self.telemetry = guard, telemetry
+        self.pipeline = Pipeline(bundle, model, step, guard, self.sink, telemetry,
+                                 self.monitor, cfg.stream.saturation_uv,
+                                 cfg.stream.settle_samples)
+        self.pipeline.base = sample
+        self.stall_s = cfg.stream.stall_ms / 1000.0
+        self.sink.retry_min_s = cfg.stream.reconnect_min_s
+        self.sink.retry_max_s = cfg.stream.reconnect_max_s
+        self.guard.hold(self.guard.safe_pose, time.monotonic())
+        return sample
 
     def _stalled(self, why):
         self.monitor.stalls += 1

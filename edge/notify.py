@@ -3,9 +3,10 @@
 Under ``Type=notify`` systemd passes the address of an AF_UNIX datagram socket in
 ``$NOTIFY_SOCKET``; a service reports its state by sending ``KEY=VALUE`` lines to it:
 ``READY=1`` once it can do its work, ``STATUS=...`` for ``systemctl status``, ``WATCHDOG=1`` to
-prove it is alive, ``STOPPING=1`` when it begins to shut down. With ``WatchdogSec=`` set,
-systemd also passes ``WATCHDOG_USEC`` (and ``WATCHDOG_PID``) and kills the service when no
-``WATCHDOG=1`` arrives within that time.
+prove it is alive, ``RELOADING=1`` (with ``MONOTONIC_USEC=``) when it starts a reload and
+``READY=1`` again when the reload is over, ``STOPPING=1`` when it begins to shut down. With
+``WatchdogSec=`` set, systemd also passes ``WATCHDOG_USEC`` (and ``WATCHDOG_PID``) and kills
+the service when no ``WATCHDOG=1`` arrives within that time.
 
 The daemon's processing loop owns a :class:`Notifier` and calls
 :meth:`Notifier.watchdog_ping` after every healthy cycle; the notifier turns those calls into
@@ -271,6 +272,30 @@ class Notifier:
             Whether the datagram was sent.
         """
         return self.send("STOPPING=1")
+
+    def reloading(self, status: str | None = None) -> bool:
+        """Report that the service is reloading its configuration (``RELOADING=1``).
+
+        Sent with ``MONOTONIC_USEC=`` (the ``CLOCK_MONOTONIC`` time of the request, which
+        systemd asks for with ``RELOADING=1``) and optionally a status line. End the reload
+        with :meth:`ready`, whether it succeeded or was refused: ``READY=1`` tells systemd the
+        service is running again.
+
+        Parameters
+        ----------
+        status : str, optional
+            Sent as ``STATUS=`` in the same datagram.
+
+        Returns
+        -------
+        bool
+            Whether the datagram was sent.
+        """
+        usec = time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
+        message = f"RELOADING=1\nMONOTONIC_USEC={usec}"
+        if status is not None:
+            message += "\nSTATUS=" + _one_line(status)
+        return self.send(message)
 
     def watchdog_ping(self) -> bool:
         """Tell the watchdog the loop is healthy; call after every good processing cycle.
