@@ -1,5 +1,5 @@
 """``trr-export``: the workstation commands (synth, train, bundle, predict, evaluate, demo,
-label-video, sync).
+label-video, sync, record).
 
 Every command that writes checks its outputs before the work starts and replaces nothing
 without ``--force`` (see :mod:`edge.cliutil` for the shared rules).
@@ -233,6 +233,23 @@ def cmd_sync(args):
               f"to {out} unshifted")
 
 
+def cmd_record(args):
+    from export.labels.record import check_session_dir, record
+
+    check_session_dir(args.out, args.force)
+    result = record(args.out, args.minutes, source=args.source, camera=args.camera,
+                    hand=args.hand, preview=args.preview, force=args.force, progress=print)
+    if result.status == "interrupted":
+        raise KeyboardInterrupt(f"{result.message}; the session so far is in {result.out}")
+    if result.status == "fault":
+        raise UserError(f"the session ended early: {result.message}; what was recorded is "
+                        f"in {result.out}")
+    if result.status == "terminated":
+        print(f"{PROG}: {result.message}; the session so far is in {result.out}",
+              file=sys.stderr)
+    return result.exit_code
+
+
 def _add_training_data_args(p):
     p.add_argument("--data", required=True, help="directory of .fif recordings")
     p.add_argument("--subjects", help="comma-separated recording names, e.g. "
@@ -368,6 +385,31 @@ def build_parser():
                     help="peak correlation a quarter needs to count (two must, and agree)")
     add_force(sy, "an existing --out and --report")
     sy.set_defaults(func=cmd_sync)
+
+    rc = add_command(sub, "record", help="record armband EMG and camera angle labels",
+                     description="Record a session: EMG from the armband (or another "
+                     "source) and the hand's joint angles from a camera (MediaPipe Hands), on "
+                     "one clock, into --out: recording.fif (EMG-FK layout, angles resampled "
+                     "to the EMG's 500 Hz, BAD_no_hand where no hand was seen for more than "
+                     "200 ms), landmarks.npz, emg_clock.npz and session.json. Recordings of "
+                     "2 minutes or more are synchronised at the end. Ctrl-C keeps what was "
+                     "recorded (exit 130); a camera or armband that stops ends the session "
+                     "with the data written (exit 1). See docs/record.md. Needs the record "
+                     "extra: pip install 'trr-edge[record]'.")
+    rc.add_argument("--out", required=True, help="session directory to write")
+    rc.add_argument("--minutes", type=positive_float, default=8.0,
+                    help="length of the session")
+    rc.add_argument("--source", default="mindrove",
+                    help="EMG source: mindrove, playback:FILE.csv, synthetic or replay:REC.fif")
+    rc.add_argument("--camera", default="0",
+                    help="camera device index or node, or a video file (played in real time)")
+    rc.add_argument("--hand", default="none",
+                    help="drive a hand with the camera's angles while recording: none, "
+                    "serial:PORT[,BAUD] or leap:PORT")
+    rc.add_argument("--preview", action="store_true",
+                    help="show the camera image with the hand status (needs a display)")
+    add_force(rc, "existing session files in --out")
+    rc.set_defaults(func=cmd_record)
     return p
 
 

@@ -7,6 +7,8 @@ exactly the code path of the real armband (and is how the tests exercise it).
 Rows of the Wi-Fi board: EMG 0–7 (µV), battery 18, accelerometer 20–22,
 gyroscope 23–25, package number 26, timestamp 27, marker 28.  A jump in the
 package number means lost packets: they are counted and reported as a gap.
+After each chunk, ``last_packages`` and ``last_timestamps`` hold that chunk's package numbers
+and SDK time stamps (one per sample), for callers that keep them (``trr-export record``).
 """
 
 import logging
@@ -79,6 +81,8 @@ class MindroveSource(Source):
         self.fs = float(shim.get_sampling_rate(self.board_id))
         self.emg_rows = list(shim.get_emg_channels(self.board_id))
         self.package_row = int(shim.get_package_num_channel(self.board_id))
+        self.timestamp_row = int(shim.get_timestamp_channel(self.board_id))
+        self.last_packages = self.last_timestamps = None
         self.n_channels = len(self.emg_rows)
         self._empty = np.zeros((self.n_channels, 0))
         self._board = None
@@ -138,6 +142,8 @@ class MindroveSource(Source):
         if data.shape[1] == 0:
             return self._empty
         self._check_packages(data[self.package_row])
+        self.last_packages = data[self.package_row].copy()
+        self.last_timestamps = data[self.timestamp_row].copy()
         return np.ascontiguousarray(data[self.emg_rows])
 
     def _check_packages(self, pkg):
