@@ -1,5 +1,5 @@
 """``trr-export``: the workstation commands (synth, train, bundle, predict, evaluate, demo,
-label-video, sync, record).
+label-video, sync, record, session).
 
 Every command that writes checks its outputs before the work starts and replaces nothing
 without ``--force`` (see :mod:`edge.cliutil` for the shared rules).
@@ -250,12 +250,39 @@ def cmd_record(args):
     return result.exit_code
 
 
+def cmd_session(args):
+    from export.session import run_session
+
+    outcome = run_session(args.out, minutes=args.minutes, holdout=args.holdout,
+                          epochs=args.epochs, bands=args.bands, seed=args.seed,
+                          deploy=args.deploy, force=args.force, progress=print,
+                          source=args.source, camera=args.camera, hand=args.hand,
+                          preview=args.preview)
+    if outcome.exit_code == 130:
+        raise KeyboardInterrupt(f"the session so far is in {outcome.out}")
+    return outcome.exit_code
+
+
 def _add_training_data_args(p):
     p.add_argument("--data", required=True, help="directory of .fif recordings")
     p.add_argument("--subjects", help="comma-separated recording names, e.g. "
                    "Subject_01,Subject_02 (default: all in --data)")
     p.add_argument("--epochs", type=positive_int, default=200, help="maximum epochs")
     p.add_argument("--seed", type=int, default=0, help="random seed")
+
+
+def _add_record_args(p):
+    p.add_argument("--minutes", type=positive_float, default=8.0,
+                   help="length of the session")
+    p.add_argument("--source", default="mindrove",
+                   help="EMG source: mindrove, playback:FILE.csv, synthetic or replay:REC.fif")
+    p.add_argument("--camera", default="0",
+                   help="camera device index or node, or a video file (played in real time)")
+    p.add_argument("--hand", default="none",
+                   help="drive a hand with the camera's angles while recording: none, "
+                   "serial:PORT[,BAUD] or leap:PORT")
+    p.add_argument("--preview", action="store_true",
+                   help="show the camera image with the hand status (needs a display)")
 
 
 def build_parser():
@@ -397,19 +424,32 @@ def build_parser():
                      "with the data written (exit 1). See docs/record.md. Needs the record "
                      "extra: pip install 'trr-edge[record]'.")
     rc.add_argument("--out", required=True, help="session directory to write")
-    rc.add_argument("--minutes", type=positive_float, default=8.0,
-                    help="length of the session")
-    rc.add_argument("--source", default="mindrove",
-                    help="EMG source: mindrove, playback:FILE.csv, synthetic or replay:REC.fif")
-    rc.add_argument("--camera", default="0",
-                    help="camera device index or node, or a video file (played in real time)")
-    rc.add_argument("--hand", default="none",
-                    help="drive a hand with the camera's angles while recording: none, "
-                    "serial:PORT[,BAUD] or leap:PORT")
-    rc.add_argument("--preview", action="store_true",
-                    help="show the camera image with the hand status (needs a display)")
+    _add_record_args(rc)
     add_force(rc, "existing session files in --out")
     rc.set_defaults(func=cmd_record)
+
+    se = add_command(sub, "session", help="record, then train in the break, bundle, check, "
+                     "deploy", description="The whole loop in one directory: record a session "
+                     "(as 'record'), synchronise it, train TRR on its first part, freeze and "
+                     "check the bundle as the device does, print the error on the held-out last "
+                     "part (degrees) and the command that runs the new bundle; with --deploy, "
+                     "put the bundle in the device's bundle directory with an atomic switch of "
+                     "its 'current' link. Every output is checked before the recording starts. "
+                     "See docs/record.md.")
+    se.add_argument("--out", required=True, help="session directory to write (recording, "
+                    "run/, bundle/)")
+    _add_record_args(se)
+    se.add_argument("--holdout", type=positive_float, default=0.2,
+                    help="share of the recording, at its end, kept out of training to report "
+                    "the error (at most 0.5)")
+    se.add_argument("--bands", choices=["paper", "simplified"], default="paper",
+                    help="three bands (the paper's) or one (simplified)")
+    se.add_argument("--epochs", type=positive_int, default=200, help="maximum epochs")
+    se.add_argument("--seed", type=int, default=0, help="random seed")
+    se.add_argument("--deploy", help="the device's bundle directory (e.g. /var/lib/trr-edge): "
+                    "deploy the new bundle there")
+    add_force(se, "an existing session, run or bundle in --out")
+    se.set_defaults(func=cmd_session)
     return p
 
 

@@ -1,0 +1,120 @@
+"""`trr-export session`: record -> train -> bundle -> check -> held-out error -> deploy.
+
+End to end on synthetic input, in real time: a synthetic recording's EMG is streamed by the
+daemon's replay source at 500 Hz and its angles are fed as the camera's labels, paced by the
+same clock (as in the record tests). About 40 s of wall time for the recording.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from edge.bundle import load_bundle
+from edge.cli import main as edge_main
+from edge.errors import UserError
+from export.cli import main as export_main
+from export.labels.camera import CameraError
+from export.labels.record import LabelFrame, PacedAngles
+from export.predict import predict_angles
+from export.recordings import read_recording, write_recording
+from export.session import run_session
+from export.synth import make_recording
+
+FS = 500.0
+
+
+def quiet(*_):
+    pass
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("session")
+    rec = make_recording(seed=2, minutes=0.75)
+    fif = tmp / "armband.fif"
+    write_recording(rec, fif)
+    idx = np.arange(0, rec.n_times, 10)  # 50 fps of labels
+    labels = PacedAngles(idx / FS, rec.angles[:, idx].T)
+    lines = []
+    outcome = run_session(tmp / "s", minutes=0.6, holdout=0.25, epochs=3, deploy=tmp / "device",
+                          progress=lines.append, source=f"replay:{fif}", labels=labels,
+                          install_signals=False)
+    return outcome, lines, tmp
+
+
+def test_session_end_to_end_reports_the_heldout_error_and_deploys(session):
+    outcome, lines, tmp = session
+    out = tmp / "s"
+    assert outcome.exit_code == 0
+    text = "\n".join(lines)
+    for step in ("[1/5] recording", "[2/5] training", "[3/5] freezing", "[4/5] checking",
+                 "[5/5] held-out error"):
+        assert step in text
+    # the bundle passes the device's own check
+    assert edge_main(["check", "--bundle", str(out / "bundle")]) == 0
+    # the held-out error is the bundle's error on the last quarter, computed independently
+    rec = read_recording(out / "recording.fif")
+    bundle = load_bundle(out / "bundle")
+    cut = int(round(rec.n_times * 0.75))
+    t, pred = predict_angles(bundle, rec)
+    keep = (t - bundle.spec.context + 1 >= cut) & ~rec.bad_mask()[t]
+    mae = np.abs(pred[keep] - rec.angles[:, t[keep]].T).mean()
+    assert outcome.heldout is not None
+    assert outcome.heldout.mean_mae == pytest.approx(mae, abs=1e-4)
+    assert f"MAE {mae:.2f} deg" in text and "held-out (last" in text
+    # training used only the first part
+    run = json.loads((out / "run" / "run.json").read_text())
+    assert run["training"]["heldout_from_sample"] == cut
+    # deployed: a new directory and the current link pointing at it
+    current = tmp / "device" / "current"
+    assert current.is_symlink()
+    assert (current / "manifest.json").read_bytes() == (out / "bundle" / "manifest.json") \
+        .read_bytes()
+    assert "systemctl reload trr-edge" in text
+
+
+def test_an_existing_session_is_refused_before_recording(session):
+    _, _, tmp = session
+    with pytest.raises(UserError, match="--force"):
+        run_session(tmp / "s", minutes=0.1, progress=quiet, source="synthetic",
+                    labels=PacedAngles([], np.zeros((0, 15))), install_signals=False)
+
+
+class FailingLabels:
+    """A camera that gives a few frames, then fails."""
+
+    kind = "labels"
+
+    def frames(self, start, stop):
+        for i in range(5):
+            if stop.wait(0.05):
+                return
+            yield LabelFrame(start + 0.05 * (i + 1), None, np.full(15, 170.0))
+        raise CameraError("camera 0 delivered no frame for 2.0 s")
+
+
+def test_a_session_that_ends_early_keeps_the_recording_and_trains_nothing(tmp_path):
+    lines = []
+    outcome = run_session(tmp_path / "s", minutes=0.5, epochs=1, progress=lines.append,
+                          source="synthetic", labels=FailingLabels(), install_signals=False)
+    assert outcome.exit_code == 1
+    assert (tmp_path / "s" / "recording.fif").exists()
+    assert not (tmp_path / "s" / "run").exists() and not (tmp_path / "s" / "bundle").exists()
+    assert "trr-export train --data" in "\n".join(lines)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--holdout", "0.7"], "--holdout 0.7"),
+    (["--holdout", "0"], "--holdout"),
+])
+def test_session_flag_errors(tmp_path, capsys, args, words):
+    code = None
+    try:
+        code = export_main(["session", "--out", str(tmp_path / "s"), "--source", "synthetic",
+                            *args])
+    except SystemExit as exc:
+        code = exc.code
+    err = capsys.readouterr().err
+    assert code != 0 and words in err and "Traceback" not in err
+    assert not (tmp_path / "s").exists()
