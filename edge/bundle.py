@@ -6,8 +6,9 @@ A bundle is a directory::
                       [batch, n_joints] in degrees
     model.int8.onnx   optional dynamically quantised model
     pipeline.json     schema version, feature spec (every SOS coefficient), fitted state
-                      (z-score, references and their inverse square roots), joints
-                      (names, units, limits), training summary
+                      (z-score, references and their inverse square roots; schema 2 adds
+                      whether training was re-centred and the log-distance statistics of
+                      the artifact potato), joints (names, units, limits), training summary
     manifest.json     sha256 of every other file, package versions that made it
 
 :func:`load_bundle` (used by ``trr-edge check``, ``run`` and ``replay`` alike) accepts a
@@ -43,8 +44,10 @@ from edge.core.tangent import n_tangent
 from edge.errors import UserError
 from edge.features import FeatureSpec, FeatureState
 
-SCHEMA_VERSION = 1
-SUPPORTED_SCHEMAS = (1,)
+SCHEMA_VERSION = 2
+SUPPORTED_SCHEMAS = (1, 2)
+#: Keys of ``fitted`` that schema 2 adds (required there; a schema-1 pipeline has none).
+SCHEMA2_FITTED = ("recentred", "distance_stats")
 MANIFEST = "manifest.json"
 PIPELINE = "pipeline.json"
 MODEL = "model.onnx"
@@ -67,6 +70,8 @@ MAX_SOS_GAIN = 1e6
 MIN_STD = 1e-12
 MAX_JOINTS = 256
 MAX_REFERENCE_CONDITION = 1e12
+# fitted.distance_stats: [mean, std] of log Riemannian distances; e^100 is no distance
+MAX_LOG_DISTANCE = 100.0
 SYMMETRY_RTOL = 1e-9
 INVSQRT_TOL = 1e-6
 # same margin as edge.core.filters.check_stable: poles this close to the circle ring for minutes
@@ -733,6 +738,28 @@ def _check_references(c, ref, inv):
                f"fitted.reference[{b}] (max |W R W - I| = {err[b]:.3g} > {INVSQRT_TOL:g})")
 
 
+def _check_schema2_fitted(c, fitted, version, n_bands):
+    """``(recentred, distance_stats)`` of ``fitted``: required in schema 2, absent in 1."""
+    if version == 1:
+        extra = [k for k in SCHEMA2_FITTED if k in fitted]
+        if extra:
+            c.fail(f"fitted.{extra[0]}", "is a schema-2 key in a schema_version 1 pipeline")
+        return False, None
+    recentred = c.obj(fitted, "recentred", "fitted.")
+    if type(recentred) is not bool:
+        c.fail("fitted.recentred", f"must be true or false, got {_kind(recentred)}")
+    stats = c.obj(fitted, "distance_stats", "fitted.")
+    if stats is None:
+        return recentred, None
+    stats = c.array(stats, "fitted.distance_stats", (n_bands, 2))
+    for b, (mean, std) in enumerate(stats):
+        c.number(float(mean), f"fitted.distance_stats[{b}][0]", -MAX_LOG_DISTANCE,
+                 MAX_LOG_DISTANCE)
+        c.number(float(std), f"fitted.distance_stats[{b}][1]", 0.0, MAX_LOG_DISTANCE,
+                 lo_open=True)
+    return recentred, stats
+
+
 def _check_model_io(c, info, name, seq_len, n_features, n_joints):
     x, y = info.inputs.get(INPUT_NAME), info.outputs.get(OUTPUT_NAME)
     if x is None or y is None:  # absent, or declared without a shape
@@ -828,6 +855,7 @@ def _validate(pipeline, where, models):
         c.fail(f"fitted.std[{b}][{ch}]", f"= {arr['std'][b, ch]:g} must be positive "
                f"(at least {MIN_STD:g})")
     _check_references(c, arr["reference"], arr["reference_invsqrt"])
+    recentred, distance_stats = _check_schema2_fitted(c, fitted, version, n_bands)
 
     names = c.obj(jd, "names", "joints.")
     if type(names) is not list or not 1 <= len(names) <= MAX_JOINTS:
@@ -876,7 +904,7 @@ def _validate(pipeline, where, models):
         spec = FeatureSpec(fs=fs, n_channels=n_ch, window=window, hop=hop, seq_len=seq_len,
                            bands=tuple(map(tuple, band_arr.tolist())), preprocess_sos=pre,
                            band_sos=tuple(band_sos))
-        state = FeatureState(**arr)
+        state = FeatureState(**arr, recentred=recentred, distance_stats=distance_stats)
         state.check_against(spec)
     except (TypeError, ValueError) as exc:
         raise BundleError(f"{where} is inconsistent: {exc}; {_REBUILD}") from exc

@@ -41,6 +41,8 @@ def cmd_run(args):
         cfg = load_config(args.config, overrides)
         if args.summary_every is not None:
             cfg.monitor.summary_every_s = args.summary_every
+        if args.adapt is not None:
+            cfg.adapt.seconds = args.adapt  # checked with the rest by validate()
         return cfg
 
     cfg = read_config()
@@ -65,13 +67,15 @@ def cmd_replay(args):
     from edge.cliutil import input_file, output_file, save_npz
     from edge.config import load_config
     from edge.monitor import Monitor, SystemProbe
-    from edge.pipeline import Pipeline, step_for_rate
+    from edge.pipeline import Pipeline, adapt_options, step_for_rate
     from edge.sources.replay import ReplaySource
     from edge.validate import validate
 
     out = output_file(args.out, args.force, suffix=".npz")
     input_file(args.input)
     cfg = load_config(args.config)
+    # replay's own defaults: no adaptation, no artifact gate (the angles of predict)
+    cfg.adapt.seconds, cfg.potato.threshold_sigma = args.adapt, args.potato
     bundle, model = _load(args.bundle, args.int8)
     validate(cfg, bundle, source=False, hand=False)  # replay has its own source, no hand
     source = ReplaySource(args.input, realtime=False, chunk=args.chunk)
@@ -87,7 +91,8 @@ def cmd_replay(args):
     monitor = Monitor(SystemProbe(vcgencmd=None), summary_every_s=0)
     pipe = Pipeline(bundle, model, step, saturation=cfg.stream.saturation_uv,
                     settle=cfg.stream.settle_samples, monitor=monitor,
-                    on_prediction=lambda t, raw, _g: (ts.append(t), raws.append(raw.copy())))
+                    on_prediction=lambda t, raw, _g: (ts.append(t), raws.append(raw.copy())),
+                    **adapt_options(cfg))
     source.start()
     while not source.finished:
         chunk = source.read()
@@ -95,9 +100,15 @@ def cmd_replay(args):
             pipe.push(chunk)
     angles = np.stack(raws) if raws else np.zeros((0, bundle.n_joints), np.float32)
     save_npz(out, angles=angles, t=np.asarray(ts, dtype=np.int64))
-    skipped = monitor.skipped_windows
+    skipped, artifacts = monitor.skipped_windows, monitor.artifact_windows
+    ad = pipe.adaptation
+    adapted = ""
+    if ad.enabled:
+        adapted = (f"; adapted at sample {ad.switch_sample}" if ad.adapted else
+                   f"; not adapted (the recording is shorter than --adapt {args.adapt:g} s)")
     print(f"{len(ts)} predictions at {args.rate:g} Hz written to {out}"
-          f"{f'; {skipped} windows skipped' if skipped else ''}")
+          f"{f'; {skipped} windows skipped' if skipped else ''}"
+          f"{f'; {artifacts} artifact windows' if artifacts else ''}{adapted}")
 
 
 def cmd_check(args):
@@ -176,6 +187,7 @@ def build_parser():
         add_force,
         add_tool_options,
         int_at_least,
+        nonnegative_float,
         positive_float,
         rate_hz,
     )
@@ -203,6 +215,10 @@ def build_parser():
                    help="stop after this many seconds (default: run until stopped)")
     r.add_argument("--summary-every", type=positive_float,
                    help="seconds between summary lines (default: the config's, else 10)")
+    r.add_argument("--adapt", type=nonnegative_float, metavar="SECONDS",
+                   help="seconds of signal to adapt to the session on before switching to "
+                   "its own z-score and references, 0 for none (default: the config's "
+                   "adapt.seconds, else 60)")
     r.set_defaults(func=cmd_run)
 
     rp = add_command(sub, "replay", help="run a recording through the device path",
@@ -220,6 +236,12 @@ def build_parser():
     rp.add_argument("--config", help="YAML config for the stream options (default: none, "
                     "the built-in settings)")
     rp.add_argument("--int8", action="store_true", help="use the quantised model")
+    rp.add_argument("--adapt", type=nonnegative_float, default=0.0, metavar="SECONDS",
+                    help="adapt to the recording's first SECONDS of signal, as the daemon "
+                    "does (adapt.rate and adapt.rotation from --config); 0: off")
+    rp.add_argument("--potato", type=nonnegative_float, default=0.0, metavar="SIGMA",
+                    help="skip artifact windows beyond SIGMA standard deviations of the "
+                    "log distance (the daemon's potato.threshold_sigma, 2.5-3); 0: off")
     add_force(rp, "an existing --out")
     rp.set_defaults(func=cmd_replay)
 

@@ -92,6 +92,18 @@ class MonitorConfig:
 
 
 @dataclass
+class AdaptConfig:
+    seconds: float = 60.0
+    rate: float = 0.0
+    rotation: bool = False
+
+
+@dataclass
+class PotatoConfig:
+    threshold_sigma: float = 3.0
+
+
+@dataclass
 class Config:
     bundle: str | None = None
     source: str = "synthetic"
@@ -109,6 +121,8 @@ class Config:
     serial: SerialConfig = field(default_factory=SerialConfig)
     leap: LeapConfig = field(default_factory=LeapConfig)
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
+    adapt: AdaptConfig = field(default_factory=AdaptConfig)
+    potato: PotatoConfig = field(default_factory=PotatoConfig)
 
 
 CHOICES = {"guard.smoothing": ("none", "one_euro"),
@@ -182,6 +196,9 @@ RANGES = {
     "leap.baud": Range(1, hi=2 ** 31 - 1),
     "monitor.summary_every_s": Range(0, hi=_DAY_S),  # 0: no summary line
     "monitor.sample_every_s": _PERIOD_S,
+    "adapt.seconds": Range(0, hi=3600),  # 0: off; beyond an hour it never switches in practice
+    "adapt.rate": Range(0, hi=0.5),  # geodesic step per window; 0: off
+    "potato.threshold_sigma": Range(0, hi=100),  # 0: off; below 1 see check_values
 }
 
 
@@ -307,6 +324,11 @@ def check_values(cfg, where=""):
     if pose is not None:
         for i, v in enumerate(pose):
             _coerce(v, float, f"guard.safe_pose[{i}]", where)
+    sigma = cfg.potato.threshold_sigma
+    if 0 < sigma < 1:
+        raise UserError(f"{_prefix(where)}config key 'potato.threshold_sigma' is {sigma:g}: "
+                        "a threshold under 1 standard deviation refuses most clean windows; "
+                        "use 2.5 to 3 (the default 3.0), or 0 to turn the artifact gate off")
     s = cfg.stream
     if s.reconnect_min_s > s.reconnect_max_s:
         raise UserError(f"{_prefix(where)}stream.reconnect_min_s ({s.reconnect_min_s:g}) is "

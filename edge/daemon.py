@@ -14,6 +14,9 @@ Faults in the inputs never end the loop:
 - an exception of an unexpected class from the source: logged with its traceback, handled as
   a stall;
 - a window whose numbers overflow: skipped and counted like a NaN window;
+- a window the artifact gate refuses (``potato.threshold_sigma``: a lifted electrode, a cable
+  knock): skipped like a NaN window, counted as ``artifact windows``; the guard holds and the
+  hand goes safe if they persist;
 - a failing hand sink: retried in the background (:class:`edge.sinks.ResilientSink`);
 - a failing telemetry file (full disk): reported once, telemetry off;
 - no prediction for ``guard.safe_after_ms``: safe pose (and the hand sinks' writer threads
@@ -30,8 +33,9 @@ running, and the log and ``STATUS=`` say why. Otherwise the new bundle's model, 
 pipeline replace the old ones: new filters, windows, sequences and guard history, so the first
 prediction of the new model comes from a full sequence of signal read after the swap and no
 sequence mixes the two. Either way ``READY=1`` ends the reload. A reload may change the bundle,
-``quantized``, ``guard`` (but ``guard.safe_after_ms``), ``rate_hz``, ``telemetry`` and
-``stream``; the keys in :data:`RESTART_ONLY` (the source, the hand and their options, the
+``quantized``, ``guard`` (but ``guard.safe_after_ms``), ``rate_hz``, ``telemetry``,
+``stream``, ``adapt`` and ``potato`` (a reload is a new session: the adaptation starts over);
+the keys in :data:`RESTART_ONLY` (the source, the hand and their options, the
 hand's own safe-pose timeout, the monitor, the log level) keep their running values, with a
 warning that they need ``systemctl restart trr-edge``. The load runs in the loop thread
 (~0.1-1 s): the hand sits in its safe pose meanwhile and its writer thread stays alive.
@@ -55,7 +59,7 @@ from edge.errors import UserError
 from edge.guard import Guard, OneEuro
 from edge.monitor import Monitor, SystemProbe
 from edge.notify import Notifier
-from edge.pipeline import Pipeline, step_for_rate
+from edge.pipeline import Pipeline, adapt_options, step_for_rate
 from edge.sinks import ResilientSink, TelemetryWriter, open_sink
 from edge.sources import SourceError, open_source
 from edge.validate import check_guard, validate
@@ -145,7 +149,7 @@ class Daemon:
         self.telemetry = TelemetryWriter(cfg.telemetry) if cfg.telemetry else None
         self.pipeline = Pipeline(bundle, model, self.step, self.guard, self.sink,
                                  self.telemetry, self.monitor, cfg.stream.saturation_uv,
-                                 cfg.stream.settle_samples)
+                                 cfg.stream.settle_samples, **adapt_options(cfg))
         self.stop_event = threading.Event()
         self.reload_event = threading.Event()
         self.config_loader = None
@@ -379,7 +383,7 @@ class Daemon:
         self.guard, self.telemetry = guard, telemetry
         self.pipeline = Pipeline(bundle, model, step, guard, self.sink, telemetry,
                                  self.monitor, cfg.stream.saturation_uv,
-                                 cfg.stream.settle_samples)
+                                 cfg.stream.settle_samples, **adapt_options(cfg))
         self.pipeline.base = sample
         self.stall_s = cfg.stream.stall_ms / 1000.0
         self.sink.retry_min_s = cfg.stream.reconnect_min_s

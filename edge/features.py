@@ -211,12 +211,23 @@ class FeatureState:
         Riemannian mean of the training covariances of each band.
     reference_invsqrt : ndarray, shape (n_bands, n_channels, n_channels)
         Its inverse square root (stored so the device never recomputes it).
+    recentred : bool
+        True when the model was trained on per-recording re-centred features (each
+        training recording z-scored with its own statistics, its tangent vectors taken at
+        its own Riemannian mean); False for the pooled state of older bundles.
+    distance_stats : ndarray, shape (n_bands, 2), or None
+        Per band, the mean and standard deviation of ``log(delta)`` over the training
+        windows, ``delta`` the Riemannian distance of a window's OAS covariance to the
+        reference its tangent vector was taken at (the artifact "potato"); None when
+        unknown (older bundles).
     """
 
     mean: np.ndarray
     std: np.ndarray
     reference: np.ndarray
     reference_invsqrt: np.ndarray = field(default=None)
+    recentred: bool = False
+    distance_stats: np.ndarray = field(default=None)
 
     def __post_init__(self):
         self.mean = np.asarray(self.mean, dtype=float)
@@ -235,6 +246,15 @@ class FeatureState:
                 raise ValueError(f"{name} must have shape {shape}, got {getattr(self, name).shape}")
         if not np.all(self.std > 0):
             raise ValueError("every z-score standard deviation must be positive")
+        self.recentred = bool(self.recentred)
+        if self.distance_stats is not None:
+            self.distance_stats = np.asarray(self.distance_stats, dtype=float)
+            if self.distance_stats.shape != (b, 2):
+                raise ValueError(f"distance_stats must have shape {(b, 2)}, got "
+                                 f"{self.distance_stats.shape}")
+            if not (np.isfinite(self.distance_stats).all()
+                    and np.all(self.distance_stats[:, 1] > 0)):
+                raise ValueError("distance_stats must be finite with positive deviations")
 
     def check_against(self, spec):
         if self.mean.shape != (spec.n_bands, spec.n_channels):
@@ -244,13 +264,22 @@ class FeatureState:
             )
 
     def to_dict(self):
-        return {k: getattr(self, k).tolist() for k in
-                ("mean", "std", "reference", "reference_invsqrt")}
+        d = {k: getattr(self, k).tolist() for k in
+             ("mean", "std", "reference", "reference_invsqrt")}
+        d["recentred"] = self.recentred
+        d["distance_stats"] = (None if self.distance_stats is None
+                               else self.distance_stats.tolist())
+        return d
 
     @classmethod
     def from_dict(cls, d):
+        """The inverse of :meth:`to_dict`; a schema-1 ``fitted`` (no ``recentred`` or
+        ``distance_stats``) gives ``recentred=False`` and ``distance_stats=None``."""
+        stats = d.get("distance_stats")
         return cls(**{k: np.asarray(d[k], dtype=float) for k in
-                      ("mean", "std", "reference", "reference_invsqrt")})
+                      ("mean", "std", "reference", "reference_invsqrt")},
+                   recentred=bool(d.get("recentred", False)),
+                   distance_stats=None if stats is None else np.asarray(stats, dtype=float))
 
 
 # --------------------------------------------------------------------------- batch form
@@ -425,6 +454,123 @@ def fit_state(spec, recordings, step=None, per_recording_zscore=False):
     return FeatureState(mean, std, reference)
 
 
+#: Floor of a band's log-distance deviation in ``distance_stats`` (a state fitted on a
+#: handful of identical windows would otherwise divide by zero in the potato's z-score).
+MIN_LOG_DISTANCE_STD = 1e-6
+
+
+def tangent_distances(spec, features):
+    """Riemannian distance of each window's covariance to the reference, per band.
+
+    The tangent vector's Euclidean norm (off-diagonal entries weighted by sqrt(2)) is
+    ``||logm(R^-1/2 C R^-1/2)||_F``, the affine-invariant distance of C to R, so it costs
+    nothing once the features exist.
+
+    Parameters
+    ----------
+    features : ndarray, shape (n_windows, n_bands * n_tangent)
+
+    Returns
+    -------
+    distances : ndarray, shape (n_windows, n_bands)
+    """
+    features = np.asarray(features, dtype=float)
+    return np.linalg.norm(features.reshape(len(features), spec.n_bands, -1), axis=-1)
+
+
+def log_distance_stats(distances):
+    """``distance_stats`` of :class:`FeatureState`: per band ``[mean, std]`` of log distance.
+
+    Parameters
+    ----------
+    distances : ndarray, shape (n_windows, n_bands)
+
+    Returns
+    -------
+    ndarray, shape (n_bands, 2)
+    """
+    d = np.asarray(distances, dtype=float)
+    if d.ndim != 2 or len(d) == 0:
+        raise ValueError(f"distances must have shape (n_windows >= 1, n_bands), got {d.shape}")
+    logs = np.log(np.maximum(d, np.finfo(float).tiny))
+    return np.stack([logs.mean(axis=0), np.maximum(logs.std(axis=0), MIN_LOG_DISTANCE_STD)],
+                    axis=1)
+
+
+def fit_recentred(spec, recordings, groups=None, step=None, per_recording_zscore=False):
+    """Re-centred training states: one state per recording and the state a bundle stores.
+
+    Each group of recordings (by default each recording alone) gets its own state: its own
+    z-score and its own Riemannian-mean reference (:func:`fit_state` of the group), so its
+    windows' tangent vectors are taken at its own mean and every group's mean maps to the
+    identity (re-centring).  Parts of one recording (the folds of an evaluation) share a
+    group so that they are re-centred together.
+
+    The stored state (what the device uses until it has adapted, or always when adaptation
+    is off) is :func:`fit_state` of all the recordings pooled: the training data taken as
+    one session.  It is self-consistent (its reference is the Riemannian mean of the
+    covariances under its own z-score), it is the own state when there is one group, and it
+    is what bundles stored before re-centring.  It carries ``recentred=True`` and the
+    ``distance_stats`` of the training windows, each window's distance taken to its own
+    group's reference (the reference its tangent vector was taken at).
+
+    Parameters
+    ----------
+    spec : FeatureSpec
+    recordings : sequence of ndarray, each shape (n_channels, n_times)
+    groups : sequence of hashable, optional
+        One label per recording; recordings with equal labels are re-centred together.
+    step : int, optional
+        Window grid of the references and distance statistics (default: hop).
+    per_recording_zscore : bool
+        Passed to :func:`fit_state` for the stored state.
+
+    Returns
+    -------
+    stored : FeatureState
+    own : list of FeatureState
+        The state of each recording (of its group), in input order.
+    """
+    recordings = list(recordings)
+    if not recordings:
+        raise ValueError("fit_recentred needs at least one recording")
+    groups = list(range(len(recordings))) if groups is None else list(groups)
+    if len(groups) != len(recordings):
+        raise ValueError(f"{len(groups)} group labels for {len(recordings)} recordings")
+    order = list(dict.fromkeys(groups))
+    by_group = {g: fit_state(spec, [r for r, k in zip(recordings, groups, strict=True)
+                                    if k == g], step) for g in order}
+    own = [by_group[g] for g in groups]
+    distances = np.concatenate([tangent_distances(spec, batch_features(spec, s, r, step)[1])
+                                for r, s in zip(recordings, own, strict=True)])
+    base = by_group[order[0]] if len(order) == 1 else \
+        fit_state(spec, recordings, step, per_recording_zscore)
+    stored = FeatureState(base.mean, base.std, base.reference, base.reference_invsqrt,
+                          recentred=True, distance_stats=log_distance_stats(distances))
+    return stored, own
+
+
+def rotate_covariances(covs, shift):
+    """Covariances of the electrode ring rotated by ``shift`` electrodes: ``P C P^T``.
+
+    ``P`` is the cyclic channel permutation of ``np.roll(x, shift, axis=0)``: rolling the
+    raw channels by ``shift`` gives exactly these covariances, since every filter is per
+    channel and identical (with the z-score rolled alike).
+
+    Parameters
+    ----------
+    covs : ndarray, shape (..., n_channels, n_channels)
+    shift : int
+
+    Returns
+    -------
+    ndarray, same shape
+    """
+    c = covs.shape[-1]
+    perm = np.roll(np.arange(c), shift)
+    return covs[..., perm, :][..., :, perm]
+
+
 # --------------------------------------------------------------------------- streaming form
 
 
@@ -453,15 +599,22 @@ class StreamingFeatures:
         Samples with ``abs(x) >= saturation`` count as bad too.
     settle : int
         Samples after a bad one during which the filters are still ringing.
+    adaptation : edge.adapt.Adaptation, optional
+        Re-centring on the session and artifact gating (``invalid="skip"`` only). Without
+        it, or with it inactive (no adaptation, no gating), the windows are computed exactly
+        as before it existed.
 
     Notes
     -----
     After :meth:`push` returns ``k``, the new windows are ``ends[:k]``,
-    ``vectors[:k]`` and ``valid[:k]`` (views into buffers reused by the next push).
+    ``vectors[:k]``, ``valid[:k]`` and ``artifact[:k]`` (views into buffers reused by the
+    next push). When the adaptation switched to the session's geometry in this push,
+    ``switch_index`` is the index of the first window computed in it (else None).
     Sample indices count from construction or the last :meth:`reset`.
     """
 
-    def __init__(self, spec, state, step=None, invalid="raise", saturation=None, settle=100):
+    def __init__(self, spec, state, step=None, invalid="raise", saturation=None, settle=100,
+                 adaptation=None):
         if invalid not in ("raise", "skip"):
             raise ValueError(f"invalid must be 'raise' or 'skip', got {invalid!r}")
         state.check_against(spec)
@@ -478,6 +631,10 @@ class StreamingFeatures:
         self._std = state.std[:, :, None]
         self._grow(max(4, spec.hop // self.step + 1))
         self._pend = np.zeros((c, 2 * spec.window))
+        if adaptation is not None and adaptation.active and invalid != "skip":
+            raise ValueError("adaptation and artifact gating need invalid='skip'")
+        self.adaptation = adaptation if adaptation is not None and adaptation.active else None
+        self.switch_index = None
         self.reset()
 
     def _grow(self, capacity):
@@ -485,9 +642,13 @@ class StreamingFeatures:
         self._ends = np.zeros(capacity, dtype=np.int64)
         self._vectors = np.zeros((capacity, self.spec.n_features))
         self._valid = np.zeros(capacity, dtype=bool)
+        self._artifact = np.zeros(capacity, dtype=bool)
 
     def reset(self):
-        """Start over: zero filter state, empty windows, sample count 0."""
+        """Start over: zero filter state, empty windows, sample count 0 (an adaptation keeps
+        what it collected: :meth:`edge.adapt.Adaptation.stream_reset`)."""
+        if self.adaptation is not None:
+            self.adaptation.stream_reset(getattr(self, "_processed", 0))
         self._pre.reset()
         for f in self._bands:
             f.reset()
@@ -512,6 +673,11 @@ class StreamingFeatures:
     @property
     def valid(self):
         return self._valid[: self._count]
+
+    @property
+    def artifact(self):
+        """Of the new windows, those the artifact gate refused (they are invalid too)."""
+        return self._artifact[: self._count]
 
     def _clean(self, x):
         bad = ~np.isfinite(x)
@@ -560,6 +726,7 @@ class StreamingFeatures:
             )
         n = x.shape[1]
         self._count = 0
+        self.switch_index = None
         if n == 0:
             return 0
         if self.invalid == "raise" and self.saturation is None:
@@ -583,10 +750,15 @@ class StreamingFeatures:
         z /= self._std
         if self.invalid == "skip":
             z = self._contain_overflow(z)
+        ad = self.adaptation
+        if ad is not None:
+            ad.accumulate(z, self._processed, self._chunk_bad)
         self._cov.push(z, self._on_window)
         if self._chunk_bad.size:
             self.last_bad = int(self._chunk_bad[-1])
         self._processed += x.shape[1]
+        if ad is not None:
+            ad.samples = ad.offset + self._processed
         return self._count
 
     def _contain_overflow(self, z):
@@ -616,7 +788,9 @@ class StreamingFeatures:
         latest_bad = self._chunk_bad[k - 1] if k else self.last_bad
         self._valid[i] = end - self.spec.window + 1 > latest_bad + self.settle
         self._count += 1
-        if self.invalid == "skip":
+        if self.adaptation is not None:
+            self._adapted_window(i, end, covs)
+        elif self.invalid == "skip":
             # a huge but finite window (a spike with the saturation check off) overflows
             # the covariance or its eigendecomposition: that window is skipped, not fatal
             try:
@@ -634,6 +808,35 @@ class StreamingFeatures:
             self._vectors[i] = v
         else:
             self._vectors[i] = tangent_vectors(covs, self.state.reference_invsqrt).reshape(-1)
+
+    def _adapted_window(self, i, end, covs):
+        """:meth:`_on_window` with an adaptation: the switch, the window in the current
+        geometry, the artifact gate, then the adaptation's bookkeeping (skip mode)."""
+        ad = self.adaptation
+        emp = self._cov.empirical
+        if ad.before_window(end):
+            self.switch_index = i
+        self._artifact[i] = False
+        try:
+            if not np.isfinite(emp).all():
+                raise FloatingPointError("non-finite covariance")
+            with np.errstate(all="ignore"):
+                covs = ad.covariances(covs, emp)
+                v = tangent_vectors(covs, ad.invsqrt).reshape(-1)
+            if not np.isfinite(v).all():
+                raise FloatingPointError("non-finite tangent vector")
+        except (np.linalg.LinAlgError, FloatingPointError):
+            self._vectors[i] = 0.0
+            self._valid[i] = False
+            self.n_numeric_failures += 1
+            ad.after_window(end, emp, covs, self._vectors[i], False)
+            return
+        self._vectors[i] = v
+        if self._valid[i] and ad.is_artifact(v, emp):
+            self._valid[i] = False
+            self._artifact[i] = True
+            ad.n_artifacts += 1
+        ad.after_window(end, emp, covs, v, bool(self._valid[i]))
 
 
 class SequenceBuffer:
@@ -669,6 +872,20 @@ class SequenceBuffer:
         self._ends[self._head] = end
         self._head = (self._head + 1) % self.size
         self._n += 1
+
+    def replace(self, ends, vectors, valid):
+        """Overwrite the cached vectors of the windows ending at ``ends`` (the adaptation's
+        switch: the windows a coming sequence holds, recomputed in the new geometry).
+
+        A window that was invalid stays invalid; one whose recomputation failed
+        (``valid`` False) becomes invalid.  Windows not among ``ends`` are untouched.
+        """
+        held = min(self._n, self.size)
+        slots = (self._head - 1 - np.arange(held)) % self.size
+        for k, end in enumerate(np.asarray(ends).tolist()):
+            for j in slots[self._ends[slots] == end]:
+                self._vecs[j] = vectors[k]
+                self._valid[j] = self._valid[j] and bool(valid[k])
 
     def ready(self):
         """True when the newest ``seq_len`` hop-spaced windows exist and are all valid."""

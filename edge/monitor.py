@@ -1,6 +1,7 @@
 """Health of the loop and the board: latency per stage, overruns, CPU temperature,
 frequency and throttling, and the one-line summary (``rss`` there is the current resident
-set size, with the peak since start in parentheses).
+set size, with the peak since start in parentheses; ``artifact windows`` counts the windows the
+artifact gate refused, ``adapt`` is the adaptation's state, see ``docs/adaptation.md``).
 
 On a Raspberry Pi the temperature comes from ``/sys/class/thermal``, the
 frequency from cpufreq and the throttling flags from ``vcgencmd get_throttled``
@@ -200,6 +201,8 @@ class Monitor:
         self.predictions = 0
         self.overruns = 0
         self.skipped_windows = 0
+        self.artifact_windows = 0  # refused by the artifact gate (edge.adapt)
+        self.adapt_status = None  # callable giving the adaptation's state (the pipeline's)
         self.dropped_samples = 0
         self.stalls = 0
         self.reconnects = 0
@@ -261,5 +264,6 @@ class Monitor:
             f"{describe_throttled(self.system['throttled'])} | cpu {self.cpu_percent:.0f}% | "
             f"rss {rss_mb():.0f} MB (peak {peak_rss_mb():.0f} MB) | dropped "
             f"{self.dropped_samples} | skipped windows {self.skipped_windows} | stalls "
-            f"{self.stalls}"
+            f"{self.stalls} | artifact windows {self.artifact_windows}"
+            + ("" if self.adapt_status is None else f" | adapt {self.adapt_status()}")
         )

@@ -3,6 +3,14 @@
 ``run``, ``replay``, the benchmarks and the tests all push samples through a
 :class:`Pipeline`: streaming features → sequence of the last ``seq_len``
 windows → ONNX Runtime → guard → sink, timing each stage.
+
+With an adaptation (:mod:`edge.adapt`: ``adapt_s`` > 0) the features switch to the session's
+own geometry at one window; before that window is appended, the cached vectors of the
+windows the coming sequences hold are replaced by their recomputation in the new geometry,
+so no sequence mixes two geometries and no prediction is lost at the switch. Windows the
+artifact gate refuses (``potato_sigma`` > 0) are skipped like NaN windows and counted in
+``Monitor.artifact_windows``. With both off, the angles are those of a pipeline without
+them, bit for bit.
 """
 
 import logging
@@ -10,6 +18,7 @@ import time
 
 import numpy as np
 
+from edge.adapt import Adaptation
 from edge.errors import UserError
 from edge.features import SequenceBuffer, StreamingFeatures
 
@@ -29,6 +38,12 @@ def step_for_rate(spec, rate_hz):
                         f"{step:g} samples must divide the hop ({spec.hop}); use one of "
                         f"{rates} Hz")
     return int(round(step))
+
+
+def adapt_options(cfg):
+    """The :class:`Pipeline` keyword arguments of a config's ``adapt`` and ``potato`` keys."""
+    return {"adapt_s": cfg.adapt.seconds, "adapt_rate": cfg.adapt.rate,
+            "adapt_rotation": cfg.adapt.rotation, "potato_sigma": cfg.potato.threshold_sigma}
 
 
 class Pipeline:
@@ -52,16 +67,28 @@ class Pipeline:
         ``on_prediction(t, raw, guarded)`` after each prediction (replay records here).
     clock : callable
         High-resolution clock in seconds.
+    adapt_s : float
+        Seconds of signal before the switch to the session's geometry; 0: no adaptation.
+    adapt_rate : float
+        Drift following after the switch (geodesic step per window); 0: off.
+    adapt_rotation : bool
+        Estimate an electrode rotation at the switch.
+    potato_sigma : float
+        Artifact threshold (standard deviations of the log distance); 0: no gating.
     """
 
     def __init__(self, bundle, model, step=None, guard=None, sink=None, telemetry=None,
                  monitor=None, saturation=None, settle=100, on_prediction=None,
-                 clock=time.perf_counter):
+                 clock=time.perf_counter, adapt_s=0.0, adapt_rate=0.0, adapt_rotation=False,
+                 potato_sigma=0.0):
         self.bundle, self.model = bundle, model
         self.spec = bundle.spec
         self.step = self.spec.check_step(step)
+        self.adaptation = Adaptation(self.spec, bundle.state, self.step, adapt_s, adapt_rate,
+                                     adapt_rotation, potato_sigma)
         self.features = StreamingFeatures(self.spec, bundle.state, step=self.step,
-                                          invalid="skip", saturation=saturation, settle=settle)
+                                          invalid="skip", saturation=saturation, settle=settle,
+                                          adaptation=self.adaptation)
         self.sequences = SequenceBuffer(self.spec, step=self.step)
         self.guard, self.sink, self.telemetry, self.monitor = guard, sink, telemetry, monitor
         self.on_prediction = on_prediction
@@ -72,6 +99,12 @@ class Pipeline:
         self.n_predictions = 0
         self.last_prediction_time = None
         self.last_angles = None
+        if monitor is not None:
+            monitor.adapt_status = self.adapt_state  # the summary line says where it is
+
+    def adapt_state(self):
+        """``off``, ``adapting (N s left)`` or ``adapted``."""
+        return self.adaptation.status()
 
     def reset(self):
         """Start over after a gap, stall or reconnect: filters, windows and motion history."""
@@ -99,13 +132,19 @@ class Pipeline:
         k = self.features.push(chunk)
         feat_ms = 1000.0 * (self.clock() - t0) / max(k, 1)
         made = 0
+        switch = self.features.switch_index
         for i in range(k):
             end = int(self.features.ends[i])
+            if i == switch:
+                self.sequences.replace(*self.adaptation.switch_vectors)
             valid = bool(self.features.valid[i])
             self.sequences.append(end, self.features.vectors[i], valid)
             if not valid:
                 if self.monitor is not None:
-                    self.monitor.skipped_windows += 1
+                    if self.features.artifact[i]:
+                        self.monitor.artifact_windows += 1
+                    else:
+                        self.monitor.skipped_windows += 1
                 continue
             if not self.sequences.ready():
                 continue
@@ -125,7 +164,9 @@ class Pipeline:
             if self.monitor is not None:
                 self.monitor.record(feat_ms, inf_ms, total_ms, self.budget_ms)
             if self.telemetry is not None:
-                self.telemetry.write(t, raw, guarded, feat_ms, inf_ms, total_ms)
+                # from the switch on the rows say so; before it they are as they always were
+                self.telemetry.write(t, raw, guarded, feat_ms, inf_ms, total_ms,
+                                     adapt=self.adaptation.status())
             if self.on_prediction is not None:
                 self.on_prediction(t, raw, guarded)
         return made

@@ -1,5 +1,8 @@
 """Where guarded angles go: nothing, JSON lines on stdout, a hand (plug-in), telemetry.
 
+Telemetry rows made after the adaptation's switch carry ``"adapt": "adapted"``; before it,
+or with adaptation off, the key is absent (``docs/adaptation.md``).
+
 A sink has ``open()``, ``write(t, angles)`` (never blocks the loop),
 ``safe_pose()`` and ``close()`` (which sends the safe pose first).  Hand sinks
 (``serial:PORT[,BAUD]``, ``leap:PORT``) are plug-ins registered under the
@@ -193,17 +196,21 @@ class TelemetryWriter:
         except OSError as exc:
             raise UserError(f"cannot write telemetry to {path}: {exc.strerror}") from exc
 
-    def write(self, t, raw, guarded, features_ms, inference_ms, total_ms):
+    def write(self, t, raw, guarded, features_ms, inference_ms, total_ms, adapt=None):
+        """One row; ``adapt`` (the adaptation's state) is left out when None."""
         if self.failed is not None:
             return
+        row = {
+            "t": int(t), "time": round(time.time(), 4),
+            "angles": [round(float(a), 3) for a in guarded],
+            "raw": [round(float(a), 3) for a in raw],
+            "features_ms": round(features_ms, 4), "inference_ms": round(inference_ms, 4),
+            "total_ms": round(total_ms, 4),
+        }
+        if adapt is not None:
+            row["adapt"] = adapt
         try:
-            self._f.write(json.dumps({
-                "t": int(t), "time": round(time.time(), 4),
-                "angles": [round(float(a), 3) for a in guarded],
-                "raw": [round(float(a), 3) for a in raw],
-                "features_ms": round(features_ms, 4), "inference_ms": round(inference_ms, 4),
-                "total_ms": round(total_ms, 4),
-            }) + "\n")
+            self._f.write(json.dumps(row) + "\n")
         except OSError as exc:
             self.failed = exc
             log.error("telemetry to %s failed (%s); telemetry disabled for the rest of the "

@@ -34,6 +34,14 @@ Offset
     Optionally the stored angles lag the EMG by a constant offset (as in a
     recording whose kinematics were not synchronised).
 
+Re-donned session (``donned=True``)
+    The same subject putting the armband on again another day: the same anatomy
+    (muscles, spectra, joint ranges, the electrode-independent parameters), but the
+    electrode ring rotated by 0.8–1.2 electrode spacings (either way; a fractional
+    rotation), new contact gains per electrode (×0.7–1.4 on the first session's) and new
+    motion and noise (other posture sequence).  Its extra parameters come from their own
+    random stream, so the first session is bit for bit what it was without the option.
+
 IMU
     Three gyroscope (deg/s) and three accelerometer (g) channels from a slowly
     wandering forearm orientation.
@@ -83,19 +91,38 @@ class SyntheticSubject:
         Sampling rate in Hz.
     offset_ms : float
         Constant lag of the stored angles behind the EMG (>= 0).
+    donned : bool
+        The re-donned session of this subject (module docstring).
+
+    Attributes
+    ----------
+    ring_shift : float
+        Rotation of the electrode ring against the first session, in electrode spacings
+        (0.0 for the first session).
+    contact_change : ndarray, shape (8,)
+        Contact gains relative to the first session's (ones for the first session).
     """
 
     n_emg = 8
     n_muscles = 14
 
-    def __init__(self, seed=0, subject=1, fs=500.0, offset_ms=0.0):
+    def __init__(self, seed=0, subject=1, fs=500.0, offset_ms=0.0, donned=False):
         if offset_ms < 0:
             raise ValueError(f"offset_ms must be >= 0, got {offset_ms}")
         self.seed, self.subject, self.fs = int(seed), int(subject), float(fs)
+        self.donned = bool(donned)
         self.offset_samples = int(round(offset_ms * self.fs / 1000.0))
         anat = np.random.default_rng([self.seed, self.subject, 1])
-        self._motion_rng = np.random.default_rng([self.seed, self.subject, 2])
-        self._noise_rng = np.random.default_rng([self.seed, self.subject, 3])
+        # the first session's streams keep their seeds; a donned session's motion, noise
+        # and re-placement draw from streams of their own
+        extra = [4] if self.donned else []
+        self._motion_rng = np.random.default_rng([self.seed, self.subject, 2, *extra])
+        self._noise_rng = np.random.default_rng([self.seed, self.subject, 3, *extra])
+        self.ring_shift, self.contact_change = 0.0, np.ones(self.n_emg)
+        if self.donned:
+            don = np.random.default_rng([self.seed, self.subject, 5])
+            self.ring_shift = float(don.choice([-1.0, 1.0]) * don.uniform(0.8, 1.2))
+            self.contact_change = don.uniform(0.7, 1.4, self.n_emg)
         self._draw_anatomy(anat)
         self._init_state()
 
@@ -138,11 +165,11 @@ class SyntheticSubject:
         spread = rng.uniform(0.45, 0.9, m)
         depth_gain = rng.uniform(0.4, 1.0, m)
         rotation = rng.uniform(-np.pi / 8, np.pi / 8)
-        theta = 2 * np.pi * np.arange(k) / k + rotation
+        theta = 2 * np.pi * (np.arange(k) + self.ring_shift) / k + rotation
         d = np.angle(np.exp(1j * (theta[:, None] - phi[None, :])))
         mix = depth_gain * np.exp(-(d**2) / (2 * spread**2))
         ref = rng.uniform(0.05, 0.15, m) * depth_gain  # common reference pickup
-        contact = rng.uniform(0.7, 1.3, k)
+        contact = rng.uniform(0.7, 1.3, k) * self.contact_change
         self.mixing = contact[:, None] * (mix - ref[None, :])
         self.amplitude_uv = 60.0 * rng.uniform(0.7, 1.3)
         self.noise_uv = rng.uniform(2.0, 4.0)
@@ -289,8 +316,8 @@ class SyntheticSubject:
 
 
 def synthetic_recording(seed=0, subject=1, minutes=1.0, fs=500.0, offset_ms=0.0,
-                        chunk=5000):
-    """Generate a whole recording.
+                        chunk=5000, donned=False):
+    """Generate a whole recording (``donned``: the subject's re-donned session).
 
     Returns
     -------
@@ -298,7 +325,7 @@ def synthetic_recording(seed=0, subject=1, minutes=1.0, fs=500.0, offset_ms=0.0,
     imu : ndarray, shape (6, n_times)
     angles : ndarray, shape (15, n_times)
     """
-    gen = SyntheticSubject(seed, subject, fs, offset_ms)
+    gen = SyntheticSubject(seed, subject, fs, offset_ms, donned)
     total = int(round(minutes * 60 * fs))
     parts = [gen.generate(min(chunk, total - i)) for i in range(0, total, chunk)]
     if not parts:

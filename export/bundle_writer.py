@@ -30,6 +30,7 @@ from edge.bundle import (
     write_manifest,
 )
 from edge.errors import UserError
+from edge.features import FeatureState
 from edge.model import Model
 from export import nets
 from export.train import load_run
@@ -189,7 +190,9 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False
                       "output_units": "degrees", "opset": OPSET,
                       "n_parameters": nets.n_parameters(net)},
             "features": run["features"],
-            "fitted": run["fitted"],
+            # through FeatureState: a run made before schema 2 gets recentred false and
+            # distance_stats null, as docs/bundle.md (migration) says
+            "fitted": FeatureState.from_dict(run["fitted"]).to_dict(),
             "zscore": run["zscore"],
             "joints": run["joints"],
             "training": run["training"],

@@ -37,9 +37,9 @@ def _deprecated_subjects(_text):
 def cmd_synth(args):
     from export.synth import synthetic_names, write_synthetic
 
-    output_dir(args.out, args.force, synthetic_names(args.count))
+    output_dir(args.out, args.force, synthetic_names(args.count, args.donned))
     paths = write_synthetic(args.out, args.count, args.minutes, args.seed, args.offset_ms,
-                            progress=print, overwrite=args.force)
+                            progress=print, overwrite=args.force, donned=args.donned)
     print(f"{len(paths)} synthetic recording(s) in {args.out}")
 
 
@@ -59,7 +59,10 @@ def cmd_train(args):
 
     out = check_run_dir(args.out, args.force)
     bands = {"paper": "trr", "simplified": "trr-simplified"}[args.bands]
-    files = list_recordings(args.data, _subjects(args.subjects))
+    from export.synth import split_donned
+
+    files = split_donned(list_recordings(args.data, _subjects(args.subjects)),
+                         _subjects(args.subjects))
     parts = []
     for f in files:
         rec = read_recording(f)
@@ -76,7 +79,8 @@ def cmd_train(args):
     cfg = TrainConfig(epochs=args.epochs, seed=args.seed)
     extra = {"until_annotation": bool(args.until_annotation)}
     try:
-        trained = train_model(bands, parts, cfg, zscore=args.zscore, progress=print)
+        trained = train_model(bands, parts, cfg, zscore=args.zscore, progress=print,
+                              recentre=args.recentre == "on", augment=args.augment)
     except TrainingInterrupted as exc:
         save_run(exc.trained, out, [f.stem for f in files], cfg, extra=extra, overwrite=True)
         h = exc.history
@@ -125,7 +129,8 @@ def cmd_predict(args):
         [j for j in PLOT_JOINTS if j in names] or list(names[:3])
     rec = read_recording(src)
     check_joints(names, rec)
-    t, angles = predict_angles(bundle, rec, step=args.step, quantized=args.int8)
+    t, angles = predict_angles(bundle, rec, step=args.step, quantized=args.int8,
+                               adapt_s=args.adapt, potato_sigma=args.potato)
     save_npz(out, angles=angles, t=t)
     print(f"{len(t)} predictions written to {out}")
     score = score_prediction(rec, t, angles, names)
@@ -150,7 +155,8 @@ def cmd_evaluate(args):
     summary = evaluate(args.data, args.protocol, kinds, args.out, folds=args.folds,
                        subjects=_subjects(args.subjects),
                        cfg=TrainConfig(epochs=args.epochs, seed=args.seed), progress=print,
-                       overwrite=args.force)
+                       overwrite=args.force, recentre=args.recentre == "on",
+                       adapt_s=args.adapt)
     for kind, s in summary.items():
         print(f"{kind:16s} MAE {s['mae'][0]:6.2f} ± {s['mae'][1]:.2f} deg   "
               f"NMSE {s['nmse'][0]:.3f} ± {s['nmse'][1]:.3f}")
@@ -271,6 +277,13 @@ def _add_training_data_args(p):
     p.add_argument("--seed", type=int, default=0, help="random seed")
 
 
+def _add_recentre(p):
+    p.add_argument("--recentre", choices=["on", "off"], default="on",
+                   help="re-centre each training recording on its own z-score and Riemannian "
+                   "mean (on), or pool them for one z-score and one reference (off, the "
+                   "behaviour before re-centring)")
+
+
 def _add_record_args(p):
     p.add_argument("--minutes", type=positive_float, default=8.0,
                    help="length of the session")
@@ -305,6 +318,10 @@ def build_parser():
     s.add_argument("--seed", type=int, default=0, help="random seed")
     s.add_argument("--offset-ms", type=nonnegative_float, default=0.0,
                    help="constant lag of the angles behind the EMG in ms")
+    s.add_argument("--donned", action="store_true",
+                   help="also write each subject's re-donned session, Subject_XX_donned.fif "
+                   "(ring rotated by about one electrode, new contact gains, new motion); "
+                   "train and evaluate use it only when named with --subjects")
     add_force(s, "existing Subject_XX.fif files in --out")
     s.set_defaults(func=cmd_synth)
 
@@ -321,6 +338,10 @@ def build_parser():
                    help="z-score EMG over all recordings (pooled) or per subject")
     t.add_argument("--until-annotation", action="store_true",
                    help="train only on the part before the 'model trained' annotation")
+    _add_recentre(t)
+    t.add_argument("--augment", choices=["rotate"], default=None,
+                   help="also train on every sequence with the electrode ring rotated by "
+                   "+1 and -1 electrode, covariances P C P^T (default: no augmentation)")
     add_force(t, "an existing run in --out")
     t.set_defaults(func=cmd_train)
 
@@ -347,6 +368,13 @@ def build_parser():
                     help="samples between predictions, a divisor of the bundle's hop "
                     "(default: the hop)")
     pr.add_argument("--int8", action="store_true", help="use the bundle's quantised model")
+    pr.add_argument("--adapt", type=nonnegative_float, default=0.0, metavar="SECONDS",
+                    help="adapt to the recording's first SECONDS as the device does (runs "
+                    "the device's streaming path, as 'trr-edge replay --adapt'); 0: off, "
+                    "batch features with the bundle's state")
+    pr.add_argument("--potato", type=nonnegative_float, default=0.0, metavar="SIGMA",
+                    help="skip artifact windows beyond SIGMA standard deviations, as the "
+                    "device's potato.threshold_sigma (streaming path); 0: off")
     pr.add_argument("--plot", help="also draw predicted against recorded angles over time, "
                     "BAD_* spans shaded, to this PNG file (default: no plot)")
     pr.add_argument("--joints", help="comma-separated joints of --plot, bundle names "
@@ -367,6 +395,11 @@ def build_parser():
     e.add_argument("--models", default="trr,trr-simplified,mlp-tdf,mlp-cmts",
                    help="comma-separated, of trr, trr-simplified, mlp-tdf, mlp-cmts")
     e.add_argument("--out", required=True, help="report directory")
+    _add_recentre(e)
+    e.add_argument("--adapt", type=positive_float, metavar="SECONDS",
+                   help="also the cross-session rows: train on each recording, run the "
+                   "bundle on its re-donned session Subject_XX_donned.fif as the device "
+                   "does, without and with adaptation on its first SECONDS (default: none)")
     add_force(e, "existing report files in --out")
     e.set_defaults(func=cmd_evaluate)
 

@@ -7,7 +7,20 @@ intra
     left out; the test predictions of all folds are concatenated.
 loso
     leave one subject out; one random other subject validates; EMG z-scored
-    per subject.
+    per subject (with re-centring, the default, each subject, the tested one included,
+    also takes its tangent vectors at its own Riemannian mean: transductive, EMG only).
+
+cross-session (``--adapt SECONDS``, with either protocol)
+    for each recording that has a re-donned session next to it (``Subject_XX_donned.fif``,
+    :mod:`export.synth`): a model trained on the whole first-day recording is frozen into a
+    bundle and run on the donned session through the device path
+    (:func:`export.predict.predict_angles`), once without adaptation and once adapting on
+    its first SECONDS; the rows are ``KIND``, ``KIND+adapt`` and ``mean`` under protocol
+    ``cross-session``.  Only models a bundle can hold (covariance features) are run.
+
+Re-centring (``--recentre on``, default; :mod:`export.train`): the two training parts
+around an intra fold are one recording and are re-centred together, so intra results do
+not change with it; ``--recentre off`` gives the pooled training of before.
 
 Metrics per joint: NMSE (MSE over the variance of the test angles) and mean
 absolute error in degrees; "overall" averages over joints.  A mean predictor
@@ -21,7 +34,9 @@ the metrics are over valid targets only.  A recording without any valid label is
 """
 
 import csv
+import inspect
 import logging
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,6 +45,7 @@ import numpy as np
 from edge.errors import UserError
 from edge.synthetic import JOINT_NAMES
 from export.recordings import list_recordings, read_recording
+from export.synth import donned_path, split_donned
 from export.train import MODEL_KINDS, FeatureMaker, TrainConfig, train_model, valid_targets
 
 log = logging.getLogger(__name__)
@@ -79,7 +95,7 @@ def _mean_targets(spec, parts):
     return np.concatenate(ys)
 
 
-def intra_subject(rec, kinds, folds, cfg, progress=None, done=None):
+def intra_subject(rec, kinds, folds, cfg, progress=None, done=None, recentre=True):
     """Concatenated test predictions of every fold for each model kind.
 
     ``done``, a list, receives ``(fold, kind, y, pred)`` as each fold's model finishes (what
@@ -113,7 +129,9 @@ def intra_subject(rec, kinds, folds, cfg, progress=None, done=None):
         train_y = _mean_targets(spec, parts)
         preds[MEAN_MODEL].append(np.broadcast_to(train_y.mean(axis=0), y.shape))
         for kind in kinds:
-            trained = train_model(kind, parts, replace(cfg, seed=cfg.seed + k))
+            # the parts around the test fold are one recording: re-centred together
+            trained = train_model(kind, parts, replace(cfg, seed=cfg.seed + k),
+                                  recentre=recentre, groups=[rec.name] * len(parts))
             ends, p = trained.predict(rec.emg)
             idx = np.searchsorted(ends, t_test)
             assert np.array_equal(ends[idx], t_test)
@@ -126,7 +144,7 @@ def intra_subject(rec, kinds, folds, cfg, progress=None, done=None):
     return np.concatenate(ys), {k: np.concatenate(v) for k, v in preds.items()}
 
 
-def leave_one_subject_out(recs, i, kinds, cfg, progress=None, done=None):
+def leave_one_subject_out(recs, i, kinds, cfg, progress=None, done=None, recentre=True):
     """Predictions on subject ``i`` of models trained on the others (per-subject z-score).
 
     ``done``, a list, receives ``(i + 1, kind, y, pred)`` as each model finishes.
@@ -151,13 +169,71 @@ def leave_one_subject_out(recs, i, kinds, cfg, progress=None, done=None):
     preds = {MEAN_MODEL: np.broadcast_to(train_y.mean(axis=0), y.shape)}
     for kind in kinds:
         trained = train_model(kind, [parts[j] for j in train], cfg, val_parts=[parts[val]],
-                              zscore="per-subject")
+                              zscore="per-subject", recentre=recentre)
         ends, p = trained.predict(rec.emg)
         preds[kind] = p[np.searchsorted(ends, t)]
         if done is not None:
             done.append((i + 1, kind, y, preds[kind]))
         say(f"loso {rec.name} (validation {recs[val].name}) {kind}: MAE "
             f"{np.abs(preds[kind] - y).mean():.2f} deg")
+    return y, preds
+
+
+CROSS = "cross-session"
+ADAPTED = "+adapt"
+
+
+def _device_predict(bundle, rec, adapt_s):
+    """Angles of ``rec`` through the device path, adapting on its first ``adapt_s`` s."""
+    from export.predict import predict_angles
+
+    if adapt_s and "adapt_s" not in inspect.signature(predict_angles).parameters:
+        raise UserError("--adapt: this trr-export's predict has no adaptation yet; run the "
+                        "evaluation without --adapt")
+    return predict_angles(bundle, rec, adapt_s=adapt_s) if adapt_s else \
+        predict_angles(bundle, rec)
+
+
+def _bundled(trained, name, cfg, work):
+    """Freeze a trained model into a bundle under ``work``; the loaded bundle."""
+    from edge.bundle import load_bundle
+    from export.bundle_writer import write_bundle
+    from export.train import save_run
+
+    run = save_run(trained, Path(work) / f"{name}-run", [name], cfg)
+    return load_bundle(write_bundle(run, Path(work) / f"{name}-bundle"))
+
+
+def cross_session(rec, donned, kinds, cfg, adapt_s, progress=None, recentre=True):
+    """Scores of models trained on ``rec`` and run on its re-donned session ``donned``.
+
+    Returns
+    -------
+    y : ndarray, shape (n, n_joints)
+        The donned session's valid targets.
+    preds : dict of str -> ndarray, shape (n, n_joints)
+        ``KIND`` (no adaptation), ``KIND+adapt`` (adapting on ``adapt_s`` s) and ``mean``.
+    """
+    say = progress or (lambda _m: None)
+    spec = FeatureMaker("trr").spec
+    bad = rec.require_labels(what="evaluation")
+    t = _valid_ends(spec, donned, donned.require_labels(what="evaluation"))
+    if not len(t):
+        raise UserError(f"{donned.name}: no sequence has a valid target, so it cannot be "
+                        "scored: label it or leave out --adapt")
+    y = donned.angles[:, t].T
+    part = (rec.emg, rec.angles, bad)
+    preds = {MEAN_MODEL: np.broadcast_to(_mean_targets(spec, [part]).mean(axis=0), y.shape)}
+    with tempfile.TemporaryDirectory(prefix="trr-cross-") as work:
+        for kind in kinds:
+            trained = train_model(kind, [part], cfg, recentre=recentre)
+            bundle = _bundled(trained, f"{rec.name}-{kind}", cfg, work)
+            for name, seconds in ((kind, 0.0), (kind + ADAPTED, adapt_s)):
+                ends, p = _device_predict(bundle, donned, seconds)
+                preds[name] = p[np.searchsorted(ends, t)]
+            say(f"{CROSS} {rec.name} -> {donned.name} {kind}: MAE "
+                f"{np.abs(preds[kind] - y).mean():.2f} deg, adapting on {adapt_s:g} s "
+                f"{np.abs(preds[kind + ADAPTED] - y).mean():.2f} deg")
     return y, preds
 
 
@@ -180,8 +256,11 @@ def check_report_dir(out_dir, overwrite=False):
 
 
 def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=None,
-             progress=None, overwrite=False):
+             progress=None, overwrite=False, recentre=True, adapt_s=None):
     """Run a protocol and write ``results.csv``, ``report.md`` and ``per_joint.png``.
+
+    ``adapt_s`` (seconds, > 0) adds the cross-session rows (module docstring); the summary
+    then also holds ``"cross-session KIND"`` and ``"cross-session KIND+adapt"``.
 
     The output directory is checked before any training (existing report files need
     ``overwrite``).  On Ctrl-C the finished folds (intra) or subjects (loso) are written to
@@ -202,9 +281,11 @@ def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=No
         raise UserError(f"--protocol must be intra or loso, got {protocol!r}")
     if protocol == "intra" and folds < 2:
         raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds")
-    recs = [read_recording(f) for f in list_recordings(data_dir, subjects)]
+    files = split_donned(list_recordings(data_dir, subjects), subjects)
+    recs = [read_recording(f) for f in files]
     for rec in recs:  # before any training: a recording without labels stops it all
         rec.require_labels(what="evaluation")
+    pairs, cross_kinds = _cross_pairs(files, recs, kinds, adapt_s)
     rows = []  # (kind, subject, metrics)
     finished = []  # (subject, fold, kind, metrics) of every finished fold
     try:
@@ -212,13 +293,20 @@ def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=No
             done = []
             try:
                 if protocol == "intra":
-                    y, preds = intra_subject(rec, kinds, folds, cfg, progress, done)
+                    y, preds = intra_subject(rec, kinds, folds, cfg, progress, done,
+                                             recentre)
                 else:
-                    y, preds = leave_one_subject_out(recs, i, kinds, cfg, progress, done)
+                    y, preds = leave_one_subject_out(recs, i, kinds, cfg, progress, done,
+                                                     recentre)
             finally:
                 finished += [(rec.name, k, kind, metrics(p, yk)) for k, kind, yk, p in done]
             for kind, p in preds.items():
                 rows.append((kind, rec.name, metrics(p, y)))
+        cross_rows = []
+        for rec, donned in pairs:
+            y, preds = cross_session(rec, donned, cross_kinds, cfg, adapt_s, progress,
+                                     recentre)
+            cross_rows += [(kind, donned.name, metrics(p, y)) for kind, p in preds.items()]
     except KeyboardInterrupt:
         out_dir.mkdir(parents=True, exist_ok=True)
         path = out_dir / PARTIAL
@@ -234,7 +322,58 @@ def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=No
     _write_csv(out_dir / "results.csv", rows, protocol)
     _write_markdown(out_dir / "report.md", summary, rows, order, protocol, folds, recs, cfg)
     _plot(out_dir / "per_joint.png", rows, order, protocol)
+    if pairs:
+        cross_order = [n for k in cross_kinds for n in (k, k + ADAPTED)] + [MEAN_MODEL]
+        cross = _summarise(cross_rows, cross_order)
+        _write_csv(out_dir / "results.csv", cross_rows, CROSS, append=True)
+        _write_cross_markdown(out_dir / "report.md", cross, cross_rows, cross_order, adapt_s)
+        summary.update({f"{CROSS} {k}": v for k, v in cross.items()})
     return summary
+
+
+def _cross_pairs(files, recs, kinds, adapt_s):
+    """``([(first session, donned session)], kinds a bundle can hold)`` for ``--adapt``;
+    checked before any training."""
+    if adapt_s is None:
+        return [], []
+    if not adapt_s > 0:
+        raise UserError(f"--adapt {adapt_s:g}: the cross-session column adapts on a positive "
+                        "number of seconds (e.g. --adapt 60)")
+    cross_kinds = [k for k in kinds if MODEL_KINDS[k]["features"] == "cmts"]
+    if not cross_kinds:
+        raise UserError("--adapt: none of --models can be frozen into a bundle (time-domain "
+                        "features); add trr, trr-simplified or mlp-cmts")
+    pairs = []
+    for f, rec in zip(files, recs, strict=True):
+        d = donned_path(f)
+        if d.is_file():
+            pairs.append((rec, read_recording(d)))
+        else:
+            log.warning("%s has no re-donned session %s: no cross-session row for it", f.name,
+                        d.name)
+    if not pairs:
+        raise UserError("--adapt needs re-donned sessions next to the recordings "
+                        "(Subject_XX_donned.fif): make them with 'trr-export synth --donned' "
+                        "or leave out --adapt")
+    for _, donned in pairs:
+        donned.require_labels(what="evaluation")
+    return pairs, cross_kinds
+
+
+def _write_cross_markdown(path, summary, rows, order, adapt_s):
+    lines = ["", "## Cross-session: trained on the first session, run on the re-donned one",
+             "", f"Device path (bundle, streaming pipeline); `+adapt`: re-centred on the first "
+             f"{adapt_s:g} s of the donned session. Mean ± std over subjects.", "",
+             "| model | MAE (deg) | NMSE |", "|---|---|---|"]
+    for kind in order:
+        s = summary[kind]
+        lines.append(f"| {kind} | {s['mae'][0]:.2f} ± {s['mae'][1]:.2f} | "
+                     f"{s['nmse'][0]:.3f} ± {s['nmse'][1]:.3f} |")
+    lines += ["", "| session | model | MAE (deg) | NMSE |", "|---|---|---|---|"]
+    for kind, subject, m in rows:
+        lines.append(f"| {subject} | {kind} | {m['mae'].mean():.2f} | {m['nmse'].mean():.3f} |")
+    with open(path, "a") as f:
+        f.write("\n".join(lines) + "\n")
 
 
 def _summarise(rows, order):
@@ -263,10 +402,11 @@ def _write_partial(path, finished, protocol):
                             *(f"{v:.5f}" for v in m[name])])
 
 
-def _write_csv(path, rows, protocol):
-    with open(path, "w", newline="") as f:
+def _write_csv(path, rows, protocol, append=False):
+    with open(path, "a" if append else "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["protocol", "model", "subject", "metric", "overall", *JOINT_NAMES])
+        if not append:
+            w.writerow(["protocol", "model", "subject", "metric", "overall", *JOINT_NAMES])
         for kind, subject, m in rows:
             for name in ("nmse", "mae"):
                 w.writerow([protocol, kind, subject, name, f"{m[name].mean():.5f}",

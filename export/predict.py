@@ -1,7 +1,12 @@
 """Offline prediction with a bundle: batch features and ONNX Runtime; scores and a plot.
 
 :func:`predict_recording` gives the angles of every sequence of a recording (the numbers
-``trr-edge replay`` reproduces).  When the recording has recorded angles,
+``trr-edge replay`` reproduces).  With adaptation (``adapt_s`` > 0) or the artifact gate
+(``potato_sigma`` > 0) it runs the device's streaming path itself
+(:class:`edge.pipeline.Pipeline` over the recording in chunks, as ``trr-edge replay`` does:
+one implementation), so ``predict --adapt S`` and ``replay --adapt S`` give the same angles;
+windows the device skips (bad samples, artifacts) then give no prediction.  When the
+recording has recorded angles,
 :func:`score_prediction` compares them at each prediction's target sample with the metrics of
 the evaluation (:func:`export.evaluate.metrics`: MAE in degrees, NMSE = MSE over the variance
 of the recorded angle, per joint), leaving out the targets without a valid label
@@ -31,19 +36,70 @@ def check_step(spec, step):
                         f"samples); use one of {allowed}")
 
 
-def predict_angles(bundle, rec, step=None, quantized=False):
+def _check_option(key, value, flag):
+    from edge.config import RANGES
+
+    rng = RANGES[key]
+    if not (np.isfinite(value) and rng.contains(value)):
+        raise UserError(f"{flag} {value:g}: must be {rng.describe()} (the config key {key}); "
+                        "0 turns it off")
+
+
+def streaming_angles(bundle, rec, step=None, quantized=False, adapt_s=0.0, adapt_rate=0.0,
+                     adapt_rotation=False, potato_sigma=0.0, chunk=500):
+    """The device path over a whole recording: ``(t, angles)`` of every prediction the
+    daemon's :class:`~edge.pipeline.Pipeline` makes (no guard), with the default stream
+    options (saturation, settle) of the daemon's config."""
+    from edge.config import StreamConfig
+    from edge.pipeline import Pipeline
+
+    stream = StreamConfig()
+    ts, raws = [], []
+    pipe = Pipeline(bundle, Model(bundle, quantized=quantized), step,
+                    saturation=stream.saturation_uv, settle=stream.settle_samples,
+                    on_prediction=lambda t, raw, _g: (ts.append(t), raws.append(raw.copy())),
+                    adapt_s=adapt_s, adapt_rate=adapt_rate, adapt_rotation=adapt_rotation,
+                    potato_sigma=potato_sigma)
+    emg = np.asarray(rec.emg, dtype=float)
+    for i in range(0, emg.shape[1], chunk):
+        pipe.push(emg[:, i : i + chunk])
+    angles = np.stack(raws) if raws else np.zeros((0, bundle.n_joints), np.float32)
+    return np.asarray(ts, dtype=np.int64), angles
+
+
+def predict_angles(bundle, rec, step=None, quantized=False, adapt_s=0.0, potato_sigma=0.0,
+                   adapt_rate=0.0, adapt_rotation=False):
     """Angles of every sequence of a loaded :class:`~edge.recordings.Recording`.
+
+    Parameters
+    ----------
+    adapt_s : float
+        Seconds of the recording the device adapts on (``trr-edge replay --adapt``); 0: the
+        batch path, the bundle's state throughout.
+    potato_sigma : float
+        Artifact threshold of the device's gate; 0: off.
+    adapt_rate, adapt_rotation
+        The device's ``adapt.rate`` and ``adapt.rotation`` (used when ``adapt_s`` > 0).
 
     Returns ``(t, angles)`` as :func:`predict_recording`.
     """
     spec = bundle.spec
     check_step(spec, step)
+    _check_option("adapt.seconds", adapt_s, "--adapt")
+    _check_option("potato.threshold_sigma", potato_sigma, "--potato")
+    _check_option("adapt.rate", adapt_rate, "adapt rate")
+    if 0 < potato_sigma < 1:
+        raise UserError(f"--potato {potato_sigma:g}: a threshold under 1 standard deviation "
+                        "refuses most clean windows; use 2.5 to 3, or 0 for no gate")
     bundle.check_source(rec.fs, rec.emg.shape[0])
     if rec.n_times < spec.context:
         raise UserError(f"{rec.name or 'the recording'} is {rec.n_times / rec.fs:.2f} s long "
                         f"({rec.n_times} samples); a prediction needs at least "
                         f"{spec.context / spec.fs:.2f} s ({spec.context} samples, one sequence "
                         "of windows): use a longer recording")
+    if adapt_s > 0 or potato_sigma > 0:
+        return streaming_angles(bundle, rec, step, quantized, adapt_s, adapt_rate,
+                                adapt_rotation, potato_sigma)
     ends, feats = batch_features(spec, bundle.state, rec.emg, step=step)
     t, seqs = make_sequences(spec, ends, feats, step=step)
     angles = Model(bundle, quantized=quantized).predict_batched(seqs.astype(np.float32))

@@ -13,6 +13,21 @@ or has a NaN angle is left out of training, validation, the angle standardisatio
 joint limits.  Sequences whose older windows overlap a bad span are kept: the spans mark
 labels that are not valid, the EMG there is, and the model only ever learns the label at the
 target sample.  The feature state (z-score, references) is fitted on all the EMG.
+
+Re-centring (``recentre=True``, the default; ``trr-export train --recentre off`` for the old
+behaviour): each training recording is z-scored with its own statistics and its windows'
+tangent vectors are taken at its own Riemannian mean (:func:`edge.features.fit_recentred`),
+so every recording's mean maps to the identity and a re-donned armband (rotated ring, new
+contact gains) lands in the same tangent space once the device has re-centred on it.  Parts
+of one recording share one re-centring (``groups``).  The state a bundle stores is the pooled
+state of all the training EMG (the own state for one recording) with ``recentred=True`` and
+the artifact-potato statistics of the training windows.  TDF models have no reference:
+re-centring does not apply to them.
+
+Augmentation (``augment="rotate"``, off by default): every training sequence is added again
+with each window's covariance conjugated by the cyclic channel permutations of +1 and -1
+electrode, ``P C P^T`` (tangent vectors at the same reference), the same label.  The copies
+join the training set only, never the validation block.
 """
 
 import json
@@ -29,10 +44,14 @@ from edge.errors import UserError
 from edge.features import (
     FeatureSpec,
     FeatureState,
+    band_covariances,
     batch_features,
+    covariances_to_features,
+    fit_recentred,
     fit_state,
     fit_zscore,
     make_sequences,
+    rotate_covariances,
 )
 from edge.synthetic import JOINT_NAMES
 from edge.tdf import fit_tdf_scale, tdf_features
@@ -52,6 +71,8 @@ VALIDATION = "validation.npz"
 LIMIT_MARGIN_DEG = 5.0
 MIN_SEQUENCES = 20
 RUN_FILES = (CHECKPOINT, RUN_FILE, VALIDATION)
+AUGMENTS = (None, "rotate")
+ROTATION_SHIFTS = (1, -1)  # electrodes; the emg2pose augmentation's +-1
 
 
 @dataclass
@@ -87,53 +108,86 @@ class FeatureMaker:
     kind : str
         A key of :data:`MODEL_KINDS`.
     zscore : {"pooled", "per-subject"}
-        Pool every training recording for the z-score, or z-score each
-        recording with its own statistics (the paper's cross-subject setting;
-        the references are then fitted on the pooled z-scored covariances).
+        Which statistics a recording that was not trained on is featurised with: the
+        stored (pooled) state, or its own (the paper's cross-subject setting: its own
+        z-score, and with ``recentre`` also its own reference, i.e. re-centring over the
+        whole recording; without ``recentre`` the training references).  Without
+        ``recentre`` it also chooses how the references are fitted (see
+        :func:`edge.features.fit_state`).
+    recentre : bool
+        Re-centre every training recording (group) on its own state (module docstring).
+        Ignored by TDF models.
     """
 
-    def __init__(self, kind, zscore="pooled"):
+    def __init__(self, kind, zscore="pooled", recentre=True):
         if kind not in MODEL_KINDS:
             raise ValueError(f"unknown model {kind!r}; choose from {', '.join(MODEL_KINDS)}")
         if zscore not in ("pooled", "per-subject"):
             raise ValueError(f"zscore must be 'pooled' or 'per-subject', got {zscore!r}")
         self.kind, self.zscore = kind, zscore
         self.info = MODEL_KINDS[kind]
+        self.recentre = bool(recentre) and self.info["features"] == "cmts"
         self.spec = FeatureSpec.design(self.info["bands"])
         self.state = None
         self.tdf_scale = None
+        self.train_states = None  # with recentre: the own state of each training recording
 
-    def fit(self, emgs):
+    def fit(self, emgs, groups=None):
+        """Fit on training EMG; ``groups`` labels the recording each one comes from (parts
+        with the same label are re-centred together; default: each its own)."""
         if self.info["features"] == "tdf":
             self.tdf_scale = fit_tdf_scale(self.spec, emgs)
+        elif self.recentre:
+            self.state, self.train_states = fit_recentred(
+                self.spec, emgs, groups, per_recording_zscore=self.zscore == "per-subject")
         else:
             self.state = fit_state(self.spec, emgs,
                                    per_recording_zscore=self.zscore == "per-subject")
         return self
 
     def _own(self, emg):
-        """The fitted state to use for one recording."""
+        """The fitted state to use for one recording that was not trained on."""
         if self.zscore == "pooled":
             return self.state if self.tdf_scale is None else self.tdf_scale
         if self.tdf_scale is not None:
             return fit_tdf_scale(self.spec, [emg])
+        if self.recentre:  # its own z-score and own reference: re-centred on itself
+            return fit_state(self.spec, [emg])
         # the recording's own z-score (unsupervised: EMG only), the training references
         mean, std = fit_zscore(self.spec, [emg])
         return FeatureState(mean, std, self.state.reference, self.state.reference_invsqrt)
 
-    def sequences(self, emg):
-        """Sequences of a whole recording.
+    def training_state(self, i):
+        """The state of training recording ``i`` (its own with ``recentre``)."""
+        if self.train_states is not None:
+            return self.train_states[i]
+        return self.state if self.tdf_scale is None else self.tdf_scale
+
+    def sequences(self, emg, state=None):
+        """Sequences of a whole recording, with ``state`` (default: see ``zscore``).
 
         Returns
         -------
         ends : ndarray, shape (n_sequences,)
         x : ndarray, shape (n_sequences, seq_len, n_features), float32
         """
-        state = self._own(emg)
+        state = self._own(emg) if state is None else state
         if self.info["features"] == "tdf":
             ends, f = tdf_features(self.spec, state, emg)
         else:
             ends, f = batch_features(self.spec, state, emg)
+        ends, x = make_sequences(self.spec, ends, f)
+        return ends, x.astype(np.float32)
+
+    def rotated_sequences(self, emg, state, shift):
+        """Sequences of a recording whose windows' covariances are rotated by ``shift``
+        electrodes (``P C P^T``, :func:`edge.features.rotate_covariances`), tangent vectors
+        at ``state``'s reference; the same ends as :meth:`sequences`."""
+        if self.info["features"] != "cmts":
+            raise UserError(f"--augment rotate needs covariance features; {self.kind} uses "
+                            "time-domain features: train a trr or mlp-cmts model")
+        ends, covs = band_covariances(self.spec, state, emg)
+        f = covariances_to_features(rotate_covariances(covs, shift), state)
         ends, x = make_sequences(self.spec, ends, f)
         return ends, x.astype(np.float32)
 
@@ -168,13 +222,17 @@ class Sequences:
     n_left_out: int  # sequences without a valid target
 
 
-def labelled_sequences(maker, parts):
+def labelled_sequences(maker, parts, training=False):
     """Sequences and targets of ``parts`` for a fitted :class:`FeatureMaker`, without the
-    sequences whose target is bad (see the module docstring)."""
+    sequences whose target is bad (see the module docstring).
+
+    ``training``: the parts are the maker's training recordings, in fit order (each is then
+    featurised with its own state when re-centred).
+    """
     xs, ys, which, kept, left_out = [], [], [], [], 0
     for i, part in enumerate(parts):
         emg, ang, bad = split_part(part)
-        ends, x = maker.sequences(emg)
+        ends, x = maker.sequences(emg, maker.training_state(i) if training else None)
         ok = valid_targets(ang, ends, bad)
         left_out += int((~ok).sum())
         xs.append(x[ok])
@@ -183,6 +241,25 @@ def labelled_sequences(maker, parts):
         kept.append(ends[ok])
     return Sequences(np.concatenate(xs), np.concatenate(ys), np.concatenate(which),
                      np.concatenate(kept), left_out)
+
+
+def rotated_training_sequences(maker, parts, seqs, shifts=ROTATION_SHIFTS):
+    """For each shift, the rotated copy of every sequence of ``seqs`` (the
+    :func:`labelled_sequences` of the training ``parts``), in the same order.
+
+    Returns
+    -------
+    list of ndarray, each shape like ``seqs.x``
+    """
+    out = []
+    for shift in shifts:
+        xs = []
+        for i, part in enumerate(parts):
+            emg = split_part(part)[0]
+            ends, x = maker.rotated_sequences(emg, maker.training_state(i), shift)
+            xs.append(x[np.isin(ends, seqs.ends[seqs.part == i])])
+        out.append(np.concatenate(xs))
+    return out
 
 
 def contiguous_validation(n, fraction, rng, margin):
@@ -339,7 +416,8 @@ def build_net(kind, n_features, n_joints):
                                                                                n_joints)
 
 
-def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progress=None):
+def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progress=None,
+                recentre=True, augment=None, groups=None):
     """Fit features and a network.
 
     Parameters
@@ -354,6 +432,13 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
         Validation recordings, as ``train_parts``; default a contiguous random 10 % block of
         the training sequences.
     zscore : {"pooled", "per-subject"}
+    recentre : bool
+        Re-centre each training recording on its own state (module docstring).
+    augment : {None, "rotate"}
+        Add the +-1 electrode rotations of every training sequence (module docstring).
+    groups : list, optional
+        The recording each training part comes from (parts of one recording are re-centred
+        together); default: every part is its own recording.
 
     Returns
     -------
@@ -367,9 +452,15 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     TrainingInterrupted
         Ctrl-C after the first epoch; its ``trained`` holds the best weights so far.
     """
+    if augment not in AUGMENTS:
+        raise UserError(f"--augment {augment!r} is not known; choose rotate (or leave it out)")
     seed_everything(cfg.seed)
-    maker = FeatureMaker(kind, zscore).fit([split_part(p)[0] for p in train_parts])
-    seqs = labelled_sequences(maker, train_parts)
+    maker = FeatureMaker(kind, zscore, recentre).fit([split_part(p)[0] for p in train_parts],
+                                                     groups)
+    if augment == "rotate" and maker.info["features"] != "cmts":
+        raise UserError(f"--augment rotate needs covariance features; {kind} uses "
+                        "time-domain features: train a trr or mlp-cmts model")
+    seqs = labelled_sequences(maker, train_parts, training=True)
     x_all, y_all = seqs.x, seqs.y
     spec = maker.spec
     if len(x_all) < MIN_SEQUENCES:
@@ -395,6 +486,12 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
         rng = np.random.default_rng(cfg.seed)
         tr, va = contiguous_validation(len(x_all), cfg.val_fraction, rng, maker.spec.seq_len)
         x_tr, y_tr, x_val, y_val = x_all[tr], y_all[tr], x_all[va], y_all[va]
+    if augment == "rotate":
+        # the rotated copies of the training sequences only (never of the validation block)
+        keep = np.arange(len(x_all)) if val_parts else tr
+        rotated = rotated_training_sequences(maker, train_parts, seqs)
+        x_tr = np.concatenate([x_tr, *(r[keep] for r in rotated)])
+        y_tr = np.concatenate([y_tr] * (1 + len(rotated)))
     y_mean = y_tr.mean(axis=0)
     y_std = np.where(y_tr.std(axis=0) < 1e-6, 1.0, y_tr.std(axis=0))
     net = build_net(kind, x_all.shape[-1], y_all.shape[1])
@@ -405,7 +502,8 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     batch = cfg.batch or (256 if MODEL_KINDS[kind]["arch"] == "trr" else 512)
 
     def trained(history):
-        history.update(n_train=len(x_tr), n_val=len(x_val), n_bad=seqs.n_left_out)
+        history.update(n_train=len(x_tr), n_val=len(x_val), n_bad=seqs.n_left_out,
+                       recentre=maker.recentre, augment=augment)
         return Trained(kind, net, maker, y_mean.astype(np.float32), y_std.astype(np.float32),
                        history, x_val, y_val.astype(np.float32),
                        lower=np.floor(y_all.min(axis=0) - LIMIT_MARGIN_DEG),
@@ -473,6 +571,8 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
             "n_train": trained.history["n_train"],
             "n_val": trained.history["n_val"],
             "n_bad_left_out": trained.history.get("n_bad", 0),
+            "recentre": bool(trained.history.get("recentre", False)),
+            "augment": trained.history.get("augment"),
             "n_parameters": nets.n_parameters(trained.net),
             "interrupted": bool(trained.history.get("interrupted", False)),
             **(extra or {}),

@@ -130,7 +130,8 @@ class BlockCovariance:
         on_window : callable
             Called as ``on_window(end, covs)`` with ``end`` the window's last sample
             index (since reset) and ``covs`` an internal buffer of shape
-            ``(n_groups, n_channels, n_channels)`` valid only during the call.
+            ``(n_groups, n_channels, n_channels)`` valid only during the call; the
+            same window's empirical covariance (before shrinkage) is :attr:`empirical`.
         """
         n = x.shape[-1]
         pos = 0
@@ -153,6 +154,13 @@ class BlockCovariance:
                 end = self.n_seen - 1
                 if end >= self.window - 1 and (end - self.window + 1) % self.step == 0:
                     on_window(end, self._window_cov())
+
+    @property
+    def empirical(self):
+        """The last window's centred empirical covariance (1/n, before OAS), shape
+        ``(n_groups, n_channels, n_channels)``: an internal buffer, valid only during the
+        ``on_window`` call (the adaptation re-scales it to another z-score exactly)."""
+        return self._emp
 
     def _window_cov(self):
         s = self._sums.sum(axis=0)

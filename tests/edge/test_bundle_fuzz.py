@@ -69,10 +69,24 @@ def _sos_ok(v):
     return True
 
 
+def _schema2_fitted_ok(version, fit, nb):
+    """Schema 2 requires fitted.recentred (bool) and fitted.distance_stats (null or
+    [bands][2], |mean| <= 100, 0 < std <= 100); schema 1 has neither."""
+    if version == 1:
+        return "recentred" not in fit and "distance_stats" not in fit
+    if "distance_stats" not in fit or type(fit.get("recentred")) is not bool:
+        return False
+    if fit["distance_stats"] is None:
+        return True
+    d = _num_array(fit["distance_stats"], 2)
+    return d is not None and d.shape == (nb, 2) and bool(
+        np.all(np.abs(d[:, 0]) <= 100) and np.all(d[:, 1] > 0) and np.all(d[:, 1] <= 100))
+
+
 def independently_valid(p, seq_len_model=10, n_features_model=108, n_joints_model=15):
     """The definition of an acceptable pipeline.json for the bundle's model."""
     if type(p) is not dict or type(p.get("schema_version")) is not int or \
-            p["schema_version"] != 1:
+            p["schema_version"] not in (1, 2):
         return False
     f, fit, j, m = (p.get(k) for k in ("features", "fitted", "joints", "model"))
     if not all(type(x) is dict for x in (f, fit, j, m)):
@@ -106,6 +120,8 @@ def independently_valid(p, seq_len_model=10, n_features_model=108, n_joints_mode
     if not np.all(np.linalg.eigvalsh(ref)[:, 0] > 0):
         return False
     if np.abs(inv @ ref @ inv - np.eye(c)).max() > 1e-6:
+        return False
+    if not _schema2_fitted_ok(p["schema_version"], fit, nb):
         return False
     names, lower, upper = j.get("names"), _num_array(j.get("lower"), 1), \
         _num_array(j.get("upper"), 1)

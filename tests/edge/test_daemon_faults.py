@@ -146,7 +146,9 @@ def test_telemetry_writes_every_field(loaded, tmp_path):
     d.run(duration_s=2.0)
     rows = [json.loads(x) for x in path.read_text().splitlines()]
     assert rows and set(rows[0]) == {"t", "time", "angles", "raw", "features_ms",
-                                     "inference_ms", "total_ms"}
+                                     "inference_ms", "total_ms", "adapt"}
+    # the daemon adapts by default: the training state first, and telemetry says so
+    assert rows[0]["adapt"].startswith("adapting (")
 
 
 @pytest.mark.parametrize("spike", [1e150, 1e300])

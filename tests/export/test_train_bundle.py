@@ -97,7 +97,7 @@ def test_gru_check_rejects_linear_before_reset_zero(workdir, tmp_path):
 
 def test_pipeline_spec_contents(workdir):
     p = json.loads((workdir / "bundle" / "pipeline.json").read_text())
-    assert p["schema_version"] == 1
+    assert p["schema_version"] == 2
     f = p["features"]
     assert f["fs"] == 500 and f["n_channels"] == 8 and f["window"] == 150
     assert f["hop"] == 50 and f["seq_len"] == 10 and len(f["band_sos"]) == 3
