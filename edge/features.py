@@ -574,6 +574,20 @@ def rotate_covariances(covs, shift):
 # --------------------------------------------------------------------------- streaming form
 
 
+def _finite_tangent(check, covs, invsqrt):
+    """The window's tangent vector, or None when its numbers overflowed (``check``, the
+    covariance it came from, not finite, the eigendecomposition failing, or a non-finite
+    vector)."""
+    if not np.isfinite(check).all():
+        return None
+    try:
+        with np.errstate(all="ignore"):
+            v = tangent_vectors(covs, invsqrt).reshape(-1)
+    except np.linalg.LinAlgError:
+        return None
+    return v if np.isfinite(v).all() else None
+
+
 #: Filtered, z-scored values beyond this many standard deviations are not EMG (the daemon's
 #: "skip" mode treats them as bad samples); real signals stay orders of magnitude below.
 Z_LIMIT = 1e12
@@ -793,21 +807,18 @@ class StreamingFeatures:
         elif self.invalid == "skip":
             # a huge but finite window (a spike with the saturation check off) overflows
             # the covariance or its eigendecomposition: that window is skipped, not fatal
-            try:
-                if not np.isfinite(covs).all():
-                    raise FloatingPointError("non-finite covariance")
-                with np.errstate(all="ignore"):
-                    v = tangent_vectors(covs, self.state.reference_invsqrt).reshape(-1)
-                if not np.isfinite(v).all():
-                    raise FloatingPointError("non-finite tangent vector")
-            except (np.linalg.LinAlgError, FloatingPointError):
-                self._vectors[i] = 0.0
-                self._valid[i] = False
-                self.n_numeric_failures += 1
+            v = _finite_tangent(covs, covs, self.state.reference_invsqrt)
+            if v is None:
+                self._numeric_failure(i)
                 return
             self._vectors[i] = v
         else:
             self._vectors[i] = tangent_vectors(covs, self.state.reference_invsqrt).reshape(-1)
+
+    def _numeric_failure(self, i):
+        self._vectors[i] = 0.0
+        self._valid[i] = False
+        self.n_numeric_failures += 1
 
     def _adapted_window(self, i, end, covs):
         """:meth:`_on_window` with an adaptation: the switch, the window in the current
@@ -817,18 +828,12 @@ class StreamingFeatures:
         if ad.before_window(end):
             self.switch_index = i
         self._artifact[i] = False
-        try:
-            if not np.isfinite(emp).all():
-                raise FloatingPointError("non-finite covariance")
+        if np.isfinite(emp).all():
             with np.errstate(all="ignore"):
                 covs = ad.covariances(covs, emp)
-                v = tangent_vectors(covs, ad.invsqrt).reshape(-1)
-            if not np.isfinite(v).all():
-                raise FloatingPointError("non-finite tangent vector")
-        except (np.linalg.LinAlgError, FloatingPointError):
-            self._vectors[i] = 0.0
-            self._valid[i] = False
-            self.n_numeric_failures += 1
+        v = _finite_tangent(emp, covs, ad.invsqrt)
+        if v is None:
+            self._numeric_failure(i)
             ad.after_window(end, emp, covs, self._vectors[i], False)
             return
         self._vectors[i] = v
