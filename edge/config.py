@@ -95,7 +95,10 @@ class MonitorConfig:
 class AdaptConfig:
     seconds: float = 60.0
     rate: float = 0.0
-    rotation: bool = False
+    # on: measured on re-donned synthetic sessions, re-centring alone brought the error from
+    # 0.93 to 0.89 of the mean pose's, re-centring + the rotation estimate to 0.46
+    # (docs/evaluation/redonning.md); it keeps the identity unless a rotation is clearly closer
+    rotation: bool = True
 
 
 @dataclass

@@ -68,7 +68,7 @@ def streaming_angles(bundle, rec, step=None, quantized=False, adapt_s=0.0, adapt
 
 
 def predict_angles(bundle, rec, step=None, quantized=False, adapt_s=0.0, potato_sigma=0.0,
-                   adapt_rate=0.0, adapt_rotation=False):
+                   adapt_rate=None, adapt_rotation=None):
     """Angles of every sequence of a loaded :class:`~edge.recordings.Recording`.
 
     Parameters
@@ -79,10 +79,16 @@ def predict_angles(bundle, rec, step=None, quantized=False, adapt_s=0.0, potato_
     potato_sigma : float
         Artifact threshold of the device's gate; 0: off.
     adapt_rate, adapt_rotation
-        The device's ``adapt.rate`` and ``adapt.rotation`` (used when ``adapt_s`` > 0).
+        The device's ``adapt.rate`` and ``adapt.rotation`` (used when ``adapt_s`` > 0); None:
+        the device's defaults (``edge.config.AdaptConfig``), as ``trr-edge replay`` uses them.
 
     Returns ``(t, angles)`` as :func:`predict_recording`.
     """
+    from edge.config import AdaptConfig
+
+    defaults = AdaptConfig()
+    adapt_rate = defaults.rate if adapt_rate is None else adapt_rate
+    adapt_rotation = defaults.rotation if adapt_rotation is None else adapt_rotation
     spec = bundle.spec
     check_step(spec, step)
     _check_option("adapt.seconds", adapt_s, "--adapt")

@@ -246,7 +246,7 @@ def test_rotation_is_found_and_undone(setup):
 
 def test_config_keys_defaults_and_ranges(tmp_path):
     cfg = load_config(None)
-    assert (cfg.adapt.seconds, cfg.adapt.rate, cfg.adapt.rotation) == (60.0, 0.0, False)
+    assert (cfg.adapt.seconds, cfg.adapt.rate, cfg.adapt.rotation) == (60.0, 0.0, True)
     assert cfg.potato.threshold_sigma == 3.0
     for text, what in (("adapt:\n  seconds: -1\n", "adapt.seconds"),
                        ("adapt:\n  rate: 2\n", "adapt.rate"),
