@@ -1,4 +1,12 @@
-"""EMG-FK recordings: read and write the MNE FIF layout of the published dataset.
+"""Recordings: read EMG-FK FIF and emg2pose HDF5 files into one :class:`Recording`; write FIF.
+
+:func:`read_recording` picks the reader by the file's CONTENT, not its name: a file that
+carries the HDF5 signature (``b"\\x89HDF\\r\\n\\x1a\\n"`` at offset 0, 512, 1024, ...) is
+read as emg2pose; any other file is read as FIF, and a file that is neither gets a
+:class:`UserError` naming both accepted formats.
+
+EMG-FK FIF
+----------
 
 mne is imported only when a FIF file is actually read or written, so the device
 runtime imports this module without it (``trr-edge replay`` of a ``.fif`` needs
@@ -15,6 +23,18 @@ the camera saw no hand, ``BAD_sync`` where synchronisation held a label, ...) ma
 *labels* are not valid; the EMG there is. :meth:`Recording.bad_mask` is the one place that
 turns them (and NaN angles) into a mask over samples; training, evaluation and prediction
 scoring leave out every sequence whose target sample is bad (see :func:`bad_mask`).
+
+emg2pose HDF5
+-------------
+One file per hand per stage, read by :func:`_read_emg2pose` (h5py is imported only then:
+``pip install 'trr-edge[emg2pose]'``). Group ``emg2pose``, compound dataset ``timeseries``
+with fields ``time`` (float64 unix seconds), ``emg`` (float32, T x channels, high-passed, µV)
+and ``joint_angles`` (float64, T x 20, radians, :data:`EMG2POSE_JOINT_NAMES` order).
+Attributes ``sample_rate``, ``num_channels``, ``user``, ``session``, ``stage``, ``side`` are
+looked up on the dataset first and then on the group (the project's writer,
+:func:`export.emg2pose.write_emg2pose`, puts them on the group). The reader returns EMG
+``(channels, T)`` in µV, angles ``(20, T)`` in DEGREES, and one ``BAD_ik`` annotation per run
+of IK-failure samples (all 20 angles within :data:`IK_FAIL_RAD` of zero).
 """
 
 import logging
@@ -29,6 +49,19 @@ from edge.errors import UserError
 from edge.synthetic import ANGLE_NAMES, EMG_NAMES, IMU_NAMES, JOINT_NAMES
 
 log = logging.getLogger(__name__)
+
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+EMG2POSE_GROUP = "emg2pose"
+EMG2POSE_DATASET = "timeseries"
+EMG2POSE_JOINT_NAMES = (
+    "THUMB_CMC_FE", "THUMB_CMC_AA", "THUMB_MCP_FE", "THUMB_IP_FE",
+    *(f"{finger}_{joint}" for finger in ("INDEX", "MIDDLE", "RING", "PINKY")
+      for joint in ("MCP_AA", "MCP_FE", "PIP_FE", "DIP_FE")),
+)
+EMG2POSE_META = ("user", "session", "stage", "side")
+IK_FAIL_RAD = 1e-6
+"""A sample is an IK failure when every joint angle is within this many radians of zero."""
+IK_ANNOTATION = "BAD_ik"
 
 TRAINED_ANNOTATION = "model trained"
 BAD_PREFIX = "BAD_"
@@ -69,17 +102,25 @@ def bad_mask(annotations, n_times, fs, prefix=BAD_PREFIX):
 class Recording:
     """One subject's recording.
 
+    Channel and joint counts follow the file: an EMG-FK FIF recording has 8 EMG channels and
+    15 angles, an emg2pose one 16 channels and 20 angles (:data:`EMG2POSE_JOINT_NAMES`).
+    Code that needs a given count checks it (a bundle refuses a source with another channel
+    count, :meth:`edge.bundle.Bundle.check_source`).
+
     Attributes
     ----------
-    emg : ndarray, shape (8, n_times)
+    emg : ndarray, shape (n_channels, n_times)
         µV.
-    angles : ndarray, shape (15, n_times)
+    angles : ndarray, shape (n_joints, n_times)
         Degrees.
     fs : float
     joint_names : tuple of str
     annotations : list of (onset_s, duration_s, description)
     imu : ndarray, shape (n_imu, n_times) or None
     name : str
+    meta : dict
+        What the file says about the session (emg2pose: ``user``, ``session``, ``stage``,
+        ``side``, ``start_time`` in unix seconds); empty for FIF.
     """
 
     emg: np.ndarray
@@ -90,6 +131,7 @@ class Recording:
     imu: np.ndarray = None
     imu_names: tuple = IMU_NAMES
     name: str = ""
+    meta: dict = field(default_factory=dict)
 
     @property
     def n_times(self):
@@ -163,12 +205,129 @@ def check_recording_path(path):
 def _not_fif(path, exc):
     size = path.stat().st_size if path.exists() else 0
     what = "it is empty" if size == 0 else f"{type(exc).__name__}: {exc}"
-    return UserError(f"{path} is not a readable FIF recording ({what}); check that the file "
-                     "is complete (an interrupted copy truncates it) or write it again")
+    # one line naming both formats: the file may be either, mis-named or cut short
+    return UserError(f"{path} is not a readable FIF recording ({what}) and not an emg2pose "
+                     "HDF5 file (no HDF5 signature); the accepted formats are EMG-FK FIF and "
+                     "emg2pose HDF5: check that the file is complete (an interrupted copy "
+                     "truncates it) or write it again")
+
+
+def is_hdf5(path):
+    """True when the file carries the HDF5 signature where HDF5 allows it (offset 0, 512, 1024,
+    2048, ...: a user block before the superblock moves it)."""
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        offset = 0
+        while offset + len(HDF5_SIGNATURE) <= size:
+            f.seek(offset)
+            if f.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
+                return True
+            offset = 512 if offset == 0 else offset * 2
+    return False
+
+
+def _import_h5py():
+    try:
+        import h5py
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise UserError("reading emg2pose HDF5 recordings needs h5py: "
+                        "pip install 'trr-edge[emg2pose]'") from exc
+    return h5py
+
+
+def _text(value):
+    """An HDF5 attribute as plain Python (bytes and numpy scalars are common)."""
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _runs(mask):
+    """``(start, stop)`` sample bounds of each run of True in ``mask``."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
+def _read_emg2pose(path):
+    """Read an emg2pose HDF5 recording (layout in the module docstring).
+
+    Raises
+    ------
+    UserError
+        h5py missing, the HDF5 file unreadable, no ``emg2pose`` group or ``timeseries``
+        dataset, missing fields, inconsistent shapes or no usable sampling rate.
+    """
+    h5py = _import_h5py()
+    path = Path(path)
+    fix = ("give a file of the emg2pose dataset or write one with "
+           "export.emg2pose.write_emg2pose")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise UserError(f"{path} is an HDF5 file h5py cannot open ({exc}); check that the file "
+                        "is complete (an interrupted copy truncates it) or write it again"
+                        ) from exc
+    with f:
+        if EMG2POSE_GROUP not in f or not isinstance(f[EMG2POSE_GROUP], h5py.Group):
+            raise UserError(f"{path} is an HDF5 file but not an emg2pose recording: it has no "
+                            f"'{EMG2POSE_GROUP}' group (top level: "
+                            f"{', '.join(sorted(f.keys())) or 'nothing'}); {fix}")
+        group = f[EMG2POSE_GROUP]
+        ds = group.get(EMG2POSE_DATASET)
+        if not isinstance(ds, h5py.Dataset) or ds.dtype.names is None:
+            raise UserError(f"{path}: group '{EMG2POSE_GROUP}' has no compound dataset "
+                            f"'{EMG2POSE_DATASET}'; {fix}")
+        missing = [n for n in ("time", "emg", "joint_angles") if n not in ds.dtype.names]
+        if missing:
+            raise UserError(f"{path}: '{EMG2POSE_GROUP}/{EMG2POSE_DATASET}' lacks the field(s) "
+                            f"{', '.join(missing)} (it has {', '.join(ds.dtype.names)}); {fix}")
+        attrs = {k: _text(v) for k, v in group.attrs.items()}
+        attrs.update({k: _text(v) for k, v in ds.attrs.items()})  # the dataset's win
+        try:
+            data = ds[()]
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{path}: the emg2pose samples cannot be read ({exc}); check that "
+                            "the file is complete or write it again") from exc
+    time_s = np.asarray(data["time"], np.float64).reshape(-1)
+    emg = np.asarray(data["emg"], np.float64)
+    rad = np.asarray(data["joint_angles"], np.float64)
+    n = time_s.shape[0]
+    if emg.ndim != 2 or emg.shape[0] != n or n == 0:
+        raise UserError(f"{path}: 'emg' has shape {emg.shape} for {n} samples; an emg2pose "
+                        f"file holds T x channels with T > 0; {fix}")
+    if rad.shape != (n, len(EMG2POSE_JOINT_NAMES)):
+        raise UserError(f"{path}: 'joint_angles' has shape {rad.shape}; emg2pose has "
+                        f"{n} x {len(EMG2POSE_JOINT_NAMES)} (T x joints); {fix}")
+    n_ch = attrs.get("num_channels")
+    if n_ch is not None and int(n_ch) != emg.shape[1]:
+        raise UserError(f"{path}: attribute num_channels = {n_ch} but 'emg' has "
+                        f"{emg.shape[1]} channels; {fix}")
+    fs = attrs.get("sample_rate")
+    if fs is None and n > 1:
+        # older files may lack the attribute: the clock says the rate
+        fs = 1.0 / float(np.median(np.diff(time_s)))
+    try:
+        fs = float(fs)
+    except (TypeError, ValueError):
+        fs = float("nan")
+    if not (np.isfinite(fs) and fs > 0):
+        raise UserError(f"{path}: no usable sampling rate (attribute sample_rate = "
+                        f"{attrs.get('sample_rate')!r}); set sample_rate (Hz) on the "
+                        f"'{EMG2POSE_GROUP}' group")
+    ik_fail = (np.abs(rad) < IK_FAIL_RAD).all(axis=1)
+    ann = [(a / fs, (b - a) / fs, IK_ANNOTATION) for a, b in _runs(ik_fail)]
+    meta = {k: attrs[k] for k in EMG2POSE_META if k in attrs}
+    meta["start_time"] = float(time_s[0])
+    return Recording(emg=emg.T.copy(), angles=np.degrees(rad).T.copy(), fs=fs,
+                     joint_names=EMG2POSE_JOINT_NAMES, annotations=ann, imu=None,
+                     imu_names=(), name=path.stem, meta=meta)
 
 
 def read_recording(path):
-    """Read an EMG-FK FIF recording.
+    """Read a recording, EMG-FK FIF or emg2pose HDF5, chosen by the file's content.
 
     Parameters
     ----------
@@ -181,13 +340,16 @@ def read_recording(path):
     Raises
     ------
     UserError
-        The path is missing or a directory, the file is not a readable FIF file (empty,
-        truncated, another format), or it lacks the EMG or angle channels (the message
-        lists the channels it has).
+        The path is missing or a directory, the file is neither a readable FIF file nor an
+        HDF5 file (empty, truncated, another format: the message names both), a FIF file lacks
+        the EMG or angle channels (the message lists the channels it has), or an HDF5 file is
+        not in the emg2pose layout (:func:`_read_emg2pose`).
     """
-    mne = _import_mne()
     path = Path(path)
     check_recording_path(path)
+    if is_hdf5(path):
+        return _read_emg2pose(path)
+    mne = _import_mne()
     try:
         with warnings.catch_warnings():
             # the dataset's names (Subject_01.fif) do not follow MNE's *_raw.fif convention

@@ -128,6 +128,7 @@ def cmd_predict(args):
     joints = parse_joints(args.joints, names) if args.joints is not None else \
         [j for j in PLOT_JOINTS if j in names] or list(names[:3])
     rec = read_recording(src)
+    bundle.check_source(rec.fs, rec.emg.shape[0])  # channels first: they say more than joints
     check_joints(names, rec)
     t, angles = predict_angles(bundle, rec, step=args.step, quantized=args.int8,
                                adapt_s=args.adapt, potato_sigma=args.potato)

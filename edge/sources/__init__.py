@@ -79,7 +79,7 @@ class Source:
         self.stop()
 
 
-REPLAY_SUFFIXES = (".fif", ".csv", ".tsv", ".txt")  # what edge.sources.replay.read_emg reads
+REPLAY_SUFFIXES = (".fif", ".h5", ".hdf5", ".csv", ".tsv", ".txt")  # what replay.read_emg reads
 SOURCE_FORMS = "synthetic, mindrove, playback:FILE.csv or replay:REC.fif"
 
 
@@ -117,7 +117,8 @@ def parse_source(text):
             raise UserError(f"recording {arg} does not exist; give an existing .fif recording "
                             "or SDK .csv file: --source replay:REC.fif")
         if os.path.splitext(arg)[1].lower() not in REPLAY_SUFFIXES:
-            raise UserError(f"cannot replay {arg}: use a .fif recording or an SDK .csv file")
+            raise UserError(f"cannot replay {arg}: use a .fif or emg2pose .hdf5 recording or an "
+                            "SDK .csv file")
         return kind, arg
     raise UserError(f"unknown source {text!r}; use {SOURCE_FORMS}")
 

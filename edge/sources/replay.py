@@ -11,20 +11,26 @@ from edge.sources import Source
 EMG_ROWS = slice(0, 8)
 
 
+RECORDING_SUFFIXES = (".fif", ".h5", ".hdf5")  # read_recording: EMG-FK FIF or emg2pose HDF5
+SDK_SUFFIXES = (".csv", ".tsv", ".txt")
+
+
 def read_emg(path):
-    """EMG ``(8, n_times)`` in µV and fs of a ``.fif`` recording or an SDK ``.csv`` file."""
+    """EMG ``(n_channels, n_times)`` in µV and fs of a recording (EMG-FK ``.fif``, emg2pose
+    ``.h5``/``.hdf5``, read by content) or an SDK ``.csv`` file."""
     from edge.recordings import check_recording_path
 
     path = check_recording_path(path)
-    if path.suffix.lower() == ".fif":
+    if path.suffix.lower() in RECORDING_SUFFIXES:
         from edge.recordings import read_recording
 
         rec = read_recording(path)
         return rec.emg, rec.fs
-    if path.suffix.lower() in (".csv", ".tsv", ".txt"):
+    if path.suffix.lower() in SDK_SUFFIXES:
         data = read_sdk_file(path)
         return data[EMG_ROWS], 500.0
-    raise UserError(f"cannot replay {path}: use a .fif recording or an SDK .csv file")
+    raise UserError(f"cannot replay {path}: use a .fif or emg2pose .hdf5 recording or an SDK "
+                    ".csv file")
 
 
 def read_sdk_file(path):
