@@ -1,10 +1,16 @@
 """Shared fixtures: feature specs, fitted states and synthetic EMG."""
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from edge.features import FeatureSpec, fit_state
 from edge.synthetic import synthetic_recording
+
+# shared test helpers (cliassert.py) import as plain modules under --import-mode=importlib
+sys.path.append(str(Path(__file__).resolve().parent))  # last: it shadows nothing
 
 
 @pytest.fixture(scope="session")

@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+from cliassert import user_error
 
 from edge.cli import main as edge_main
 from edge.recordings import read_recording, write_recording
@@ -13,18 +14,7 @@ from edge.recordings import read_recording, write_recording
 
 def fails(capsys, args, *words):
     """Run ``trr-edge ARGS``; assert a non-zero exit and one error line with ``words``."""
-    try:
-        code = edge_main(args)
-    except SystemExit as exc:  # argparse errors
-        code = exc.code
-    out = capsys.readouterr()
-    assert code != 0, out
-    assert "Traceback" not in out.err
-    lines = [line for line in out.err.splitlines() if "error:" in line]
-    assert len(lines) == 1, out.err
-    for w in words:
-        assert w in lines[0], lines[0]
-    return lines[0]
+    return user_error(edge_main, capsys, args, *words)
 
 
 def replay_args(tiny_bundle, out, *extra, inp=None):

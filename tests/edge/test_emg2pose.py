@@ -6,6 +6,7 @@ import pytest
 
 pytest.importorskip("h5py")
 import h5py  # noqa: E402
+from cliassert import user_error  # noqa: E402
 
 from edge.cli import main as edge_main  # noqa: E402
 from edge.errors import UserError  # noqa: E402
@@ -130,15 +131,7 @@ def test_hdf5_with_wrong_joint_count(tmp_path):
     one_line(exc_info, "joint_angles", "(10, 15)", "20")
 
 
-def fails(main, capsys, args, *words):
-    code = main(args)
-    out = capsys.readouterr()
-    assert code != 0, out
-    assert "Traceback" not in out.err
-    lines = [line for line in out.err.splitlines() if "error:" in line]
-    assert len(lines) == 1, out.err
-    for w in words:
-        assert w in lines[0], lines[0]
+fails = user_error  # fails(main, capsys, args, *words)
 
 
 def test_replay_refuses_16_channels_with_an_8_channel_bundle(tiny_bundle, e2p, tmp_path,

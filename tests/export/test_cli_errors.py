@@ -3,6 +3,7 @@ outputs are checked before the work and never replaced without --force."""
 
 import numpy as np
 import pytest
+from cliassert import user_error
 
 from export.cli import main as export_main
 from export.recordings import read_recording, write_recording
@@ -11,18 +12,7 @@ from export.synth import make_recording
 
 def fails(capsys, args, *words):
     """Run ``trr-export ARGS``; assert a non-zero exit and one error line with ``words``."""
-    try:
-        code = export_main(args)
-    except SystemExit as exc:  # argparse errors
-        code = exc.code
-    out = capsys.readouterr()
-    assert code != 0, out
-    assert "Traceback" not in out.err
-    lines = [line for line in out.err.splitlines() if "error:" in line]
-    assert len(lines) == 1, out.err
-    for w in words:
-        assert w in lines[0], lines[0]
-    return lines[0]
+    return user_error(export_main, capsys, args, *words)
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cliassert import user_error
 
 from edge.errors import UserError
 from edge.synthetic import JOINT_NAMES
@@ -413,18 +414,7 @@ def test_the_hand_model_on_the_real_crops():
 
 def fails(capsys, args, *words):
     """Run ``trr-export ARGS``; assert a non-zero exit and one error line with ``words``."""
-    try:
-        code = export_main(args)
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    assert code != 0, out
-    assert "Traceback" not in out.err
-    lines = [line for line in out.err.splitlines() if "error:" in line]
-    assert len(lines) == 1, out.err
-    for w in words:
-        assert w in lines[0], lines[0]
-    return lines[0]
+    return user_error(export_main, capsys, args, *words)
 
 
 @needs_model

@@ -11,6 +11,7 @@ import logging
 
 import numpy as np
 import pytest
+from cliassert import user_error
 
 from edge.errors import UserError
 from export.cli import build_parser
@@ -40,18 +41,8 @@ def reports(recs):
 
 
 def fails(capsys, args, *words):
-    try:
-        code = export_main(args)
-    except SystemExit as exc:  # argparse errors
-        code = exc.code
-    out = capsys.readouterr()
-    assert code != 0, out
-    assert "Traceback" not in out.err
-    lines = [line for line in out.err.splitlines() if "error:" in line]
-    assert len(lines) == 1, out.err
-    for w in words:
-        assert w in lines[0], lines[0]
-    return lines[0]
+    """Run ``trr-export ARGS``; assert a non-zero exit and one error line with ``words``."""
+    return user_error(export_main, capsys, args, *words)
 
 
 @pytest.mark.parametrize("offset", [100, 250, 400])
