@@ -9,7 +9,7 @@ import pytest
 from edge.features import FeatureSpec, fit_state
 from edge.synthetic import synthetic_recording
 
-# shared test helpers (cliassert.py) import as plain modules under --import-mode=importlib
+# shared test helpers (testkit.py) import as plain modules under --import-mode=importlib
 sys.path.append(str(Path(__file__).resolve().parent))  # last: it shadows nothing
 
 

@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from cliassert import user_error
+from testkit import user_error
 
 from edge.cli import main as edge_main
 from edge.recordings import read_recording, write_recording

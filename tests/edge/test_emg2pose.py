@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("h5py")
 import h5py  # noqa: E402
-from cliassert import user_error  # noqa: E402
+from testkit import user_error  # noqa: E402
 
 from edge.cli import main as edge_main  # noqa: E402
 from edge.errors import UserError  # noqa: E402

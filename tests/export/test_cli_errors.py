@@ -3,7 +3,7 @@ outputs are checked before the work and never replaced without --force."""
 
 import numpy as np
 import pytest
-from cliassert import user_error
+from testkit import user_error
 
 from export.cli import main as export_main
 from export.recordings import read_recording, write_recording

@@ -5,40 +5,21 @@ The real-model tests read the shared test images (``<repository>/../shared/testd
 their NOTICE.md gives the detection counts) and skip only when mediapipe is not installed.
 """
 
+import importlib.util
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from cliassert import user_error
+from testkit import CROPS, GIF, ROOT, needs_model, user_error
 
 from edge.errors import UserError
 from edge.synthetic import JOINT_NAMES
 from export.cli import main as export_main
 from export.labels.camera import Camera, CameraError
 from export.labels.hands import JOINT_TRIPLETS, N_LANDMARKS, interior_angle, landmarks_to_angles
-
-ROOT = Path(__file__).resolve().parents[2]
-MEDIA = ROOT.parent / "shared" / "testdata" / "mediapipe"
-GIF = MEDIA / "hand_detection_android_gpu_small.gif"
-CROPS = MEDIA / "hand_crops.png"
-
-
-def _importable(name):
-    try:
-        __import__(name)
-    except ImportError:
-        return False
-    return True
-
-
-needs_model = pytest.mark.skipif(
-    not _importable("mediapipe"),
-    reason="mediapipe is not installed (pip install 'trr-edge[record]')")
-
 
 # --------------------------------------------------------------------------- known geometry
 
@@ -450,7 +431,8 @@ def test_label_video_refuses_an_existing_out_before_any_work(tmp_path, capsys, m
 @pytest.mark.parametrize("missing", ["cv2", "mediapipe"])
 def test_label_video_without_the_record_extra(tmp_path, capsys, monkeypatch, missing):
     # without the extra at all, cv2 (needed first) is the one named
-    named = "mediapipe" if missing == "mediapipe" and _importable("cv2") else "OpenCV (cv2)"
+    has_cv2 = importlib.util.find_spec("cv2") is not None
+    named = "mediapipe" if missing == "mediapipe" and has_cv2 else "OpenCV (cv2)"
     monkeypatch.setitem(sys.modules, missing, None)
     fails(capsys, ["label-video", str(GIF), "--out", str(tmp_path / "a.npz")],
           f"needs {named}", "not installed", "pip install 'trr-edge[record]'")

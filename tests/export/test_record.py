@@ -13,10 +13,10 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from testkit import GIF, ROOT, needs_model
 
 from edge.errors import UserError
 from edge.recordings import bad_mask, read_recording
@@ -31,22 +31,6 @@ from export.labels.record import (
     record,
     resample_angles,
 )
-
-ROOT = Path(__file__).resolve().parents[2]
-GIF = ROOT.parent / "shared" / "testdata" / "mediapipe" / "hand_detection_android_gpu_small.gif"
-
-
-def _importable(name):
-    try:
-        __import__(name)
-    except ImportError:
-        return False
-    return True
-
-
-needs_model = pytest.mark.skipif(
-    not _importable("mediapipe"),
-    reason="mediapipe is not installed (pip install 'trr-edge[record]')")
 
 
 def quiet(_line):

@@ -11,7 +11,7 @@ import logging
 
 import numpy as np
 import pytest
-from cliassert import user_error
+from testkit import user_error
 
 from edge.errors import UserError
 from export.cli import build_parser

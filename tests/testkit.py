@@ -1,8 +1,24 @@
-"""The one check of a command-line user error, shared by the CLI tests.
+"""Helpers shared by test modules: the check of a command-line user error, and the shared
+real-hand images with the marker for the tests that need the hand model.
 
 ``tests/conftest.py`` appends this directory to ``sys.path``, so test modules import it as
-``from cliassert import user_error`` (the project runs pytest with ``--import-mode=importlib``).
+``from testkit import ...`` (the project runs pytest with ``--import-mode=importlib``).
 """
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+#: The repository's root; CI lays a read-only copy of shared/ beside the clone.
+ROOT = Path(__file__).resolve().parents[1]
+MEDIA = ROOT.parent / "shared" / "testdata" / "mediapipe"
+GIF = MEDIA / "hand_detection_android_gpu_small.gif"
+CROPS = MEDIA / "hand_crops.png"
+
+needs_model = pytest.mark.skipif(
+    importlib.util.find_spec("mediapipe") is None,
+    reason="mediapipe is not installed (pip install 'trr-edge[record]')")
 
 
 def user_error(main, capsys, args, *words):
