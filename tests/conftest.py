@@ -1,6 +1,9 @@
 """Shared fixtures: feature specs, fitted states and synthetic EMG."""
 
+import socket
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -76,3 +79,32 @@ def tiny_bundle(tmp_path_factory):
     save_run(trained, d / "run", [rec.name], cfg)
     write_bundle(d / "run", d / "bundle")
     return d
+
+
+@pytest.fixture
+def notify_socket(tmp_path):
+    """A datagram socket standing in for systemd's: ``(path, received)``, ``received`` a
+    list of ``(time.monotonic() at arrival, message)``."""
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(0.05)
+    received = []  # (monotonic time, message)
+    stop = threading.Event()
+
+    def listen():
+        while not stop.is_set():
+            try:
+                data = sock.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            received.append((time.monotonic(), data.decode()))
+
+    t = threading.Thread(target=listen, daemon=True)
+    t.start()
+    yield path, received
+    stop.set()
+    t.join(1)
+    sock.close()

@@ -2,13 +2,10 @@
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-
-import pytest
 
 from edge.bundle import load_bundle
 from edge.config import load_config
@@ -16,33 +13,6 @@ from edge.daemon import Daemon
 from edge.model import Model
 from edge.notify import Notifier
 from edge.sources.synthetic import SyntheticSource
-
-
-@pytest.fixture
-def notify_socket(tmp_path):
-    path = str(tmp_path / "notify.sock")
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(path)
-    sock.settimeout(0.05)
-    received = []  # (monotonic time, message)
-    stop = threading.Event()
-
-    def listen():
-        while not stop.is_set():
-            try:
-                data = sock.recv(4096)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            received.append((time.monotonic(), data.decode()))
-
-    t = threading.Thread(target=listen, daemon=True)
-    t.start()
-    yield path, received
-    stop.set()
-    t.join(1)
-    sock.close()
 
 
 def messages(received, prefix):

@@ -14,7 +14,6 @@ import logging
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -133,32 +132,6 @@ def daemon_on(current, source, sink, tele, notifier=None):
     return Daemon(cfg, bundle, Model(bundle), source=source, sink=sink, notifier=notifier)
 
 
-@pytest.fixture
-def notify_socket(tmp_path):
-    """A datagram socket standing in for systemd's: ``(path, received messages)``."""
-    path = str(tmp_path / "notify.sock")
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(path)
-    sock.settimeout(0.05)
-    received = []
-    stop = threading.Event()
-
-    def listen():
-        while not stop.is_set():
-            try:
-                received.append(sock.recv(4096).decode())
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-
-    t = threading.Thread(target=listen, daemon=True)
-    t.start()
-    yield path, received
-    stop.set()
-    t.join(1)
-    sock.close()
-
 
 # ----------------------------------------------------------------------------- the swap
 
@@ -222,7 +195,7 @@ def test_good_bundle_swapped_behind_the_safe_pose_and_new_model_from_fresh_signa
     assert np.abs(np.array(rows_b[0]["raw"]) - other[rows_b[0]["t"] - swap]).max() > 0.01
 
     # systemd was told: RELOADING=1 (with MONOTONIC_USEC), then READY=1 with the new bundle
-    msgs = list(received)
+    msgs = [m for _, m in received]
     i = next(i for i, m in enumerate(msgs) if "RELOADING=1" in m.splitlines())
     assert any(line.startswith("MONOTONIC_USEC=") for line in msgs[i].splitlines())
     ready = [m for m in msgs[i + 1:] if "READY=1" in m.splitlines()]
@@ -296,7 +269,7 @@ def test_bad_bundle_refused_old_model_keeps_running(bundles, tmp_path, caplog,
     refused = [rec.getMessage() for rec in caplog.records if "reload refused" in
                rec.getMessage()]
     assert refused and "sha256" in refused[0] and "bundles/first" in refused[0]
-    assert any("READY=1" in m.splitlines() and "reload refused" in m for m in received)
+    assert any("READY=1" in m.splitlines() and "reload refused" in m for _, m in received)
     # the old model ran on, over one unbroken stream (its windows were not reset either)
     want = offline(bundles["a"], src.samples())
     rows = telemetry(tele)
