@@ -243,9 +243,7 @@ class Notifier:
         bool
             Whether the datagram was sent.
         """
-        if status is None:
-            return self.send("READY=1")
-        return self.send("READY=1\nSTATUS=" + _one_line(status))
+        return self.send(_with_status("READY=1", status))
 
     def status(self, text: str) -> bool:
         """Set the free-form status shown by ``systemctl status`` (``STATUS=``).
@@ -293,9 +291,7 @@ class Notifier:
         """
         usec = time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
         message = f"RELOADING=1\nMONOTONIC_USEC={usec}"
-        if status is not None:
-            message += "\nSTATUS=" + _one_line(status)
-        return self.send(message)
+        return self.send(_with_status(message, status))
 
     def watchdog_ping(self) -> bool:
         """Tell the watchdog the loop is healthy; call after every good processing cycle.
@@ -336,3 +332,8 @@ class Notifier:
 def _one_line(text: str) -> str:
     # A newline would start a new assignment (e.g. a status ending in "\nREADY=1").
     return " ".join(text.splitlines())
+
+
+def _with_status(message: str, status: str | None) -> str:
+    """``message``, with ``STATUS=status`` in the same datagram when a status is given."""
+    return message if status is None else message + "\nSTATUS=" + _one_line(status)
