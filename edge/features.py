@@ -33,6 +33,8 @@ from edge.errors import InvalidSignalError
 PAPER_BANDS = ((15.0, 40.0), (40.0, 80.0), (80.0, 150.0))
 SIMPLIFIED_BANDS = ((5.0, 150.0),)
 BAND_SETS = {"paper": PAPER_BANDS, "simplified": SIMPLIFIED_BANDS}
+WINDOW_S = 0.3  # the paper's window (150 samples at 500 Hz) ...
+HOP_S = 0.1  # ... and hop (50 samples), scaled to other rates
 
 # Below this standard deviation a channel counts as flat: its z-score divides by 1.
 _FLAT_STD = 1e-12
@@ -112,8 +114,8 @@ class FeatureSpec:
         bands="paper",
         fs=500.0,
         n_channels=8,
-        window=150,
-        hop=50,
+        window=None,
+        hop=None,
         seq_len=10,
         preprocess_band=(15.0, 150.0),
         notches=(50.0, 100.0, 150.0),
@@ -126,7 +128,10 @@ class FeatureSpec:
         ----------
         bands : {"paper", "simplified"} or sequence of (low, high)
         fs : float
-        n_channels, window, hop, seq_len : int
+        n_channels, seq_len : int
+        window, hop : int, optional
+            In samples; default 0.3 s and 0.1 s at ``fs`` (150 and 50 at 500 Hz, the paper's;
+            600 and 200 at emg2pose's 2 kHz).
         preprocess_band : (float, float)
             Band-pass applied before the band filters.
         notches : sequence of float
@@ -139,6 +144,8 @@ class FeatureSpec:
             if bands not in BAND_SETS:
                 raise ValueError(f"unknown band set {bands!r}; choose one of {sorted(BAND_SETS)}")
             bands = BAND_SETS[bands]
+        window = round(WINDOW_S * fs) if window is None else window
+        hop = round(HOP_S * fs) if hop is None else hop
         pre = [design_bandpass(*preprocess_band, fs, order)]
         pre += [design_notch(f, notch_width, fs) for f in notches]
         return cls(

@@ -402,12 +402,17 @@ def write_recording(rec, path, overwrite=True):
     return path
 
 
+RECORDING_SUFFIXES = (".fif", ".hdf5", ".h5")
+
+
 def list_recordings(data_dir, subjects=None):
-    """FIF recordings in ``data_dir``, optionally only the named subjects (file stems)."""
+    """Recordings in ``data_dir`` (EMG-FK ``.fif``, emg2pose ``.hdf5``/``.h5``), sorted by
+    name, optionally only the named subjects (file stems)."""
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
         raise UserError(f"data directory {data_dir} does not exist")
-    files = sorted(data_dir.glob("*.fif"))
+    files = sorted(f for f in data_dir.iterdir()
+                   if f.suffix.lower() in RECORDING_SUFFIXES and f.is_file())
     if subjects:
         by_stem = {f.stem: f for f in files}
         unknown = [s for s in subjects if s not in by_stem]
@@ -418,5 +423,6 @@ def list_recordings(data_dir, subjects=None):
             )
         files = [by_stem[s] for s in subjects]
     if not files:
-        raise UserError(f"no .fif recordings in {data_dir}; make some with 'trr-export synth'")
+        raise UserError(f"no recordings (.fif, .hdf5, .h5) in {data_dir}; make some with "
+                        "'trr-export synth'")
     return files

@@ -63,9 +63,11 @@ def cmd_train(args):
 
     files = split_donned(list_recordings(args.data, _subjects(args.subjects)),
                          _subjects(args.subjects))
-    parts = []
+    parts, rates, names = [], set(), None
     for f in files:
         rec = read_recording(f)
+        rates.add(rec.fs)
+        names = names or tuple(rec.joint_names)
         stop = rec.annotation_sample() if args.until_annotation else None
         if args.until_annotation and stop is None:
             raise UserError(f"{f} has no 'model trained' annotation; drop --until-annotation")
@@ -76,11 +78,16 @@ def cmd_train(args):
                     if bad.any() else "")
         print(f"{f.name}: {parts[-1][0].shape[1] / rec.fs / 60:.1f} min of training "
               f"data{left_out}")
+    if len(rates) > 1:
+        listed = ", ".join(f"{r:g}" for r in sorted(rates))
+        raise UserError(f"the recordings have different sampling rates ({listed} Hz): train "
+                        "on recordings of one rate")
     cfg = TrainConfig(epochs=args.epochs, seed=args.seed)
     extra = {"until_annotation": bool(args.until_annotation)}
     try:
         trained = train_model(bands, parts, cfg, zscore=args.zscore, progress=print,
-                              recentre=args.recentre == "on", augment=args.augment)
+                              recentre=args.recentre == "on", augment=args.augment,
+                              fs=rates.pop(), joint_names=names)
     except TrainingInterrupted as exc:
         save_run(exc.trained, out, [f.stem for f in files], cfg, extra=extra, overwrite=True)
         h = exc.history

@@ -62,6 +62,11 @@ def metrics(pred, y):
     return {"nmse": nmse, "mae": np.abs(pred - y).mean(axis=0)}
 
 
+def _spec(rec):
+    """The feature windows of a recording (0.3 s every 0.1 s at its rate; TRR's sequence)."""
+    return FeatureMaker("trr", fs=rec.fs, n_channels=rec.emg.shape[0]).spec
+
+
 def _fold_parts(emg, ang, bad, t_test, context):
     """Training segments ``(emg, angles, bad)`` around a test block of sequence ends."""
     a = int(t_test[0]) - context + 1  # first sample the test block's sequences use
@@ -107,7 +112,7 @@ def intra_subject(rec, kinds, folds, cfg, progress=None, done=None, recentre=Tru
     preds : dict of kind -> ndarray, shape (n, n_joints)
     """
     say = progress or (lambda _m: None)
-    spec = FeatureMaker("trr").spec
+    spec = _spec(rec)
     if folds < 2:
         raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds (each "
                         "fold's model trains on the others)")
@@ -131,7 +136,8 @@ def intra_subject(rec, kinds, folds, cfg, progress=None, done=None, recentre=Tru
         for kind in kinds:
             # the parts around the test fold are one recording: re-centred together
             trained = train_model(kind, parts, replace(cfg, seed=cfg.seed + k),
-                                  recentre=recentre, groups=[rec.name] * len(parts))
+                                  recentre=recentre, groups=[rec.name] * len(parts),
+                                  fs=rec.fs, joint_names=rec.joint_names)
             ends, p = trained.predict(rec.emg)
             idx = np.searchsorted(ends, t_test)
             assert np.array_equal(ends[idx], t_test)
@@ -157,7 +163,7 @@ def leave_one_subject_out(recs, i, kinds, cfg, progress=None, done=None, recentr
     val = int(rng.choice(others))
     train = [j for j in others if j != val]
     rec = recs[i]
-    spec = FeatureMaker("trr").spec
+    spec = _spec(rec)
     parts = [(r.emg, r.angles, r.require_labels(what="evaluation")) for r in recs]
     t = _valid_ends(spec, rec, parts[i][2])
     if not len(t):
@@ -169,7 +175,8 @@ def leave_one_subject_out(recs, i, kinds, cfg, progress=None, done=None, recentr
     preds = {MEAN_MODEL: np.broadcast_to(train_y.mean(axis=0), y.shape)}
     for kind in kinds:
         trained = train_model(kind, [parts[j] for j in train], cfg, val_parts=[parts[val]],
-                              zscore="per-subject", recentre=recentre)
+                              zscore="per-subject", recentre=recentre, fs=rec.fs,
+                              joint_names=rec.joint_names)
         ends, p = trained.predict(rec.emg)
         preds[kind] = p[np.searchsorted(ends, t)]
         if done is not None:
@@ -215,7 +222,7 @@ def cross_session(rec, donned, kinds, cfg, adapt_s, progress=None, recentre=True
         ``KIND`` (no adaptation), ``KIND+adapt`` (adapting on ``adapt_s`` s) and ``mean``.
     """
     say = progress or (lambda _m: None)
-    spec = FeatureMaker("trr").spec
+    spec = _spec(rec)
     bad = rec.require_labels(what="evaluation")
     t = _valid_ends(spec, donned, donned.require_labels(what="evaluation"))
     if not len(t):
@@ -226,7 +233,8 @@ def cross_session(rec, donned, kinds, cfg, adapt_s, progress=None, recentre=True
     preds = {MEAN_MODEL: np.broadcast_to(_mean_targets(spec, [part]).mean(axis=0), y.shape)}
     with tempfile.TemporaryDirectory(prefix="trr-cross-") as work:
         for kind in kinds:
-            trained = train_model(kind, [part], cfg, recentre=recentre)
+            trained = train_model(kind, [part], cfg, recentre=recentre, fs=rec.fs,
+                                  joint_names=rec.joint_names)
             bundle = _bundled(trained, f"{rec.name}-{kind}", cfg, work)
             for name, seconds in ((kind, 0.0), (kind + ADAPTED, adapt_s)):
                 ends, p = _device_predict(bundle, donned, seconds)

@@ -126,7 +126,7 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
              f"{(rec.n_times - cut) / rec.fs / 60:.1f} min are held out")
     cfg = TrainConfig(epochs=epochs, seed=seed)
     trained = train_model(BANDS[bands], [(rec.emg[:, :cut], rec.angles[:, :cut], bad[:cut])],
-                          cfg, progress=progress)
+                          cfg, progress=progress, fs=rec.fs, joint_names=rec.joint_names)
     save_run(trained, out / "run", [out.name], cfg,
              extra={"session": str(out), "heldout_from_sample": cut}, overwrite=force)
 

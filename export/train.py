@@ -117,9 +117,13 @@ class FeatureMaker:
     recentre : bool
         Re-centre every training recording (group) on its own state (module docstring).
         Ignored by TDF models.
+    fs : float
+        Sampling rate of the recordings (windows of 0.3 s every 0.1 s at any rate).
+    n_channels : int
+        EMG channels of the recordings.
     """
 
-    def __init__(self, kind, zscore="pooled", recentre=True):
+    def __init__(self, kind, zscore="pooled", recentre=True, fs=500.0, n_channels=8):
         if kind not in MODEL_KINDS:
             raise ValueError(f"unknown model {kind!r}; choose from {', '.join(MODEL_KINDS)}")
         if zscore not in ("pooled", "per-subject"):
@@ -127,7 +131,7 @@ class FeatureMaker:
         self.kind, self.zscore = kind, zscore
         self.info = MODEL_KINDS[kind]
         self.recentre = bool(recentre) and self.info["features"] == "cmts"
-        self.spec = FeatureSpec.design(self.info["bands"])
+        self.spec = FeatureSpec.design(self.info["bands"], fs=fs, n_channels=n_channels)
         self.state = None
         self.tdf_scale = None
         self.train_states = None  # with recentre: the own state of each training recording
@@ -394,6 +398,7 @@ class Trained:
     y_val_deg: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
+    joint_names: tuple = JOINT_NAMES
 
     def predict(self, emg):
         """Angles (degrees) of a recording: ``(ends, angles (n, n_joints))``."""
@@ -416,8 +421,26 @@ def build_net(kind, n_features, n_joints):
                                                                                n_joints)
 
 
+def recording_shape(parts, fs, joint_names):
+    """``(n_channels, joint names)`` of training parts, checked to agree with each other."""
+    shapes = {(split_part(p)[0].shape[0], split_part(p)[1].shape[0]) for p in parts}
+    if len(shapes) != 1:
+        raise UserError("the training recordings differ in their EMG channel or joint counts "
+                        f"({', '.join(f'{c} ch/{j} joints' for c, j in sorted(shapes))}): train "
+                        "on recordings of one armband and one joint set")
+    (n_ch, n_joints), = shapes
+    if joint_names is None:
+        joint_names = JOINT_NAMES if n_joints == len(JOINT_NAMES) else tuple(
+            f"joint_{i:02d}" for i in range(n_joints))
+    if len(joint_names) != n_joints:
+        raise ValueError(f"{len(joint_names)} joint names for {n_joints} angles")
+    if not (np.isfinite(fs) and fs > 0):
+        raise UserError(f"sampling rate {fs!r} Hz: the recordings must say their rate")
+    return n_ch, tuple(joint_names)
+
+
 def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progress=None,
-                recentre=True, augment=None, groups=None):
+                recentre=True, augment=None, groups=None, fs=500.0, joint_names=None):
     """Fit features and a network.
 
     Parameters
@@ -439,6 +462,11 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     groups : list, optional
         The recording each training part comes from (parts of one recording are re-centred
         together); default: every part is its own recording.
+    fs : float
+        Sampling rate of the parts (the feature windows are 0.3 s every 0.1 s at any rate).
+    joint_names : sequence of str, optional
+        Names of the angles (the recordings' ``joint_names``); default the EMG-FK joints for
+        15 angles.
 
     Returns
     -------
@@ -455,8 +483,10 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     if augment not in AUGMENTS:
         raise UserError(f"--augment {augment!r} is not known; choose rotate (or leave it out)")
     seed_everything(cfg.seed)
-    maker = FeatureMaker(kind, zscore, recentre).fit([split_part(p)[0] for p in train_parts],
-                                                     groups)
+    n_ch, joint_names = recording_shape(list(train_parts) + list(val_parts or []), fs,
+                                        joint_names)
+    maker = FeatureMaker(kind, zscore, recentre, fs, n_ch).fit(
+        [split_part(p)[0] for p in train_parts], groups)
     if augment == "rotate" and maker.info["features"] != "cmts":
         raise UserError(f"--augment rotate needs covariance features; {kind} uses "
                         "time-domain features: train a trr or mlp-cmts model")
@@ -507,7 +537,8 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
         return Trained(kind, net, maker, y_mean.astype(np.float32), y_std.astype(np.float32),
                        history, x_val, y_val.astype(np.float32),
                        lower=np.floor(y_all.min(axis=0) - LIMIT_MARGIN_DEG),
-                       upper=np.ceil(y_all.max(axis=0) + LIMIT_MARGIN_DEG))
+                       upper=np.ceil(y_all.max(axis=0) + LIMIT_MARGIN_DEG),
+                       joint_names=joint_names)
 
     try:
         history = fit_network(net, x_tr, (y_tr - y_mean) / y_std, x_val,
@@ -560,7 +591,7 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
         "zscore": maker.zscore,
         "y_mean": trained.y_mean.tolist(),
         "y_std": trained.y_std.tolist(),
-        "joints": {"names": list(JOINT_NAMES), "units": "degrees",
+        "joints": {"names": list(trained.joint_names), "units": "degrees",
                    "lower": trained.lower.tolist(), "upper": trained.upper.tolist()},
         "training": {
             "subjects": list(subjects),

@@ -55,8 +55,10 @@ def test_not_a_fif_file(tmp_path):
 
 
 def test_list_recordings(tmp_path):
-    with pytest.raises(UserError, match="no .fif"):
+    with pytest.raises(UserError, match=r"no recordings \(.fif, .hdf5, .h5\)"):
         list_recordings(tmp_path)
+    (tmp_path / "notes.txt").write_text("not a recording")
+    (tmp_path / "dir.fif").mkdir()
     for s in (1, 2):
         write_recording(make_recording(subject=s, minutes=0.05), tmp_path / f"Subject_0{s}.fif")
     assert [p.stem for p in list_recordings(tmp_path)] == ["Subject_01", "Subject_02"]
