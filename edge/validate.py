@@ -16,9 +16,11 @@ What it checks:
 - the hand string, by building the sink with :func:`edge.sinks.open_sink` exactly as the
   daemon does, without opening it: the plug-in's own spec parser, options and mapping
   checks run, no port is opened and no thread is started;
-- with a bundle: the rate against the bundle's hop (:func:`edge.pipeline.step_for_rate`),
-  ``guard.safe_pose`` against its joint count, ``quantized`` against its files, and the hand
-  again with the bundle (its joint order);
+- with a bundle: the source's sampling rate and channel count where the source kind fixes
+  them (synthetic, the armband, its playback board: 8 channels at 500 Hz; a replayed file
+  is checked when run opens it), the rate against the bundle's hop
+  (:func:`edge.pipeline.step_for_rate`), ``guard.safe_pose`` against its joint count,
+  ``quantized`` against its files, and the hand again with the bundle (its joint order);
 - the telemetry file's directory.
 
 Nothing here connects to the armband, reads a recording or opens a port.
@@ -100,6 +102,15 @@ def validate(cfg, bundle=None, where=None, source=True, hand=True):
         except UserError as exc:
             raise _again(where, exc) from exc
         check_guard(cfg.guard, bundle.n_joints, where)
+        if source:
+            from edge.sources import source_shape
+
+            shape = source_shape(cfg.source)
+            try:
+                if shape is not None:  # what run's open_source would meet at once
+                    bundle.check_source(*shape)
+            except UserError as exc:
+                raise _again(where, exc) from exc
     if hand:
         try:
             open_sink(cfg.hand, bundle, cfg)  # built, never opened: no port, no thread

@@ -123,6 +123,19 @@ def parse_source(text):
     raise UserError(f"unknown source {text!r}; use {SOURCE_FORMS}")
 
 
+#: ``(fs, n_channels)`` of the source kinds whose stream shape is fixed: the synthetic source
+#: and the armband's Wi-Fi board (live or its playback board); a replayed file is read when
+#: it is opened.
+FIXED_SHAPES = {"synthetic": (Source.fs, Source.n_channels),
+                "mindrove": (500.0, 8), "playback": (500.0, 8)}
+
+
+def source_shape(text):
+    """``(fs, n_channels)`` the source ``text`` will give, or None when only opening it tells
+    (a ``replay:`` file); checks the string like :func:`parse_source`."""
+    return FIXED_SHAPES.get(parse_source(text)[0])
+
+
 def open_source(text, config=None):
     """Build a source from its string (``synthetic``, ``mindrove``, ``playback:F``, ``replay:F``).
 
