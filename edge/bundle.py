@@ -43,6 +43,7 @@ import numpy as np
 from edge.core.tangent import n_tangent
 from edge.errors import UserError
 from edge.features import FeatureSpec, FeatureState
+from edge.joints import CONVENTIONS, convention_of, physical_limits
 
 SCHEMA_VERSION = 2
 SUPPORTED_SCHEMAS = (1, 2)
@@ -103,15 +104,20 @@ class Joints:
     lower: np.ndarray
     upper: np.ndarray
     units: str = "degrees"
+    convention: str = None  # a key of edge.joints.CONVENTIONS, or None (no physical range)
 
     def to_dict(self):
-        return {"names": list(self.names), "units": self.units,
-                "lower": [float(v) for v in self.lower], "upper": [float(v) for v in self.upper]}
+        d = {"names": list(self.names), "units": self.units,
+             "lower": [float(v) for v in self.lower], "upper": [float(v) for v in self.upper]}
+        if self.convention is not None:
+            d["convention"] = self.convention
+        return d
 
     @classmethod
     def from_dict(cls, d):
         return cls(tuple(d["names"]), np.asarray(d["lower"], float),
-                   np.asarray(d["upper"], float), d.get("units", "degrees"))
+                   np.asarray(d["upper"], float), d.get("units", "degrees"),
+                   d.get("convention"))
 
 
 @dataclass
@@ -875,6 +881,17 @@ def _validate(pipeline, where, models):
         j = int(np.flatnonzero(lower > upper)[0])
         c.fail(f"joints.lower[{j}]", f"= {lower[j]:g} exceeds joints.upper[{j}] = {upper[j]:g} "
                f"({names[j]})")
+    # the angle convention (bundles before it: told by the joint names); the limits are
+    # clamped into its physical range, so no frame can carry an impossible angle
+    convention = jd.get("convention", convention_of(names))
+    if convention is not None and convention not in CONVENTIONS:
+        c.fail("joints.convention", f"= {convention!r} is not known: one of "
+               f"{', '.join(CONVENTIONS)}, or leave it out")
+    lower, upper = physical_limits(lower, upper, convention)
+    if CONVENTIONS.get(convention) is not None and np.any(lower >= upper):
+        j = int(np.flatnonzero(lower >= upper)[0])
+        c.fail(f"joints.lower[{j}]", f"and joints.upper[{j}] ({names[j]}) leave no angle inside "
+               f"the {convention} range {CONVENTIONS[convention]}")
 
     n_features = n_bands * n_tangent(n_ch)
     shape = c.obj(model, "input_shape", "model.")
@@ -908,7 +925,7 @@ def _validate(pipeline, where, models):
         state.check_against(spec)
     except (TypeError, ValueError) as exc:
         raise BundleError(f"{where} is inconsistent: {exc}; {_REBUILD}") from exc
-    joints = Joints(tuple(names), lower, upper, units)
+    joints = Joints(tuple(names), lower, upper, units, convention)
     return spec, state, joints
 
 

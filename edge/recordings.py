@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.errors import UserError
+from edge.joints import EMG2POSE_JOINT_NAMES
 from edge.synthetic import ANGLE_NAMES, EMG_NAMES, IMU_NAMES, JOINT_NAMES
 
 log = logging.getLogger(__name__)
@@ -53,11 +54,6 @@ log = logging.getLogger(__name__)
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 EMG2POSE_GROUP = "emg2pose"
 EMG2POSE_DATASET = "timeseries"
-EMG2POSE_JOINT_NAMES = (
-    "THUMB_CMC_FE", "THUMB_CMC_AA", "THUMB_MCP_FE", "THUMB_IP_FE",
-    *(f"{finger}_{joint}" for finger in ("INDEX", "MIDDLE", "RING", "PINKY")
-      for joint in ("MCP_AA", "MCP_FE", "PIP_FE", "DIP_FE")),
-)
 EMG2POSE_META = ("user", "session", "stage", "side")
 IK_FAIL_RAD = 1e-6
 """A sample is an IK failure when every joint angle is within this many radians of zero."""

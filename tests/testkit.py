@@ -6,6 +6,7 @@ real-hand images with the marker for the tests that need the hand model.
 """
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -37,3 +38,25 @@ def user_error(main, capsys, args, *words):
     for w in words:
         assert w in lines[0], lines[0]
     return lines[0]
+
+
+def rehash(bundle_dir, *names):
+    """Rewrite the bundle manifest's entries of ``names`` as export/bundle_writer.py does."""
+    from edge.bundle import sha256_file
+
+    mpath = bundle_dir / "manifest.json"
+    m = json.loads(mpath.read_text())
+    for name in names:
+        f = bundle_dir / name
+        m["files"][name] = {"sha256": sha256_file(f), "bytes": f.stat().st_size}
+    mpath.write_text(json.dumps(m, indent=2) + "\n")
+    return m
+
+
+def edit_pipeline(bundle_dir, fn):
+    """Apply ``fn`` to the bundle's parsed pipeline.json, write it back and re-hash it."""
+    p = json.loads((bundle_dir / "pipeline.json").read_text())
+    fn(p)
+    (bundle_dir / "pipeline.json").write_text(json.dumps(p, indent=1))
+    rehash(bundle_dir, "pipeline.json")
+    return bundle_dir

@@ -1,29 +1,16 @@
 """Bundle schema 2 (fitted.recentred, fitted.distance_stats) and schema-1 bundles."""
 
-import importlib.util
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
+from testkit import edit_pipeline
 
 from edge.bundle import SCHEMA_VERSION, SUPPORTED_SCHEMAS, BundleError, load_bundle
 from edge.cli import main as edge_main
 from export.predict import predict_angles
 from export.recordings import read_recording
-
-
-def _validation_helpers():
-    """rehash / edit_pipeline of test_bundle_validation.py (tests are not a package)."""
-    path = Path(__file__).with_name("test_bundle_validation.py")
-    spec = importlib.util.spec_from_file_location("_bundle_validation_helpers", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.rehash, mod.edit_pipeline
-
-
-rehash, edit_pipeline = _validation_helpers()
 
 
 @pytest.fixture

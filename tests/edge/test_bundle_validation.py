@@ -12,30 +12,12 @@ import shutil
 import numpy as np
 import onnx
 import pytest
+from testkit import edit_pipeline, rehash
 
 from edge import bundle as eb
 from edge.bundle import BundleError, load_bundle, sha256_file
 from edge.cli import main as edge_main
 from edge.model import Model
-
-
-def rehash(bundle_dir, *names):
-    """Rewrite the manifest entries of ``names`` as export/bundle_writer.py writes them."""
-    mpath = bundle_dir / "manifest.json"
-    m = json.loads(mpath.read_text())
-    for name in names:
-        f = bundle_dir / name
-        m["files"][name] = {"sha256": sha256_file(f), "bytes": f.stat().st_size}
-    mpath.write_text(json.dumps(m, indent=2) + "\n")
-    return m
-
-
-def edit_pipeline(bundle_dir, fn):
-    p = json.loads((bundle_dir / "pipeline.json").read_text())
-    fn(p)
-    (bundle_dir / "pipeline.json").write_text(json.dumps(p, indent=1))
-    rehash(bundle_dir, "pipeline.json")
-    return bundle_dir
 
 
 @pytest.fixture
