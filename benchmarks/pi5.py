@@ -1,9 +1,11 @@
 """Per-sample timing, sustained temperature runs and the real daemon, as on the paper's Pi 5.
 
 ``python -m benchmarks.pi5 --bundle B --out DIR [--samples 500] [--duration SECONDS]
-[--models trr,trr-simplified,mlp-tdf]``
+[--models trr,trr-simplified,mlp-tdf,crnn-raw,crnn-envelope,vemg2pose]``
 
-For each model (the paper's rows), in one run:
+For each model (the paper's rows: TRR, TRR simplified, MLP on TDF, and the raw-EMG baselines
+CRNN on raw EMG, CRNN on the envelope and vemg2pose-style, :mod:`benchmarks.models`), in one
+run (the raw-EMG rows have no authors' loop: it has no re-implementation of them):
 
 1. **per sample**: ``--samples`` predictions on a synthetic recording, fed one hop (50
    samples) at a time through our path (:class:`edge.pipeline.Pipeline`, timed by its own
@@ -535,6 +537,8 @@ def _positive(kind):
 
 
 def build_parser():
+    from benchmarks.models import ROWS
+
     p = ArgumentParser(prog=PROG, description="Time the device path per sample (ours and the "
                        "authors' loop), run it sustained while sampling the CPU temperature, "
                        "and measure the daemon's latency, RSS and CPU.")
@@ -548,8 +552,8 @@ def build_parser():
     p.add_argument("--daemon-duration", type=_positive(float),
                    help=f"seconds of each daemon run (default --duration, at least "
                    f"{MIN_DAEMON_S:g})")
-    p.add_argument("--models", type=_models_arg, default="trr,trr-simplified,mlp-tdf",
-                   help="comma-separated rows: trr, trr-simplified, mlp-tdf (all)")
+    p.add_argument("--models", type=_models_arg, default=",".join(ROWS),
+                   help=f"comma-separated rows: {', '.join(ROWS)} (all)")
     p.add_argument("--no-daemon", action="store_true", help="skip the daemon runs")
     p.add_argument("--seed", type=int, default=0, help="synthetic recording and weights seed")
     p.add_argument("-v", "--verbose", action="count", default=0)
@@ -566,6 +570,11 @@ def _have(module):
 def bench_row(row, emg, args, results, with_authors, plots, out):
     """Per sample, profile and sustained runs of one model; results go into ``results``."""
     probe = SystemProbe()
+    if not row.has_authors_loop:
+        if with_authors:
+            results["notes"].append(f"{row.name}: no authors' loop column: the authors' loop "
+                                    "has no CRNN or vemg2pose re-implementation")
+        with_authors = False
     log.info("[%s] per sample: %d predictions, ours%s", row.name, args.samples,
              " and the authors' loop interleaved hop by hop" if with_authors else "")
     ours, auth = per_sample(row, emg, args.samples, with_authors, out)
@@ -574,7 +583,9 @@ def bench_row(row, emg, args, results, with_authors, plots, out):
         "n_bands": row.spec.n_bands if row.features == "cmts" else None,
         "n_parameters": row.n_parameters, **ours}
     if row.weights == "random":
-        fitted = "z-score and references" if row.features == "cmts" else "TDF z-score"
+        fitted = {"cmts": "z-score and references", "tdf": "TDF z-score",
+                  "raw": "z-score of the preprocessed EMG",
+                  "envelope": "z-score of the EMG envelope"}[row.features]
         results["notes"].append(f"{row.name}: random weights of the right architecture "
                                 f"({row.n_parameters} parameters; only time is measured); "
                                 f"{fitted} fitted on the synthetic recording")

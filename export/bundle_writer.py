@@ -32,8 +32,9 @@ from edge.bundle import (
 from edge.errors import UserError
 from edge.features import FeatureState
 from edge.model import Model
+from edge.rawemg import INPUTS as RAW_INPUTS
 from export import nets
-from export.train import load_run
+from export.train import COVARIANCE_KINDS, FEATURE_NAMES, MODEL_KINDS, load_run
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +147,26 @@ def check_bundle_out(out_dir, overwrite=False):
     return out_dir
 
 
+def refuse_workstation_kind(run_dir):
+    """Raise :class:`UserError` for a run of a raw-EMG baseline (before any other work).
+
+    Those models take raw EMG windows (:mod:`edge.rawemg`), which the device does not compute:
+    it runs covariance-feature models only.  A run.json that cannot be read is left to
+    :func:`export.train.load_run`.
+    """
+    try:
+        kind = json.loads((Path(run_dir) / "run.json").read_text()).get("kind")
+    except (OSError, ValueError, AttributeError):
+        return
+    features = MODEL_KINDS.get(kind, {}).get("features")
+    if features in RAW_INPUTS:
+        raise UserError(
+            f"run {run_dir} is a {kind} model, a workstation baseline on "
+            f"{FEATURE_NAMES[features]}; the device runs covariance-feature models only "
+            f"({', '.join(COVARIANCE_KINDS)}): bundle a run of one of those (evaluate {kind} "
+            "with 'trr-export evaluate')")
+
+
 def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False):
     """Write a verified bundle from a training run.
 
@@ -170,6 +191,7 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False
                         "'trr-export train'")
     if quantize not in (None, "int8"):
         raise UserError(f"--quantize must be int8, got {quantize!r}")
+    refuse_workstation_kind(run_dir)
     check_bundle_out(out_dir, overwrite)
     run, net, (x_val, y_val) = load_run(run_dir)
     if run["fitted"] is None:

@@ -28,13 +28,26 @@ Augmentation (``augment="rotate"``, off by default): every training sequence is 
 with each window's covariance conjugated by the cyclic channel permutations of +1 and -1
 electrode, ``P C P^T`` (tangent vectors at the same reference), the same label.  The copies
 join the training set only, never the validation block.
+
+Raw-EMG baselines (``crnn-raw``, ``crnn-envelope``, ``vemg2pose``): the input of a sequence is
+the last ``spec.context`` samples (1.2 s) of the z-scored, causally preprocessed EMG (or of its
+envelope) up to the target sample, shape ``(context, n_channels)``, from
+:mod:`edge.rawemg`; the ends, the labels, the masking, the loss, the validation block and early
+stopping are the covariance kinds' (the same ends for the same recording and rate, so every
+kind is scored on the same targets).  The z-score is fitted on all the training EMG (per
+subject with ``zscore="per-subject"``); re-centring and the rotation augmentation do not apply.
+They run on the workstation only: a bundle holds covariance-feature models.  Batch size and
+learning rate default per architecture (:data:`ARCH_DEFAULTS`: the paper's 512 and 2e-4 for
+the CRNN, 64 and 1e-3 for vemg2pose); a ``TrainConfig`` that sets them wins.  Their sequences
+take 600 x context x channels x 4 bytes per minute of recording (11.5 MB at 500 Hz x 8 ch,
+92 MB at 2 kHz x 16 ch); prediction builds them batch by batch.
 """
 
 import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +66,9 @@ from edge.features import (
     make_sequences,
     rotate_covariances,
 )
+from edge.rawemg import ENVELOPE_HZ, ENVELOPE_ORDER, fit_raw_scale, raw_windows, sequence_ends
+from edge.rawemg import INPUTS as RAW_INPUTS
+from edge.rawemg import standardised as raw_standardised
 from edge.synthetic import JOINT_NAMES
 from edge.tdf import fit_tdf_scale, tdf_features
 from export import nets
@@ -64,7 +80,24 @@ MODEL_KINDS = {
     "trr-simplified": {"arch": "trr", "features": "cmts", "bands": "simplified"},
     "mlp-cmts": {"arch": "mlp", "features": "cmts", "bands": "paper"},
     "mlp-tdf": {"arch": "mlp", "features": "tdf", "bands": "paper"},
+    # workstation baselines on raw EMG windows (edge/rawemg.py); "bands" only picks the spec
+    "crnn-raw": {"arch": "crnn", "features": "raw", "bands": "paper"},
+    "crnn-envelope": {"arch": "crnn", "features": "envelope", "bands": "paper"},
+    "vemg2pose": {"arch": "vemg2pose", "features": "raw", "bands": "paper"},
 }
+# the kinds a bundle can hold (and the rotation augmentation applies to)
+COVARIANCE_KINDS = tuple(k for k, v in MODEL_KINDS.items() if v["features"] == "cmts")
+FEATURE_NAMES = {"cmts": "covariance features", "tdf": "time-domain features",
+                 "raw": "raw EMG windows", "envelope": "EMG envelope windows"}
+# per architecture: batch size when TrainConfig.batch is 0, learning rate when TrainConfig.lr is
+# left at its default (the paper's settings for each model)
+ARCH_DEFAULTS = {
+    "trr": {"batch": 256},
+    "mlp": {"batch": 512},
+    "crnn": {"batch": 512},
+    "vemg2pose": {"batch": 64, "lr": 1e-3},
+}
+PREDICT_BATCH = 2048  # sequences per forward pass at prediction
 CHECKPOINT = "checkpoint.pt"
 RUN_FILE = "run.json"
 VALIDATION = "validation.npz"
@@ -80,8 +113,8 @@ class TrainConfig:
     """Training hyper-parameters (the paper's by default)."""
 
     epochs: int = 200
-    batch: int = 0  # 0: 256 for TRR, 512 for the MLPs
-    lr: float = 2e-4
+    batch: int = 0  # 0: per architecture (ARCH_DEFAULTS: 256 for TRR, 512 for the MLPs ...)
+    lr: float = 2e-4  # vemg2pose: 1e-3 while this is left at 2e-4 (ARCH_DEFAULTS)
     clip_norm: float = 1.0
     huber_delta: float = 1.0
     patience: int = 20
@@ -90,6 +123,21 @@ class TrainConfig:
     min_lr: float = 1e-6
     val_fraction: float = 0.1
     seed: int = 0
+
+
+def training_settings(kind, cfg):
+    """``(batch, lr)`` for ``kind``: ``cfg``'s, or the architecture's defaults where ``cfg``
+    leaves them (batch 0, lr at the :class:`TrainConfig` default)."""
+    defaults = ARCH_DEFAULTS[MODEL_KINDS[kind]["arch"]]
+    lr = defaults.get("lr", cfg.lr) if cfg.lr == TrainConfig.lr else cfg.lr
+    return cfg.batch or defaults["batch"], lr
+
+
+def augment_refusal(kind):
+    """The :class:`UserError` for ``--augment rotate`` with a kind it does not apply to."""
+    return UserError(f"--augment rotate needs covariance features; {kind} uses "
+                     f"{FEATURE_NAMES[MODEL_KINDS[kind]['features']]}: train one of "
+                     f"{', '.join(COVARIANCE_KINDS)}, or leave --augment out")
 
 
 def seed_everything(seed):
@@ -116,7 +164,7 @@ class FeatureMaker:
         :func:`edge.features.fit_state`).
     recentre : bool
         Re-centre every training recording (group) on its own state (module docstring).
-        Ignored by TDF models.
+        Ignored by TDF and raw-EMG models.
     fs : float
         Sampling rate of the recordings (windows of 0.3 s every 0.1 s at any rate).
     n_channels : int
@@ -134,6 +182,7 @@ class FeatureMaker:
         self.spec = FeatureSpec.design(self.info["bands"], fs=fs, n_channels=n_channels)
         self.state = None
         self.tdf_scale = None
+        self.raw_scale = None  # raw-EMG kinds: (2, n_channels) mean and std of their input
         self.train_states = None  # with recentre: the own state of each training recording
 
     def fit(self, emgs, groups=None):
@@ -141,6 +190,8 @@ class FeatureMaker:
         with the same label are re-centred together; default: each its own)."""
         if self.info["features"] == "tdf":
             self.tdf_scale = fit_tdf_scale(self.spec, emgs)
+        elif self.info["features"] in RAW_INPUTS:
+            self.raw_scale = fit_raw_scale(self.spec, emgs, self.info["features"])
         elif self.recentre:
             self.state, self.train_states = fit_recentred(
                 self.spec, emgs, groups, per_recording_zscore=self.zscore == "per-subject")
@@ -151,6 +202,9 @@ class FeatureMaker:
 
     def _own(self, emg):
         """The fitted state to use for one recording that was not trained on."""
+        if self.raw_scale is not None:
+            return self.raw_scale if self.zscore == "pooled" else fit_raw_scale(
+                self.spec, [emg], self.info["features"])
         if self.zscore == "pooled":
             return self.state if self.tdf_scale is None else self.tdf_scale
         if self.tdf_scale is not None:
@@ -163,6 +217,8 @@ class FeatureMaker:
 
     def training_state(self, i):
         """The state of training recording ``i`` (its own with ``recentre``)."""
+        if self.raw_scale is not None:
+            return self.raw_scale
         if self.train_states is not None:
             return self.train_states[i]
         return self.state if self.tdf_scale is None else self.tdf_scale
@@ -174,7 +230,11 @@ class FeatureMaker:
         -------
         ends : ndarray, shape (n_sequences,)
         x : ndarray, shape (n_sequences, seq_len, n_features), float32
+            Raw-EMG kinds: ``(n_sequences, context, n_channels)``.
         """
+        if self.info["features"] in RAW_INPUTS:
+            z, ends = self.raw_signal(emg, state)
+            return ends, raw_windows(z, ends, self.spec.context)
         state = self._own(emg) if state is None else state
         if self.info["features"] == "tdf":
             ends, f = tdf_features(self.spec, state, emg)
@@ -183,13 +243,24 @@ class FeatureMaker:
         ends, x = make_sequences(self.spec, ends, f)
         return ends, x.astype(np.float32)
 
+    def raw_signal(self, emg, state=None):
+        """Raw-EMG kinds: the z-scored input signal of a recording and its sequence ends.
+
+        Returns
+        -------
+        z : ndarray, shape (n_times, n_channels), float32
+        ends : ndarray, shape (n_sequences,)
+        """
+        state = self._own(emg) if state is None else state
+        z = raw_standardised(self.spec, state, emg, self.info["features"])
+        return z, sequence_ends(self.spec, len(z))
+
     def rotated_sequences(self, emg, state, shift):
         """Sequences of a recording whose windows' covariances are rotated by ``shift``
         electrodes (``P C P^T``, :func:`edge.features.rotate_covariances`), tangent vectors
         at ``state``'s reference; the same ends as :meth:`sequences`."""
         if self.info["features"] != "cmts":
-            raise UserError(f"--augment rotate needs covariance features; {self.kind} uses "
-                            "time-domain features: train a trr or mlp-cmts model")
+            raise augment_refusal(self.kind)
         ends, covs = band_covariances(self.spec, state, emg)
         f = covariances_to_features(rotate_covariances(covs, shift), state)
         ends, x = make_sequences(self.spec, ends, f)
@@ -239,12 +310,13 @@ def labelled_sequences(maker, parts, training=False):
         ends, x = maker.sequences(emg, maker.training_state(i) if training else None)
         ok = valid_targets(ang, ends, bad)
         left_out += int((~ok).sum())
-        xs.append(x[ok])
+        # no copy when every target is valid: raw-EMG sequences are large (module docstring)
+        xs.append(x if ok.all() else x[ok])
         ys.append(ang[:, ends[ok]].T)
         which.append(np.full(int(ok.sum()), i))
         kept.append(ends[ok])
-    return Sequences(np.concatenate(xs), np.concatenate(ys), np.concatenate(which),
-                     np.concatenate(kept), left_out)
+    return Sequences(xs[0] if len(xs) == 1 else np.concatenate(xs), np.concatenate(ys),
+                     np.concatenate(which), np.concatenate(kept), left_out)
 
 
 def rotated_training_sequences(maker, parts, seqs, shifts=ROTATION_SHIFTS):
@@ -322,6 +394,8 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None):
     TrainingInterrupted
         On Ctrl-C after at least one finished epoch, with the best weights so far restored
         in ``net`` (a Ctrl-C during the first epoch is a plain KeyboardInterrupt).
+    UserError
+        An epoch's train loss is NaN or infinite (training diverged).
     """
     gen = torch.Generator().manual_seed(cfg.seed)
     xt, yt = torch.from_numpy(x_tr), torch.from_numpy(y_tr.astype(np.float32))
@@ -348,6 +422,12 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None):
                 opt.step()
                 total += loss.item() * len(b)
             train_loss = total / len(xt)
+            if not math.isfinite(train_loss):
+                # NaN weights never recover and would be "restored" as the best ones
+                raise UserError(
+                    f"training diverged: the train loss of epoch {epoch} is {train_loss} "
+                    "(NaN or infinite); check the recordings for huge angle or EMG values "
+                    "outside BAD_* spans, or train with a lower learning rate")
             net.eval()
             with torch.no_grad():
                 val_loss = sum(loss_fn(net(xv[i : i + 2048]), yv[i : i + 2048]).item()
@@ -402,6 +482,14 @@ class Trained:
 
     def predict(self, emg):
         """Angles (degrees) of a recording: ``(ends, angles (n, n_joints))``."""
+        if self.maker.info["features"] in RAW_INPUTS:
+            # windows built batch by batch: all of a recording's would hold every sample 12x
+            z, ends = self.maker.raw_signal(emg)
+            context = self.maker.spec.context
+            parts = [self.predict_sequences(raw_windows(z, ends[i : i + PREDICT_BATCH], context))
+                     for i in range(0, len(ends), PREDICT_BATCH)]
+            return ends, (np.concatenate(parts) if parts else
+                          np.zeros((0, len(self.y_mean)), np.float32))
         ends, x = self.maker.sequences(emg)
         return ends, self.predict_sequences(x)
 
@@ -409,14 +497,20 @@ class Trained:
         self.net.eval()
         out = []
         with torch.no_grad():
-            for i in range(0, len(x), 2048):
-                out.append(self.net(torch.from_numpy(x[i : i + 2048])).numpy())
+            for i in range(0, len(x), PREDICT_BATCH):
+                out.append(self.net(torch.from_numpy(x[i : i + PREDICT_BATCH])).numpy())
         y = np.concatenate(out) if out else np.zeros((0, len(self.y_mean)), np.float32)
         return y * self.y_std + self.y_mean
 
 
-def build_net(kind, n_features, n_joints):
+def build_net(kind, n_features, n_joints, seq_len=None, fs=500.0):
+    """The network of ``kind``; the raw-EMG kinds' also depend on ``seq_len`` (the context in
+    samples) and the sampling rate ``fs``."""
     arch = MODEL_KINDS[kind]["arch"]
+    if arch == "crnn":
+        return nets.CRNNNet(n_features, n_joints, seq_len=seq_len)
+    if arch == "vemg2pose":
+        return nets.VEMG2PoseNet(n_features, n_joints, seq_len=seq_len, fs=fs)
     return nets.TRRNet(n_features, n_joints) if arch == "trr" else nets.MLPNet(n_features,
                                                                                n_joints)
 
@@ -485,11 +579,10 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     seed_everything(cfg.seed)
     n_ch, joint_names = recording_shape(list(train_parts) + list(val_parts or []), fs,
                                         joint_names)
-    maker = FeatureMaker(kind, zscore, recentre, fs, n_ch).fit(
-        [split_part(p)[0] for p in train_parts], groups)
+    maker = FeatureMaker(kind, zscore, recentre, fs, n_ch)
     if augment == "rotate" and maker.info["features"] != "cmts":
-        raise UserError(f"--augment rotate needs covariance features; {kind} uses "
-                        "time-domain features: train a trr or mlp-cmts model")
+        raise augment_refusal(kind)
+    maker.fit([split_part(p)[0] for p in train_parts], groups)
     seqs = labelled_sequences(maker, train_parts, training=True)
     x_all, y_all = seqs.x, seqs.y
     spec = maker.spec
@@ -524,16 +617,16 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
         y_tr = np.concatenate([y_tr] * (1 + len(rotated)))
     y_mean = y_tr.mean(axis=0)
     y_std = np.where(y_tr.std(axis=0) < 1e-6, 1.0, y_tr.std(axis=0))
-    net = build_net(kind, x_all.shape[-1], y_all.shape[1])
+    net = build_net(kind, x_all.shape[-1], y_all.shape[1], seq_len=x_all.shape[1], fs=spec.fs)
     if MODEL_KINDS[kind]["arch"] == "mlp":
         last = x_tr[:, -1]
         net.inputs.mean.copy_(torch.from_numpy(last.mean(0)))
         net.inputs.std.copy_(torch.from_numpy(np.maximum(last.std(0), 1e-6)))
-    batch = cfg.batch or (256 if MODEL_KINDS[kind]["arch"] == "trr" else 512)
+    batch, lr = training_settings(kind, cfg)
 
     def trained(history):
         history.update(n_train=len(x_tr), n_val=len(x_val), n_bad=seqs.n_left_out,
-                       recentre=maker.recentre, augment=augment)
+                       recentre=maker.recentre, augment=augment, batch=batch, initial_lr=lr)
         return Trained(kind, net, maker, y_mean.astype(np.float32), y_std.astype(np.float32),
                        history, x_val, y_val.astype(np.float32),
                        lower=np.floor(y_all.min(axis=0) - LIMIT_MARGIN_DEG),
@@ -542,7 +635,7 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
 
     try:
         history = fit_network(net, x_tr, (y_tr - y_mean) / y_std, x_val,
-                              (y_val - y_mean) / y_std, cfg, batch, progress)
+                              (y_val - y_mean) / y_std, replace(cfg, lr=lr), batch, progress)
     except TrainingInterrupted as exc:
         exc.trained = trained(exc.history)
         raise
@@ -589,6 +682,7 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
         "features": maker.spec.to_dict(),
         "fitted": maker.state.to_dict() if maker.state is not None else None,
         "zscore": maker.zscore,
+        **({"raw_input": raw_input_dict(maker)} if maker.raw_scale is not None else {}),
         "y_mean": trained.y_mean.tolist(),
         "y_std": trained.y_std.tolist(),
         "joints": {"names": list(trained.joint_names), "units": "degrees",
@@ -605,6 +699,8 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
             "recentre": bool(trained.history.get("recentre", False)),
             "augment": trained.history.get("augment"),
             "n_parameters": nets.n_parameters(trained.net),
+            "batch": trained.history.get("batch"),
+            "initial_lr": trained.history.get("initial_lr"),
             "interrupted": bool(trained.history.get("interrupted", False)),
             **(extra or {}),
         },
@@ -613,6 +709,15 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
     (out / RUN_FILE).write_text(json.dumps(run, indent=1) + "\n")
     np.savez(out / VALIDATION, x=trained.x_val, y=trained.y_val_deg)
     return out
+
+
+def raw_input_dict(maker):
+    """What a raw-EMG run stores of its input (:mod:`edge.rawemg`): which signal, its fitted
+    z-score and the envelope filter."""
+    kind = maker.info["features"]
+    return {"input": kind, "scale": maker.raw_scale.tolist(), "context": maker.spec.context,
+            "envelope": ({"cutoff_hz": ENVELOPE_HZ, "order": ENVELOPE_ORDER}
+                         if kind == "envelope" else None)}
 
 
 def load_run(run_dir):

@@ -14,15 +14,17 @@ import pytest
 from scipy import linalg, signal
 
 from benchmarks.authors_loop import BUFFER, AuthorsLoop, AuthorsTDFLoop, vectorised_step
-from benchmarks.models import StreamingTDFPath
+from benchmarks.models import StreamingRawPath, StreamingTDFPath
 from benchmarks.report import NO_SENSOR, speedups, temperature_figure
 from edge.bundle import load_bundle
 from edge.features import FeatureSpec, StreamingFeatures, fit_state
+from edge.rawemg import fit_raw_scale, raw_sequences
 from edge.synthetic import synthetic_recording
 from edge.tdf import fit_tdf_scale, tdf_features
 
 ROOT = Path(__file__).resolve().parents[2]
 MODELS = ("trr", "trr-simplified", "mlp-tdf")
+BASELINES = ("crnn-raw", "crnn-envelope", "vemg2pose")  # no authors' loop
 SUMMARY_KEYS = ("mean", "std", "p50", "p99")
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -114,6 +116,29 @@ def test_report_and_files(smoke):
     assert "[trr] per sample" in r.stderr and "[mlp-tdf] sustained" in r.stderr
 
 
+def test_raw_emg_rows(tiny_bundle, tmp_path):
+    out = tmp_path / "out"
+    r = bench("--bundle", str(tiny_bundle / "bundle"), "--out", str(out), "--samples", "6",
+              "--duration", "0.2", "--no-daemon", "--models", ",".join(BASELINES))
+    assert r.returncode == 0, r.stderr
+    res = json.loads((out / "results.json").read_text())
+    assert list(res["models"]) == list(BASELINES)
+    assert not res["authors_loop"] and not res["speedup"]  # their rows have no authors' column
+    for name in BASELINES:
+        row = res["models"][name]
+        assert row["weights"] == "random" and row["n_features"] == 8
+        check_summary(row["feature_ms"])
+        check_summary(row["inference_ms"])
+        assert row["inference_ms"]["n"] == 6
+        assert res["sustained"][name]["max"]["predictions"] > 0
+        assert any(n.startswith(f"{name}: no authors' loop column") for n in res["notes"])
+    assert res["models"]["crnn-raw"]["n_parameters"] < 1e6 < res["models"]["vemg2pose"][
+        "n_parameters"]
+    assert res["models"]["crnn-envelope"]["features"] == "envelope"
+    report = (out / "report.md").read_text()
+    assert "919 ± 42.0 ms" in report  # the paper's vemg2pose row on the Pi 5
+
+
 def test_missing_bundle_is_one_line(tmp_path):
     r = bench("--bundle", str(tmp_path / "nope"), "--out", str(tmp_path / "out"))
     assert r.returncode == 1
@@ -125,6 +150,14 @@ def test_unknown_model_names_the_known_ones(tmp_path):
     r = bench("--bundle", str(tmp_path), "--out", str(tmp_path / "o"), "--models", "trr,cnn")
     assert r.returncode == 2
     assert "cnn" in r.stderr and "trr-simplified" in r.stderr and "Traceback" not in r.stderr
+    assert all(name in r.stderr for name in BASELINES)
+
+
+def test_every_row_is_benchmarked_by_default():
+    from benchmarks.pi5 import build_parser
+
+    args = build_parser().parse_args(["--bundle", "b", "--out", "o"])
+    assert args.models == [*MODELS, *BASELINES]
 
 
 BLOCKER = """
@@ -252,7 +285,25 @@ def test_authors_tdf_step_and_our_streaming_tdf(emg):
 class _Recorder:
     def predict_one(self, seq):
         self.last = seq.copy()
+        self.seen = [*getattr(self, "seen", []), self.last]
         return seq[-1]
+
+
+@pytest.mark.parametrize("kind", ["raw", "envelope"])
+def test_streaming_raw_path_equals_the_batch_form(emg, kind):
+    spec = FeatureSpec.design("paper")
+    scale = fit_raw_scale(spec, [emg], kind)
+    model = _Recorder()
+    path = StreamingRawPath(spec, scale, model, kind)
+    # chunks of any size, one longer than the ring (twice the context)
+    rng = np.random.default_rng(3)
+    sizes = [*rng.integers(1, 120, 40), 1500, *rng.integers(1, 400, 20)]
+    bounds = np.cumsum([0, *sizes])
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        path.push(emg[:, a:b])
+    ends, want = raw_sequences(spec, scale, emg[:, : bounds[-1]], kind)
+    assert path.n_predictions == len(ends) == len(model.seen)
+    np.testing.assert_allclose(np.array(model.seen), want, atol=1e-5)
 
 
 # --------------------------------------------------------------------------- report parts
