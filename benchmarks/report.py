@@ -19,7 +19,8 @@ PAPER_PI5 = {
     "vemg2pose": {"feature_ms": None, "inference_ms": {"mean": 919.0, "std": 42.0}},
 }
 TITLES = {"trr": "TRR (3 bands)", "trr-simplified": "TRR simplified (1 band)",
-          "mlp-tdf": "MLP on TDF", "vemg2pose": "vemg2pose"}
+          "mlp-tdf": "MLP on TDF", "crnn-raw": "CRNN on raw EMG",
+          "crnn-envelope": "CRNN on the envelope", "vemg2pose": "vemg2pose-style"}
 NO_SENSOR = "no CPU temperature sensor on this machine: no temperature curve is drawn"
 
 

@@ -66,6 +66,7 @@ from edge.features import (
     make_sequences,
     rotate_covariances,
 )
+from edge.joints import convention_of, physical_limits
 from edge.rawemg import ENVELOPE_HZ, ENVELOPE_ORDER, fit_raw_scale, raw_windows, sequence_ends
 from edge.rawemg import INPUTS as RAW_INPUTS
 from edge.rawemg import standardised as raw_standardised
@@ -629,8 +630,9 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
                        recentre=maker.recentre, augment=augment, batch=batch, initial_lr=lr)
         return Trained(kind, net, maker, y_mean.astype(np.float32), y_std.astype(np.float32),
                        history, x_val, y_val.astype(np.float32),
-                       lower=np.floor(y_all.min(axis=0) - LIMIT_MARGIN_DEG),
-                       upper=np.ceil(y_all.max(axis=0) + LIMIT_MARGIN_DEG),
+                       *physical_limits(np.floor(y_all.min(axis=0) - LIMIT_MARGIN_DEG),
+                                        np.ceil(y_all.max(axis=0) + LIMIT_MARGIN_DEG),
+                                        convention_of(joint_names)),
                        joint_names=joint_names)
 
     try:
@@ -686,6 +688,7 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
         "y_mean": trained.y_mean.tolist(),
         "y_std": trained.y_std.tolist(),
         "joints": {"names": list(trained.joint_names), "units": "degrees",
+                   "convention": convention_of(trained.joint_names),
                    "lower": trained.lower.tolist(), "upper": trained.upper.tolist()},
         "training": {
             "subjects": list(subjects),

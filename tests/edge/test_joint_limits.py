@@ -68,3 +68,13 @@ def test_physical_limits():
     assert (lo[0], hi[0]) == (-40.0, 200.0)
     assert CONVENTIONS["interior"] == (0.0, 180.0)
     assert len(JOINT_NAMES) == 15 and len(EMG2POSE_JOINT_NAMES) == 20
+
+
+def test_a_trained_bundle_declares_interior_and_stays_inside(tiny_bundle):
+    import json
+
+    joints = json.loads((tiny_bundle / "bundle" / "pipeline.json").read_text())["joints"]
+    assert joints["convention"] == "interior"
+    assert min(joints["lower"]) >= 0.0 and max(joints["upper"]) <= 180.0
+    run = json.loads((tiny_bundle / "run" / "run.json").read_text())["joints"]
+    assert run["convention"] == "interior" and max(run["upper"]) <= 180.0
