@@ -155,20 +155,50 @@ def cmd_predict(args):
         print(f"plot of {', '.join(joints)} written to {plot}")
 
 
+def _print_summary(summary):
+    for kind, s in summary.items():
+        covered, total = s["subjects"]
+        if not covered:
+            print(f"{kind:16s} missing (no subject has all its tasks done)")
+            continue
+        print(f"{kind:16s} MAE {s['mae'][0]:6.2f} ± {s['mae'][1]:.2f} deg   "
+              f"NMSE {s['nmse'][0]:.3f} ± {s['nmse'][1]:.3f}"
+              f"{f'   ({covered} of {total} subjects)' if covered < total else ''}")
+
+
 def cmd_evaluate(args):
-    from export.evaluate import evaluate
+    from export.evaluate import EvaluationIncomplete, evaluate
     from export.train import TrainConfig
 
-    kinds = _subjects(args.models)
-    summary = evaluate(args.data, args.protocol, kinds, args.out, folds=args.folds,
-                       subjects=_subjects(args.subjects),
-                       cfg=TrainConfig(epochs=args.epochs, seed=args.seed), progress=print,
-                       overwrite=args.force, recentre=args.recentre == "on",
-                       adapt_s=args.adapt)
-    for kind, s in summary.items():
-        print(f"{kind:16s} MAE {s['mae'][0]:6.2f} ± {s['mae'][1]:.2f} deg   "
-              f"NMSE {s['nmse'][0]:.3f} ± {s['nmse'][1]:.3f}")
+    kinds = _subjects(args.models) or []
+    try:
+        summary = evaluate(args.data, args.protocol, kinds, args.out, folds=args.folds,
+                           subjects=_subjects(args.subjects),
+                           cfg=TrainConfig(epochs=args.epochs, seed=args.seed),
+                           progress=print, overwrite=args.force,
+                           recentre=args.recentre == "on", adapt_s=args.adapt,
+                           users=args.users, backend=args.backend, workers=args.workers,
+                           address=args.address)
+    except EvaluationIncomplete as exc:
+        _print_summary(exc.summary)
+        print(f"report (incomplete) in {args.out}/report.md")
+        raise
+    _print_summary(summary)
     print(f"report in {args.out}/report.md")
+
+
+def _list_models_in_help(parser, action):
+    """Fill ``action``'s help with the model kinds when the help is shown: export.train
+    imports torch (seconds), which every other use of the parser should not pay."""
+    plain = parser.format_help
+
+    def format_help():
+        from export.train import MODEL_KINDS
+
+        action.help = f"comma-separated, of {', '.join(MODEL_KINDS)}"
+        return plain()
+
+    parser.format_help = format_help
 
 
 def cmd_demo(args):
@@ -277,8 +307,8 @@ def cmd_session(args):
     return outcome.exit_code
 
 
-def _add_training_data_args(p):
-    p.add_argument("--data", required=True, help="directory of .fif recordings")
+def _add_training_data_args(p, data_help="directory of .fif recordings"):
+    p.add_argument("--data", required=True, help=data_help)
     p.add_argument("--subjects", help="comma-separated recording names, e.g. "
                    "Subject_01,Subject_02 (default: all in --data)")
     p.add_argument("--epochs", type=positive_int, default=200, help="maximum epochs")
@@ -393,22 +423,42 @@ def build_parser():
     e = add_command(sub, "evaluate", help="the paper's evaluation protocols",
                     description="Intra-subject contiguous folds or leave-one-subject-out; "
                     "NMSE and absolute error, overall and per joint; writes results.csv, "
-                    "report.md and per_joint.png. Ctrl-C keeps the finished folds in "
-                    "partial_results.csv (exit 130).")
-    _add_training_data_args(e)
+                    "report.md and per_joint.png. The work is a list of tasks (one per "
+                    "recording, fold and model) run in this process, a local process pool or "
+                    "on Ray, each stored in OUT/tasks/ as it finishes: the same command run "
+                    "again (after Ctrl-C, a killed run or failed tasks) reuses them. Ctrl-C "
+                    "keeps the finished tasks, with their metrics in partial_results.csv (exit "
+                    "130); failed tasks leave their cells missing in the report (exit 1). See "
+                    "docs/evaluation/cluster.md.")
+    _add_training_data_args(e, "directory of recordings: EMG-FK .fif or emg2pose .hdf5")
+    e.add_argument("--users", type=positive_int, metavar="N",
+                   help="emg2pose: the first N users (sorted), one session each (the one with "
+                   "the most samples), composed into one recording per user: the first halves "
+                   "of its files, then the second halves (default: every file on its own)")
     e.add_argument("--protocol", choices=["intra", "loso"], required=True,
                    help="intra-subject folds or leave-one-subject-out")
     e.add_argument("--folds", type=int_at_least(2), default=10,
                    help="contiguous folds per recording (intra)")
-    e.add_argument("--models", default="trr,trr-simplified,mlp-tdf,mlp-cmts",
-                   help="comma-separated, of trr, trr-simplified, mlp-tdf, mlp-cmts")
+    models = e.add_argument("--models", default="trr,trr-simplified,mlp-tdf,mlp-cmts",
+                            help="comma-separated model kinds")
+    _list_models_in_help(e, models)
     e.add_argument("--out", required=True, help="report directory")
     _add_recentre(e)
     e.add_argument("--adapt", type=positive_float, metavar="SECONDS",
                    help="also the cross-session rows: train on each recording, run the "
                    "bundle on its re-donned session Subject_XX_donned.fif as the device "
                    "does, without and with adaptation on its first SECONDS (default: none)")
-    add_force(e, "existing report files in --out")
+    e.add_argument("--backend", choices=["local", "ray"], default="local",
+                   help="where the tasks run: local processes, or Ray (a local instance, or "
+                   "a cluster with --address; needs the cluster extra)")
+    e.add_argument("--workers", type=positive_int, metavar="N",
+                   help="local: worker processes (1: in this process); ray without "
+                   "--address: CPUs of the local instance (default: the CPU count, at most "
+                   "one per task)")
+    e.add_argument("--address", metavar="ADDR",
+                   help="ray: join the running cluster at ADDR (auto, or HOST:PORT of the "
+                   "head node) instead of starting a local instance (default: none)")
+    add_force(e, "existing report files in --out (its stored tasks are reused)")
     e.set_defaults(func=cmd_evaluate)
 
     d = add_command(sub, "demo", help="make a demo bundle (once) and run the daemon on it",

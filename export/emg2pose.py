@@ -13,9 +13,26 @@ with a fixed second mixing of them to make 16, maps the 15 flexion angles onto t
 joints and adds small slow abduction angles for the 5 ``*_AA`` joints, and sets a few spans of
 samples to all-zero angles (the dataset's mark of an IK failure, read back as ``BAD_ik``).
 h5py is needed: ``pip install 'trr-edge[emg2pose]'``.
+
+Selecting users and composing a session (``trr-export evaluate --users N``), as the paper
+does with emg2pose ("the first large session of each of the first 30 subjects; for each
+session, the first halves of all recordings, followed by the second halves"):
+
+- :func:`index_files` reads each file's attributes and sample count (not its samples);
+- :func:`select_sessions` takes the first N users in sorted order of their ``user`` attribute
+  and, per user, ONE session: the one with the most samples over its files (the paper's
+  "first large session"; a tie goes to the first in sorted session order);
+- :func:`compose_session` makes that session ONE recording: the first halves (samples
+  ``[0, T // 2)``) of all its files, sorted by stage, then side, then file name, followed by
+  their second halves (``[T // 2, T)``) in the same order.  At every join the labels of the
+  first ``context`` samples after it are annotated ``BAD_join`` (a scored or trained sequence
+  spans ``context`` samples, so none mixes two exercises); the files' own ``BAD_*`` spans
+  (``BAD_ik``) move with their samples.  The result depends only on the file list and
+  ``context``: an evaluation task re-creates it from them.
 """
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +40,17 @@ import numpy as np
 from edge.errors import UserError
 from edge.joints import JOINT_NAMES
 from edge.recordings import (
+    BAD_PREFIX,
     EMG2POSE_DATASET,
     EMG2POSE_GROUP,
     EMG2POSE_JOINT_NAMES,
+    Recording,
     _import_h5py,
+    _runs,
+    _text,
+    bad_mask,
+    is_hdf5,
+    read_recording,
 )
 from edge.synthetic import synthetic_recording
 
@@ -127,3 +151,196 @@ def synthetic_emg2pose(path, seed=0, seconds=3.0, fs=2000.0, ik_fail=((100, 140)
     return write_emg2pose(path, emg, angles, fs, user=f"synthetic{seed:02d}",
                           session="synthetic_session", stage="synthetic_stage", side="right",
                           t0=1.7e9, overwrite=overwrite)
+
+
+# --------------------------------------------------------------------------- selection
+
+JOIN_ANNOTATION = "BAD_join"
+COMPOSE_RULE = "emg2pose-session-halves"
+"""The name of :func:`compose_session`'s rule (evaluation tasks and their keys carry it)."""
+
+
+@dataclass(frozen=True)
+class Emg2poseFile:
+    """What :func:`index_files` reads of one emg2pose file (attributes and sizes only)."""
+
+    path: Path
+    user: str
+    session: str
+    stage: str
+    side: str
+    n_samples: int
+    fs: float
+    n_channels: int
+
+
+def index_files(paths):
+    """The user, session, stage, side and sample count of each emg2pose file in ``paths``.
+
+    Files without the HDF5 signature (FIF recordings beside them) are left out; the samples
+    are not read.
+
+    Returns
+    -------
+    list of Emg2poseFile
+
+    Raises
+    ------
+    UserError
+        An HDF5 file h5py cannot open, without the emg2pose dataset, or without a ``user`` or
+        ``session`` attribute (the selection needs them).
+    """
+    h5py = _import_h5py()
+    out = []
+    for path in map(Path, paths):
+        if not is_hdf5(path):
+            continue
+        try:
+            with h5py.File(path, "r") as f:
+                group = f.get(EMG2POSE_GROUP)
+                ds = group.get(EMG2POSE_DATASET) if isinstance(group, h5py.Group) else None
+                if not isinstance(ds, h5py.Dataset):
+                    raise UserError(f"{path} is an HDF5 file but not an emg2pose recording (no "
+                                    f"'{EMG2POSE_GROUP}/{EMG2POSE_DATASET}'); move it out of "
+                                    "the data directory")
+                attrs = {k: _text(v) for k, v in group.attrs.items()}
+                attrs.update({k: _text(v) for k, v in ds.attrs.items()})  # as the reader
+                n = int(ds.shape[0]) if ds.shape else 0
+                fs = attrs.get("sample_rate")
+                if fs is None and n > 1:  # as the reader: the clock says the rate
+                    t = ds[:2]["time"]
+                    fs = 1.0 / float(t[1] - t[0])
+                n_ch = ds.dtype["emg"].shape[0] if "emg" in (ds.dtype.names or ()) else 0
+        except OSError as exc:
+            raise UserError(f"{path} is an HDF5 file h5py cannot open ({exc}); check that the "
+                            "file is complete or write it again") from exc
+        try:
+            fs = float(fs)
+        except (TypeError, ValueError):
+            fs = float("nan")
+        if not (np.isfinite(fs) and fs > 0):
+            raise UserError(f"{path}: no usable sampling rate (attribute sample_rate = "
+                            f"{attrs.get('sample_rate')!r}); set sample_rate (Hz) on the "
+                            f"'{EMG2POSE_GROUP}' group")
+        missing = [k for k in ("user", "session") if k not in attrs]
+        if missing:
+            raise UserError(f"{path} has no {' or '.join(missing)} attribute, which --users "
+                            "selects by; set it on the 'emg2pose' group, or name recordings "
+                            "with --subjects instead")
+        out.append(Emg2poseFile(path, str(attrs["user"]), str(attrs["session"]),
+                                str(attrs.get("stage", "")), str(attrs.get("side", "")), n,
+                                fs, int(n_ch)))
+    return out
+
+
+def _piece_order(f):
+    return (f.stage, f.side, f.path.name)
+
+
+def select_sessions(files, n_users):
+    """The first ``n_users`` users (sorted by their ``user`` attribute), one session each.
+
+    Parameters
+    ----------
+    files : list of Emg2poseFile
+    n_users : int
+
+    Returns
+    -------
+    list of (user, session, list of Path)
+        In user order; each session's files sorted by stage, then side, then file name (the
+        order :func:`compose_session` concatenates them in).
+
+    Raises
+    ------
+    UserError
+        No emg2pose file, or fewer users than ``n_users`` (the message says how many).
+    """
+    users = sorted({f.user for f in files})
+    if not users:
+        raise UserError("--users selects emg2pose users, but the data directory holds no "
+                        "emg2pose (.hdf5) file; for EMG-FK .fif recordings name them with "
+                        "--subjects")
+    if n_users > len(users):
+        raise UserError(f"--users {n_users}: the data directory has {len(users)} emg2pose "
+                        f"user(s) ({', '.join(users[:6])}{' ...' if len(users) > 6 else ''}); "
+                        f"use --users {len(users)} or fewer")
+    chosen = []
+    for user in users[:n_users]:
+        sizes = {}
+        for f in files:
+            if f.user == user:
+                sizes[f.session] = sizes.get(f.session, 0) + f.n_samples
+        # the most samples; a tie goes to the first session in sorted order
+        session = min(sizes, key=lambda s: (-sizes[s], s))
+        picked = sorted((f for f in files if f.user == user and f.session == session),
+                        key=_piece_order)
+        chosen.append((user, session, [f.path for f in picked]))
+    return chosen
+
+
+def _bad_runs(rec):
+    """``(start, stop, description)`` sample runs of each ``BAD_*`` description of ``rec``,
+    bounds as :func:`edge.recordings.bad_mask` reads them."""
+    out = []
+    for desc in sorted({str(d) for _, _, d in rec.annotations if str(d).startswith(BAD_PREFIX)}):
+        mask = bad_mask([a for a in rec.annotations if str(a[2]) == desc], rec.n_times, rec.fs)
+        out += [(a, b, desc) for a, b in _runs(mask)]
+    return out
+
+
+def compose_session(paths, context, name=None):
+    """One recording of a session's files: first halves, then second halves (module
+    docstring), with ``BAD_join`` over the first ``context`` samples after every join.
+
+    Parameters
+    ----------
+    paths : list of str or Path
+        The session's files in concatenation order (as :func:`select_sessions` gives them).
+    context : int
+        Samples a sequence spans (the feature windows' context at the files' rate).
+    name : str, optional
+        The recording's name (default: the files' ``user`` attribute).
+
+    Returns
+    -------
+    Recording
+        ``meta`` holds ``user``, ``session``, ``files`` (names) and ``rule``.
+
+    Raises
+    ------
+    UserError
+        No file, or files that differ in rate, channel count or joints.
+    """
+    recs = [read_recording(p) for p in paths]
+    if not recs:
+        raise UserError("compose_session: no file to compose; give the session's files")
+    shapes = {(r.fs, r.emg.shape[0], tuple(r.joint_names)) for r in recs}
+    if len(shapes) != 1:
+        listed = ", ".join(f"{r.name}: {r.fs:g} Hz, {r.emg.shape[0]} ch" for r in recs)
+        raise UserError(f"the files of one emg2pose session differ in rate, channels or joints "
+                        f"({listed}); a session is composed of files of one recording set-up")
+    fs = recs[0].fs
+    halves = [(r, 0, r.n_times // 2) for r in recs] + [(r, r.n_times // 2, r.n_times)
+                                                        for r in recs]
+    halves = [(r, a, b) for r, a, b in halves if b > a]
+    annotations, emg, angles, offset = [], [], [], 0
+    for i, (r, a, b) in enumerate(halves):
+        if i:  # a join: the sequences ending in the next `context` samples span two pieces
+            annotations.append((offset / fs, context / fs, JOIN_ANNOTATION))
+        for start, stop, desc in _bad_runs(r):
+            lo, hi = max(start, a), min(stop, b)
+            if hi > lo:
+                annotations.append(((offset + lo - a) / fs, (hi - lo) / fs, desc))
+        emg.append(r.emg[:, a:b])
+        angles.append(r.angles[:, a:b])
+        offset += b - a
+    meta = dict(recs[0].meta)
+    meta.update(files=[Path(p).name for p in paths], rule=COMPOSE_RULE)
+    meta.pop("start_time", None)
+    meta.pop("stage", None)
+    meta.pop("side", None)
+    return Recording(emg=np.concatenate(emg, axis=1), angles=np.concatenate(angles, axis=1),
+                     fs=fs, joint_names=recs[0].joint_names, annotations=annotations,
+                     imu=None, imu_names=(), name=name or str(meta.get("user", "")),
+                     meta=meta)

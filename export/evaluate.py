@@ -1,10 +1,11 @@
-"""The paper's evaluation protocols on recordings: intra-subject folds and LOSO.
+"""The paper's evaluation protocols on recordings: intra-subject folds and LOSO, run as tasks.
 
 intra
     per recording, ``folds`` contiguous folds over its sequences without
     shuffling; each fold's model (and its feature state) is fitted on the rest
     of the recording, with the sequences that share signal with the test fold
-    left out; the test predictions of all folds are concatenated.
+    left out; fold k (0-based) trains with seed ``cfg.seed + k``; the test predictions of all
+    folds are concatenated.
 loso
     leave one subject out; one random other subject validates; EMG z-scored
     per subject (with re-centring, the default, each subject, the tested one included,
@@ -17,6 +18,23 @@ cross-session (``--adapt SECONDS``, with either protocol)
     (:func:`export.predict.predict_angles`), once without adaptation and once adapting on
     its first SECONDS; the rows are ``KIND``, ``KIND+adapt`` and ``mean`` under protocol
     ``cross-session``.  Only models a bundle can hold (covariance features) are run.
+
+Tasks and backends (:mod:`export.backends`): the evaluation is a list of tasks, one per
+(recording, fold, model kind), the mean predictor a cheap task kind of its own; they run in
+this process, in a local process pool or on Ray (``backend``), and every finished task is
+stored in ``OUT/tasks/`` at once.  The same evaluation run again reuses the stored tasks
+(after Ctrl-C or a killed run it resumes; after a finished one it only rewrites the report,
+which needs ``overwrite``).  A failed task leaves its (model, subject) cell ``missing`` (never
+an average over fewer folds), the others are reported, and :class:`EvaluationIncomplete` is
+raised after the report is written.
+
+emg2pose (``users=N``): the first N users of the data directory's emg2pose files, one
+session each, composed into one recording per user, first halves then second halves
+(:mod:`export.emg2pose`); ``BAD_join`` marks the first ``context`` samples after each join.
+
+All recordings of one evaluation share one joint set and one rate (the loso ones also one
+channel count), checked with every recording's labels and length before any training; the
+per-joint columns are the recordings' ``joint_names``.
 
 Re-centring (``--recentre on``, default; :mod:`export.train`): the two training parts
 around an intra fold are one recording and are re-centred together, so intra results do
@@ -34,24 +52,52 @@ the metrics are over valid targets only.  A recording without any valid label is
 """
 
 import csv
-import inspect
 import logging
 import tempfile
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
 from edge.errors import UserError
-from edge.synthetic import JOINT_NAMES
-from export.recordings import list_recordings, read_recording
+from edge.features import FeatureSpec
+from export.backends import (
+    ADAPTED,
+    MEAN_MODEL,
+    STORE_DIR,
+    RecordingRef,
+    Run,
+    Task,
+    TaskStore,
+    make_backend,
+    run_tasks,
+)
+from export.recordings import list_recordings
 from export.synth import donned_path, split_donned
-from export.train import MODEL_KINDS, FeatureMaker, TrainConfig, train_model, valid_targets
+from export.train import MODEL_KINDS, TrainConfig, train_model, valid_targets
 
 log = logging.getLogger(__name__)
-MEAN_MODEL = "mean"
 PARTIAL = "partial_results.csv"
-REPORT_FILES = ("results.csv", "report.md", "per_joint.png", PARTIAL)
+REPORT_FILES = ("results.csv", "report.md", "per_joint.png")
+"""What a finished evaluation writes; ``partial_results.csv`` and ``tasks/`` (the state of
+an unfinished one) do not block a rerun, which resumes."""
+CROSS = "cross-session"
+MISSING = "missing"
+
+
+class EvaluationIncomplete(UserError):
+    """Some tasks failed; the report was written with their cells ``missing``.
+
+    Attributes
+    ----------
+    summary : dict
+        As :func:`evaluate` returns it.
+    failed : list of (Task, TaskFailure)
+    """
+
+    def __init__(self, message, summary, failed):
+        super().__init__(message)
+        self.summary, self.failed = summary, failed
 
 
 def metrics(pred, y):
@@ -62,9 +108,13 @@ def metrics(pred, y):
     return {"nmse": nmse, "mae": np.abs(pred - y).mean(axis=0)}
 
 
+def _spec_at(fs, n_channels):
+    """TRR's feature windows (0.3 s every 0.1 s) and sequence at a rate: the protocols'."""
+    return FeatureSpec.design("paper", fs=fs, n_channels=n_channels)
+
+
 def _spec(rec):
-    """The feature windows of a recording (0.3 s every 0.1 s at its rate; TRR's sequence)."""
-    return FeatureMaker("trr", fs=rec.fs, n_channels=rec.emg.shape[0]).spec
+    return _spec_at(rec.fs, rec.emg.shape[0])
 
 
 def _fold_parts(emg, ang, bad, t_test, context):
@@ -100,18 +150,15 @@ def _mean_targets(spec, parts):
     return np.concatenate(ys)
 
 
-def intra_subject(rec, kinds, folds, cfg, progress=None, done=None, recentre=True):
-    """Concatenated test predictions of every fold for each model kind.
+def intra_blocks(rec, folds):
+    """``(spec, bad mask, test blocks)`` of the intra protocol on ``rec``: the valid sequence
+    ends split into ``folds`` contiguous blocks.
 
-    ``done``, a list, receives ``(fold, kind, y, pred)`` as each fold's model finishes (what
-    an interrupted evaluation keeps).
-
-    Returns
-    -------
-    y : ndarray, shape (n, n_joints)
-    preds : dict of kind -> ndarray, shape (n, n_joints)
+    Raises
+    ------
+    UserError
+        Fewer than 2 folds, no valid label, or a recording too short for ``folds``.
     """
-    say = progress or (lambda _m: None)
     spec = _spec(rec)
     if folds < 2:
         raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds (each "
@@ -125,37 +172,63 @@ def intra_subject(rec, kinds, folds, cfg, progress=None, done=None, recentre=Tru
         raise UserError(f"{rec.name} is {rec.n_times / rec.fs:.1f} s long{labelled}; {folds} "
                         f"folds need at least {need:.1f} s of labelled recording: use fewer "
                         "--folds or a longer recording")
-    preds = {k: [] for k in (*kinds, MEAN_MODEL)}
-    ys = []
-    for k, t_test in enumerate(np.array_split(t_all, folds)):
-        parts = _fold_parts(rec.emg, rec.angles, bad, t_test, spec.context)
-        y = rec.angles[:, t_test].T
-        ys.append(y)
-        train_y = _mean_targets(spec, parts)
-        preds[MEAN_MODEL].append(np.broadcast_to(train_y.mean(axis=0), y.shape))
-        for kind in kinds:
-            # the parts around the test fold are one recording: re-centred together
-            trained = train_model(kind, parts, replace(cfg, seed=cfg.seed + k),
-                                  recentre=recentre, groups=[rec.name] * len(parts),
-                                  fs=rec.fs, joint_names=rec.joint_names)
-            ends, p = trained.predict(rec.emg)
-            idx = np.searchsorted(ends, t_test)
-            assert np.array_equal(ends[idx], t_test)
-            preds[kind].append(p[idx])
-            if done is not None:
-                done.append((k + 1, kind, y, p[idx]))
-            say(f"{rec.name} fold {k + 1}/{folds} {kind}: best epoch "
-                f"{trained.history['best_epoch']}, fold MAE "
-                f"{np.abs(p[idx] - y).mean():.2f} deg")
-    return np.concatenate(ys), {k: np.concatenate(v) for k, v in preds.items()}
+    return spec, bad, np.array_split(t_all, folds)
 
 
-def leave_one_subject_out(recs, i, kinds, cfg, progress=None, done=None, recentre=True):
+def intra_fold(rec, kind, k, folds, cfg, recentre=True):
+    """Test targets and predictions of intra fold ``k`` (0-based) for one model kind.
+
+    ``kind`` :data:`MEAN_MODEL` is the training mean of each joint.  The model trains with
+    seed ``cfg.seed + k``.
+
+    Returns
+    -------
+    y, pred : ndarray, shape (n, n_joints)
+    """
+    spec, bad, blocks = intra_blocks(rec, folds)
+    t_test = blocks[k]
+    parts = _fold_parts(rec.emg, rec.angles, bad, t_test, spec.context)
+    y = rec.angles[:, t_test].T
+    if kind == MEAN_MODEL:
+        return y, np.broadcast_to(_mean_targets(spec, parts).mean(axis=0), y.shape)
+    # the parts around the test fold are one recording: re-centred together
+    trained = train_model(kind, parts, replace(cfg, seed=cfg.seed + k), recentre=recentre,
+                          groups=[rec.name] * len(parts), fs=rec.fs,
+                          joint_names=rec.joint_names)
+    ends, p = trained.predict(rec.emg)
+    idx = np.searchsorted(ends, t_test)
+    if not np.array_equal(ends[np.minimum(idx, len(ends) - 1)], t_test):
+        raise RuntimeError(f"{rec.name} fold {k + 1}: the model's sequences miss test targets")
+    return y, p[idx]
+
+
+def intra_subject(rec, kinds, folds, cfg, recentre=True):
+    """Concatenated test predictions of every fold for each model kind, in this process
+    (what the intra tasks of one recording give together).
+
+    Returns
+    -------
+    y : ndarray, shape (n, n_joints)
+    preds : dict of kind -> ndarray, shape (n, n_joints)
+        ``kinds`` and :data:`MEAN_MODEL`.
+    """
+    ys, preds = None, {}
+    for kind in (*kinds, MEAN_MODEL):
+        out = [intra_fold(rec, kind, k, folds, cfg, recentre) for k in range(folds)]
+        ys = np.concatenate([y for y, _ in out])
+        preds[kind] = np.concatenate([p for _, p in out])
+    return ys, preds
+
+
+def leave_one_subject_out(recs, i, kinds, cfg, recentre=True):
     """Predictions on subject ``i`` of models trained on the others (per-subject z-score).
 
-    ``done``, a list, receives ``(i + 1, kind, y, pred)`` as each model finishes.
+    Returns
+    -------
+    y : ndarray, shape (n, n_joints)
+    preds : dict of kind -> ndarray
+        :data:`MEAN_MODEL` and ``kinds``.
     """
-    say = progress or (lambda _m: None)
     rng = np.random.default_rng(cfg.seed + i)
     others = [j for j in range(len(recs)) if j != i]
     if len(others) < 2:
@@ -179,26 +252,7 @@ def leave_one_subject_out(recs, i, kinds, cfg, progress=None, done=None, recentr
                               joint_names=rec.joint_names)
         ends, p = trained.predict(rec.emg)
         preds[kind] = p[np.searchsorted(ends, t)]
-        if done is not None:
-            done.append((i + 1, kind, y, preds[kind]))
-        say(f"loso {rec.name} (validation {recs[val].name}) {kind}: MAE "
-            f"{np.abs(preds[kind] - y).mean():.2f} deg")
     return y, preds
-
-
-CROSS = "cross-session"
-ADAPTED = "+adapt"
-
-
-def _device_predict(bundle, rec, adapt_s):
-    """Angles of ``rec`` through the device path, adapting on its first ``adapt_s`` s."""
-    from export.predict import predict_angles
-
-    if adapt_s and "adapt_s" not in inspect.signature(predict_angles).parameters:
-        raise UserError("--adapt: this trr-export's predict has no adaptation yet; run the "
-                        "evaluation without --adapt")
-    return predict_angles(bundle, rec, adapt_s=adapt_s) if adapt_s else \
-        predict_angles(bundle, rec)
 
 
 def _bundled(trained, name, cfg, work):
@@ -211,7 +265,7 @@ def _bundled(trained, name, cfg, work):
     return load_bundle(write_bundle(run, Path(work) / f"{name}-bundle"))
 
 
-def cross_session(rec, donned, kinds, cfg, adapt_s, progress=None, recentre=True):
+def cross_session(rec, donned, kinds, cfg, adapt_s, recentre=True):
     """Scores of models trained on ``rec`` and run on its re-donned session ``donned``.
 
     Returns
@@ -221,7 +275,8 @@ def cross_session(rec, donned, kinds, cfg, adapt_s, progress=None, recentre=True
     preds : dict of str -> ndarray, shape (n, n_joints)
         ``KIND`` (no adaptation), ``KIND+adapt`` (adapting on ``adapt_s`` s) and ``mean``.
     """
-    say = progress or (lambda _m: None)
+    from export.predict import predict_angles
+
     spec = _spec(rec)
     bad = rec.require_labels(what="evaluation")
     t = _valid_ends(spec, donned, donned.require_labels(what="evaluation"))
@@ -237,16 +292,17 @@ def cross_session(rec, donned, kinds, cfg, adapt_s, progress=None, recentre=True
                                   joint_names=rec.joint_names)
             bundle = _bundled(trained, f"{rec.name}-{kind}", cfg, work)
             for name, seconds in ((kind, 0.0), (kind + ADAPTED, adapt_s)):
-                ends, p = _device_predict(bundle, donned, seconds)
+                ends, p = predict_angles(bundle, donned, adapt_s=seconds)
                 preds[name] = p[np.searchsorted(ends, t)]
-            say(f"{CROSS} {rec.name} -> {donned.name} {kind}: MAE "
-                f"{np.abs(preds[kind] - y).mean():.2f} deg, adapting on {adapt_s:g} s "
-                f"{np.abs(preds[kind + ADAPTED] - y).mean():.2f} deg")
     return y, preds
 
 
 def check_report_dir(out_dir, overwrite=False):
-    """Raise :class:`UserError` unless ``out_dir`` can take a report (call before the work)."""
+    """Raise :class:`UserError` unless ``out_dir`` can take a report (call before the work).
+
+    The files of a finished report need ``overwrite``; the task store and
+    ``partial_results.csv`` of an unfinished evaluation do not (the same evaluation resumes).
+    """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out {out_dir} is a file; a report is a directory: choose another "
@@ -259,89 +315,89 @@ def check_report_dir(out_dir, overwrite=False):
     clash = [n for n in REPORT_FILES if (out_dir / n).exists()]
     if clash and not overwrite:
         raise UserError(f"--out {out_dir} already holds {', '.join(clash)}; pass --force to "
-                        "overwrite or choose another --out")
+                        "overwrite (the finished tasks in its tasks/ are reused) or choose "
+                        "another --out")
     return out_dir
 
 
-def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=None,
-             progress=None, overwrite=False, recentre=True, adapt_s=None):
-    """Run a protocol and write ``results.csv``, ``report.md`` and ``per_joint.png``.
+# --------------------------------------------------------------------------- the recordings
 
-    ``adapt_s`` (seconds, > 0) adds the cross-session rows (module docstring); the summary
-    then also holds ``"cross-session KIND"`` and ``"cross-session KIND+adapt"``.
 
-    The output directory is checked before any training (existing report files need
-    ``overwrite``).  On Ctrl-C the finished folds (intra) or subjects (loso) are written to
-    ``partial_results.csv`` and a KeyboardInterrupt saying where is raised.
+def _emg2pose_refs(files, users):
+    """One composed recording per selected emg2pose user (:mod:`export.emg2pose`)."""
+    from export.emg2pose import COMPOSE_RULE, index_files, select_sessions
 
-    Returns
-    -------
-    summary : dict
-        ``summary[kind] = {"nmse": (mean, std), "mae": (mean, std)}`` over subjects.
-    """
-    out_dir = check_report_dir(out_dir, overwrite)
-    cfg = cfg or TrainConfig()
-    unknown = [k for k in kinds if k not in MODEL_KINDS]
-    if unknown:
-        raise UserError(f"unknown model(s) {', '.join(unknown)}; choose from "
-                        f"{', '.join(MODEL_KINDS)}")
-    if protocol not in ("intra", "loso"):
-        raise UserError(f"--protocol must be intra or loso, got {protocol!r}")
-    if protocol == "intra" and folds < 2:
-        raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds")
+    index = index_files(files)
+    if not index:
+        raise UserError("--users selects emg2pose users, but the data directory holds EMG-FK "
+                        ".fif recordings only: name those with --subjects")
+    if len(index) < len(files):
+        log.info("--users: %d file(s) that are not emg2pose recordings left out",
+                 len(files) - len(index))
+    by_path = {f.path: f for f in index}
+    refs = []
+    for user, session, paths in select_sessions(index, users):
+        first = by_path[paths[0]]
+        context = _spec_at(first.fs, first.n_channels).context
+        refs.append(RecordingRef.of(user, paths, COMPOSE_RULE, context))
+        log.info("--users: %s, session %s: %d file(s)", user, session, len(paths))
+    return refs
+
+
+def _refs(data_dir, subjects, users):
+    """The recordings to evaluate, as task references."""
+    if users is not None:
+        if subjects:
+            raise UserError("--users and --subjects both choose recordings: give one (--users "
+                            "for an emg2pose directory, --subjects for named files)")
+        if users < 1:
+            raise UserError(f"--users {users}: give at least 1")
+        return _emg2pose_refs(list_recordings(data_dir), users)
     files = split_donned(list_recordings(data_dir, subjects), subjects)
-    recs = [read_recording(f) for f in files]
-    for rec in recs:  # before any training: a recording without labels stops it all
-        rec.require_labels(what="evaluation")
-    pairs, cross_kinds = _cross_pairs(files, recs, kinds, adapt_s)
-    rows = []  # (kind, subject, metrics)
-    finished = []  # (subject, fold, kind, metrics) of every finished fold
-    try:
-        for i, rec in enumerate(recs):
-            done = []
-            try:
-                if protocol == "intra":
-                    y, preds = intra_subject(rec, kinds, folds, cfg, progress, done,
-                                             recentre)
-                else:
-                    y, preds = leave_one_subject_out(recs, i, kinds, cfg, progress, done,
-                                                     recentre)
-            finally:
-                finished += [(rec.name, k, kind, metrics(p, yk)) for k, kind, yk, p in done]
-            for kind, p in preds.items():
-                rows.append((kind, rec.name, metrics(p, y)))
-        cross_rows = []
-        for rec, donned in pairs:
-            y, preds = cross_session(rec, donned, cross_kinds, cfg, adapt_s, progress,
-                                     recentre)
-            cross_rows += [(kind, donned.name, metrics(p, y)) for kind, p in preds.items()]
-    except KeyboardInterrupt:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        path = out_dir / PARTIAL
-        _write_partial(path, finished, protocol)
-        unit = "fold" if protocol == "intra" else "subject"
-        raise KeyboardInterrupt(f"{len(finished)} finished {unit} result(s) kept in {path}"
-                                if finished else f"no {unit} had finished; nothing written "
-                                f"but the empty {path}") from None
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / PARTIAL).unlink(missing_ok=True)  # a stale one, replaced under overwrite
-    order = [*kinds, MEAN_MODEL]
-    summary = _summarise(rows, order)
-    _write_csv(out_dir / "results.csv", rows, protocol)
-    _write_markdown(out_dir / "report.md", summary, rows, order, protocol, folds, recs, cfg)
-    _plot(out_dir / "per_joint.png", rows, order, protocol)
-    if pairs:
-        cross_order = [n for k in cross_kinds for n in (k, k + ADAPTED)] + [MEAN_MODEL]
-        cross = _summarise(cross_rows, cross_order)
-        _write_csv(out_dir / "results.csv", cross_rows, CROSS, append=True)
-        _write_cross_markdown(out_dir / "report.md", cross, cross_rows, cross_order, adapt_s)
-        summary.update({f"{CROSS} {k}": v for k, v in cross.items()})
-    return summary
+    return [RecordingRef.of(f.stem, [f]) for f in files]
 
 
-def _cross_pairs(files, recs, kinds, adapt_s):
-    """``([(first session, donned session)], kinds a bundle can hold)`` for ``--adapt``;
-    checked before any training."""
+def _describe(refs, folds=None):
+    """Read every recording once, before any training, and check what the protocols need
+    (labels; with ``folds`` the intra folds' length).  Returns a light description of each:
+    the tasks read the recordings again themselves, so a large evaluation does not stay in
+    memory here."""
+    out = []
+    for ref in refs:
+        rec = ref.load()
+        bad = rec.require_labels(what="evaluation")
+        if folds is not None:
+            intra_blocks(rec, folds)
+        out.append({"name": rec.name, "fs": rec.fs, "channels": rec.emg.shape[0],
+                    "joints": tuple(rec.joint_names),
+                    "valid": len(_valid_ends(_spec(rec), rec, bad))})
+    return out
+
+
+def _check_shared(descs, protocol):
+    """One joint set and rate over all recordings (loso: one channel count too)."""
+    keys = ["joints", "fs"] + (["channels"] if protocol == "loso" else [])
+    for key in keys:
+        values = {d[key] for d in descs}
+        if len(values) > 1:
+            listed = ", ".join(f"{d['name']}: {_show(key, d[key])}" for d in descs)
+            raise UserError(f"the recordings differ in their {_WHAT[key]} ({listed}); one "
+                            "evaluation needs recordings of one set-up: choose them with "
+                            "--subjects (or evaluate each set in its own --out)")
+
+
+_WHAT = {"joints": "joints", "fs": "sampling rate", "channels": "EMG channel count"}
+
+
+def _show(key, value):
+    if key == "joints":
+        return f"{len(value)} joints {value[0]}..."
+    return f"{value:g} Hz" if key == "fs" else f"{value} ch"
+
+
+def _cross_pairs(refs, kinds, adapt_s):
+    """``([(first ref, donned ref)], kinds a bundle can hold)`` for ``--adapt``; checked
+    before any training."""
     if adapt_s is None:
         return [], []
     if not adapt_s > 0:
@@ -352,119 +408,299 @@ def _cross_pairs(files, recs, kinds, adapt_s):
         raise UserError("--adapt: none of --models can be frozen into a bundle (time-domain "
                         "features); add trr, trr-simplified or mlp-cmts")
     pairs = []
-    for f, rec in zip(files, recs, strict=True):
-        d = donned_path(f)
-        if d.is_file():
-            pairs.append((rec, read_recording(d)))
+    for ref in refs:
+        d = donned_path(ref.files[0]) if len(ref.files) == 1 else None
+        if d is not None and d.is_file():
+            pairs.append((ref, RecordingRef.of(d.stem, [d])))
         else:
-            log.warning("%s has no re-donned session %s: no cross-session row for it", f.name,
-                        d.name)
+            log.warning("%s has no re-donned session%s: no cross-session row for it",
+                        ref.name, f" {d.name}" if d is not None else "")
     if not pairs:
         raise UserError("--adapt needs re-donned sessions next to the recordings "
                         "(Subject_XX_donned.fif): make them with 'trr-export synth --donned' "
                         "or leave out --adapt")
-    for _, donned in pairs:
-        donned.require_labels(what="evaluation")
     return pairs, cross_kinds
+
+
+# --------------------------------------------------------------------------- tasks
+
+
+def build_tasks(protocol, refs, kinds, folds, cfg, recentre, pairs=(), cross_kinds=(),
+                adapt_s=None):
+    """The tasks of an evaluation in report order (module docstring of
+    :mod:`export.backends.tasks`)."""
+    config = asdict(cfg)
+    every = [*kinds, MEAN_MODEL]
+
+    def task(protocol, kind, recordings, test=0, fold=0, n=0, adapt=None):
+        return Task(protocol, kind, tuple(recordings), test, fold, n, config,
+                    bool(recentre), adapt)
+
+    tasks = []
+    if protocol == "intra":
+        tasks += [task("intra", kind, [ref], fold=k, n=folds)
+                  for ref in refs for k in range(1, folds + 1) for kind in every]
+    else:
+        tasks += [task("loso", kind, refs, test=i) for i in range(len(refs)) for kind in every]
+    tasks += [task(CROSS, kind, pair, test=1, adapt=float(adapt_s))
+              for pair in pairs for kind in [*cross_kinds, MEAN_MODEL]]
+    return tasks
+
+
+def _rows(tasks, run, protocol):
+    """``(name, subject, metrics or (failed, total))`` per model and subject, in task order.
+
+    A (model, subject) with any failed task has no metrics: never an average over fewer
+    folds.
+    """
+    groups = {}
+    for t in tasks:
+        if t.protocol == protocol:
+            groups.setdefault((t.subject, t.kind), []).append(t)
+    rows = []
+    for (subject, _), group in groups.items():
+        results = [run.results.get(t.key) for t in group]
+        failed = sum(r is None for r in results)
+        for name in group[0].outputs:
+            if failed:
+                rows.append((name, subject, (failed, len(group))))
+            else:
+                y = np.concatenate([r.y for r in results])
+                p = np.concatenate([r.preds[name] for r in results])
+                rows.append((name, subject, metrics(p, y)))
+    return rows
+
+
+def _order(rows):
+    order = []
+    for name, _, _ in rows:
+        if name not in order:
+            order.append(name)
+    return [n for n in order if n != MEAN_MODEL] + [MEAN_MODEL]
+
+
+# --------------------------------------------------------------------------- evaluate
+
+
+def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=None,
+             progress=None, overwrite=False, recentre=True, adapt_s=None, users=None,
+             backend="local", workers=None, address=None):
+    """Run a protocol and write ``results.csv``, ``report.md`` and ``per_joint.png``.
+
+    ``adapt_s`` (seconds, > 0) adds the cross-session rows (module docstring); the summary
+    then also holds ``"cross-session KIND"`` and ``"cross-session KIND+adapt"``.  ``users``
+    evaluates the first N emg2pose users (module docstring).  ``backend`` ``"local"``
+    (``workers`` processes; 1: this process) or ``"ray"`` (``address``: a running cluster;
+    none: a local instance of ``workers`` CPUs).
+
+    The output directory is checked before any training (existing report files need
+    ``overwrite``).  Finished tasks are stored in ``out_dir/tasks`` as they finish and
+    reused by the same evaluation run again.  On Ctrl-C the per-fold metrics of the finished
+    tasks are written to ``partial_results.csv`` and a KeyboardInterrupt saying so is raised.
+
+    Returns
+    -------
+    summary : dict
+        ``summary[kind] = {"nmse": (mean, std), "mae": (mean, std), "subjects": (covered,
+        total)}`` over the subjects with all their tasks done.
+
+    Raises
+    ------
+    EvaluationIncomplete
+        After writing the report, when tasks failed.
+    """
+    out_dir = check_report_dir(out_dir, overwrite)
+    cfg = cfg or TrainConfig()
+    unknown = [k for k in kinds if k not in MODEL_KINDS]
+    if unknown or not kinds:
+        raise UserError(f"--models: unknown model(s) {', '.join(unknown) or '(none given)'}; "
+                        f"choose from {', '.join(MODEL_KINDS)}")
+    if protocol not in ("intra", "loso"):
+        raise UserError(f"--protocol must be intra or loso, got {protocol!r}")
+    if protocol == "intra" and folds < 2:
+        raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds")
+    runner = make_backend(backend, workers, address)  # flags and Ray checked before the data
+    refs = _refs(data_dir, subjects, users)
+    if protocol == "loso" and len(refs) < 3:
+        raise UserError(f"loso needs at least 3 recordings (train, validation, test); "
+                        f"{data_dir} gives {len(refs)}")
+    pairs, cross_kinds = _cross_pairs(refs, kinds, adapt_s)
+    descs = _describe(refs, folds if protocol == "intra" else None)
+    donned = _describe([d for _, d in pairs])
+    _check_shared(descs + donned, protocol)
+    for d in descs + donned:
+        if not d["valid"]:
+            raise UserError(f"{d['name']}: no sequence has a valid target (every one ends in "
+                            "a BAD_* span or on a NaN angle), so it cannot be scored: leave "
+                            "it out with --subjects")
+    tasks = build_tasks(protocol, refs, kinds, folds, cfg, recentre, pairs, cross_kinds,
+                        adapt_s)
+    store = TaskStore(out_dir / STORE_DIR)
+    run = Run()
+    try:
+        run_tasks(tasks, store, runner, progress, run)
+    except KeyboardInterrupt:
+        path = out_dir / PARTIAL
+        _write_partial(path, tasks, run, descs[0]["joints"])
+        raise KeyboardInterrupt(
+            f"{len(run.results)} of {len(tasks)} task(s) finished and stored in "
+            f"{store.root} (their per-fold metrics in {path}); run the same command again to "
+            "resume") from None
+    (out_dir / PARTIAL).unlink(missing_ok=True)
+    joints = descs[0]["joints"]
+    rows = _rows(tasks, run, protocol)
+    order = _order(rows)
+    summary = _summarise(rows, order)
+    _write_csv(out_dir / "results.csv", rows, protocol, joints)
+    _write_markdown(out_dir / "report.md", summary, rows, order, protocol, folds, descs, cfg,
+                    joints)
+    _plot(out_dir / "per_joint.png", rows, order, protocol, joints)
+    if pairs:
+        cross_rows = _rows(tasks, run, CROSS)
+        cross_order = _order(cross_rows)
+        cross = _summarise(cross_rows, cross_order)
+        _write_csv(out_dir / "results.csv", cross_rows, CROSS, joints, append=True)
+        _write_cross_markdown(out_dir / "report.md", cross, cross_rows, cross_order, adapt_s)
+        summary.update({f"{CROSS} {k}": v for k, v in cross.items()})
+    failed = [(t, run.failures[t.key]) for t in tasks if t.key in run.failures]
+    if failed:
+        names = "; ".join(t.label for t, _ in failed[:6]) + (" ..." if len(failed) > 6 else "")
+        raise EvaluationIncomplete(
+            f"{len(failed)} of {len(tasks)} task(s) failed ({names}; keys and errors above "
+            f"and in {store.root}/*.failed.json); their cells are marked missing in "
+            f"{out_dir / 'report.md'}: fix the cause and run the same command again with "
+            "--force (the finished tasks are reused, only the failed ones run)",
+            summary, failed)
+    return summary
+
+
+# --------------------------------------------------------------------------- the report
+
+
+def _summarise(rows, order):
+    summary = {}
+    for kind in order:
+        ours = [r[2] for r in rows if r[0] == kind]
+        m = [x for x in ours if isinstance(x, dict)]
+        nmse = np.array([x["nmse"].mean() for x in m])
+        mae = np.array([x["mae"].mean() for x in m])
+        summary[kind] = {
+            "nmse": (float(nmse.mean()), float(nmse.std())) if m else (np.nan, np.nan),
+            "mae": (float(mae.mean()), float(mae.std())) if m else (np.nan, np.nan),
+            "mae_joints": np.mean([x["mae"] for x in m], axis=0) if m else None,
+            "nmse_joints": np.mean([x["nmse"] for x in m], axis=0) if m else None,
+            "subjects": (len(m), len(ours)),
+        }
+    return summary
+
+
+def _summary_cells(s):
+    covered, total = s["subjects"]
+    if not covered:
+        return f"{MISSING} | {MISSING} | 0 of {total}"
+    return (f"{s['mae'][0]:.2f} ± {s['mae'][1]:.2f} | {s['nmse'][0]:.3f} ± "
+            f"{s['nmse'][1]:.3f} | {covered} of {total}")
+
+
+def _subject_cells(m, unit):
+    if isinstance(m, dict):
+        return f"{m['mae'].mean():.2f} | {m['nmse'].mean():.3f}"
+    failed, total = m
+    return f"{MISSING} ({failed} of {total} {unit}{'s' if total > 1 else ''} failed) | {MISSING}"
+
+
+def _write_partial(path, tasks, run, joints):
+    """Per-task metrics of the finished tasks of an interrupted evaluation."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["protocol", "model", "subject", "fold", "metric", "overall", *joints])
+        for t in tasks:
+            result = run.results.get(t.key)
+            if result is None:
+                continue
+            fold = t.fold if t.protocol == "intra" else t.test + 1 if t.protocol == "loso" \
+                else ""
+            for name in t.outputs:
+                m = metrics(result.preds[name], result.y)
+                for metric in ("nmse", "mae"):
+                    w.writerow([t.protocol, name, t.subject, fold, metric,
+                                f"{m[metric].mean():.5f}", *(f"{v:.5f}" for v in m[metric])])
+
+
+def _write_csv(path, rows, protocol, joints, append=False):
+    with open(path, "a" if append else "w", newline="") as f:
+        w = csv.writer(f)
+        if not append:
+            w.writerow(["protocol", "model", "subject", "metric", "overall", *joints])
+        for kind, subject, m in rows:
+            for name in ("nmse", "mae"):
+                if isinstance(m, dict):
+                    cells = [f"{m[name].mean():.5f}", *(f"{v:.5f}" for v in m[name])]
+                else:
+                    cells = [MISSING] * (1 + len(joints))
+                w.writerow([protocol, kind, subject, name, *cells])
+
+
+def _write_markdown(path, summary, rows, order, protocol, folds, descs, cfg, joints):
+    proto = f"intra-subject, {folds} contiguous folds" if protocol == "intra" else \
+        "leave-one-subject-out, per-subject z-score"
+    unit = "fold" if protocol == "intra" else "task"
+    lines = [
+        f"# Evaluation: {proto}",
+        "",
+        f"{len(descs)} recording(s): {', '.join(d['name'] for d in descs)}; at most "
+        f"{cfg.epochs} epochs, seed {cfg.seed}. Mean ± std over the subjects whose every "
+        "fold finished (the subjects column).",
+        "",
+        "| model | MAE (deg) | NMSE | subjects |",
+        "|---|---|---|---|",
+    ]
+    lines += [f"| {kind} | {_summary_cells(summary[kind])} |" for kind in order]
+    lines += ["", "## Per joint, MAE (deg)", "",
+              "| joint | " + " | ".join(order) + " |", "|---|" + "---|" * len(order)]
+    for j, name in enumerate(joints):
+        cells = [f"{summary[k]['mae_joints'][j]:.2f}" if summary[k]["mae_joints"] is not None
+                 else MISSING for k in order]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "## Per subject", "", "| subject | model | MAE (deg) | NMSE |",
+              "|---|---|---|---|"]
+    lines += [f"| {subject} | {kind} | {_subject_cells(m, unit)} |" for kind, subject, m in rows]
+    path.write_text("\n".join(lines) + "\n")
 
 
 def _write_cross_markdown(path, summary, rows, order, adapt_s):
     lines = ["", "## Cross-session: trained on the first session, run on the re-donned one",
              "", f"Device path (bundle, streaming pipeline); `+adapt`: re-centred on the first "
              f"{adapt_s:g} s of the donned session. Mean ± std over subjects.", "",
-             "| model | MAE (deg) | NMSE |", "|---|---|---|"]
-    for kind in order:
-        s = summary[kind]
-        lines.append(f"| {kind} | {s['mae'][0]:.2f} ± {s['mae'][1]:.2f} | "
-                     f"{s['nmse'][0]:.3f} ± {s['nmse'][1]:.3f} |")
+             "| model | MAE (deg) | NMSE | subjects |", "|---|---|---|---|"]
+    lines += [f"| {kind} | {_summary_cells(summary[kind])} |" for kind in order]
     lines += ["", "| session | model | MAE (deg) | NMSE |", "|---|---|---|---|"]
-    for kind, subject, m in rows:
-        lines.append(f"| {subject} | {kind} | {m['mae'].mean():.2f} | {m['nmse'].mean():.3f} |")
+    lines += [f"| {subject} | {kind} | {_subject_cells(m, 'task')} |"
+              for kind, subject, m in rows]
     with open(path, "a") as f:
         f.write("\n".join(lines) + "\n")
 
 
-def _summarise(rows, order):
-    summary = {}
-    for kind in order:
-        m = [r[2] for r in rows if r[0] == kind]
-        nmse = np.array([x["nmse"].mean() for x in m])
-        mae = np.array([x["mae"].mean() for x in m])
-        summary[kind] = {
-            "nmse": (float(nmse.mean()), float(nmse.std())),
-            "mae": (float(mae.mean()), float(mae.std())),
-            "mae_joints": np.mean([x["mae"] for x in m], axis=0),
-            "nmse_joints": np.mean([x["nmse"] for x in m], axis=0),
-        }
-    return summary
-
-
-def _write_partial(path, finished, protocol):
-    """Per-fold metrics of the finished folds of an interrupted evaluation."""
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["protocol", "model", "subject", "fold", "metric", "overall", *JOINT_NAMES])
-        for subject, fold, kind, m in finished:
-            for name in ("nmse", "mae"):
-                w.writerow([protocol, kind, subject, fold, name, f"{m[name].mean():.5f}",
-                            *(f"{v:.5f}" for v in m[name])])
-
-
-def _write_csv(path, rows, protocol, append=False):
-    with open(path, "a" if append else "w", newline="") as f:
-        w = csv.writer(f)
-        if not append:
-            w.writerow(["protocol", "model", "subject", "metric", "overall", *JOINT_NAMES])
-        for kind, subject, m in rows:
-            for name in ("nmse", "mae"):
-                w.writerow([protocol, kind, subject, name, f"{m[name].mean():.5f}",
-                            *(f"{v:.5f}" for v in m[name])])
-
-
-def _write_markdown(path, summary, rows, order, protocol, folds, recs, cfg):
-    proto = f"intra-subject, {folds} contiguous folds" if protocol == "intra" else \
-        "leave-one-subject-out, per-subject z-score"
-    lines = [
-        f"# Evaluation: {proto}",
-        "",
-        f"{len(recs)} recording(s): {', '.join(r.name for r in recs)}; at most {cfg.epochs} "
-        f"epochs, seed {cfg.seed}. Mean ± std over subjects.",
-        "",
-        "| model | MAE (deg) | NMSE |",
-        "|---|---|---|",
-    ]
-    for kind in order:
-        s = summary[kind]
-        lines.append(f"| {kind} | {s['mae'][0]:.2f} ± {s['mae'][1]:.2f} | "
-                     f"{s['nmse'][0]:.3f} ± {s['nmse'][1]:.3f} |")
-    lines += ["", "## Per joint, MAE (deg)", "",
-              "| joint | " + " | ".join(order) + " |", "|---|" + "---|" * len(order)]
-    for j, name in enumerate(JOINT_NAMES):
-        lines.append(f"| {name} | " + " | ".join(f"{summary[k]['mae_joints'][j]:.2f}"
-                                                 for k in order) + " |")
-    lines += ["", "## Per subject", "", "| subject | model | MAE (deg) | NMSE |",
-              "|---|---|---|---|"]
-    for kind, subject, m in rows:
-        lines.append(f"| {subject} | {kind} | {m['mae'].mean():.2f} | {m['nmse'].mean():.3f} |")
-    path.write_text("\n".join(lines) + "\n")
-
-
-def _plot(path, rows, order, protocol):
+def _plot(path, rows, order, protocol, joints):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(11, 4))
-    width = 0.8 / len(order)
-    x = np.arange(len(JOINT_NAMES))
-    for i, kind in enumerate(order):
-        mae = np.mean([r[2]["mae"] for r in rows if r[0] == kind], axis=0)
-        ax.bar(x + (i - (len(order) - 1) / 2) * width, mae, width, label=kind)
-    ax.set_xticks(x, JOINT_NAMES, rotation=45, ha="right")
+    shown = [k for k in order if any(r[0] == k and isinstance(r[2], dict) for r in rows)]
+    fig, ax = plt.subplots(figsize=(max(11, 0.6 * len(joints)), 4))
+    width = 0.8 / max(len(shown), 1)
+    x = np.arange(len(joints))
+    for i, kind in enumerate(shown):
+        mae = np.mean([r[2]["mae"] for r in rows if r[0] == kind and isinstance(r[2], dict)],
+                      axis=0)
+        ax.bar(x + (i - (len(shown) - 1) / 2) * width, mae, width, label=kind)
+    ax.set_xticks(x, joints, rotation=45, ha="right")
     ax.set_ylabel("mean absolute error (deg)")
     ax.set_title(f"Per-joint error ({protocol})")
-    ax.legend(fontsize=8)
+    if shown:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,4 +1,4 @@
-"""Ctrl-C: train keeps the best weights so far, evaluate keeps the finished folds (exit 130).
+"""Ctrl-C: train keeps the best weights so far, evaluate keeps the finished tasks (exit 130).
 
 The interrupt is injected deterministically: the learning-rate scheduler's step (once per
 epoch, after the epoch's validation) raises KeyboardInterrupt at a chosen call.
@@ -64,19 +64,30 @@ def test_uninterrupted_run_is_marked_so(data, tmp_path):
     assert json.loads((out / "run.json").read_text())["training"]["interrupted"] is False
 
 
-def test_ctrl_c_during_evaluate_keeps_finished_folds(data, tmp_path, capsys, monkeypatch):
-    # epochs 1: each fold's training is one scheduler step; the 2nd is fold 2's
+def test_ctrl_c_during_evaluate_keeps_finished_tasks_and_the_rerun_resumes(data, tmp_path, capsys,
+                                                                           monkeypatch):
+    # in this process (--workers 1, so the patch applies); epochs 1: each fold's training is
+    # one scheduler step, the 2nd is fold 2's; fold 1's model and mean tasks have finished
     interrupt_at_scheduler_step(monkeypatch, 2)
     out = tmp_path / "rep"
-    assert export_main(["evaluate", "--data", str(data), "--protocol", "intra", "--folds", "3",
-                        "--epochs", "1", "--models", "trr-simplified", "--out", str(out)]) == 130
+    args = ["evaluate", "--data", str(data), "--protocol", "intra", "--folds", "3", "--epochs",
+            "1", "--models", "trr-simplified", "--out", str(out), "--workers", "1"]
+    assert export_main(args) == 130
     err = capsys.readouterr().err
     assert "Traceback" not in err
     partial = out / "partial_results.csv"
-    assert "1 finished fold result(s) kept in" in err and str(partial) in err
+    assert "2 of 6 task(s) finished and stored in" in err and str(partial) in err
+    assert "run the same command again to resume" in err
     with open(partial) as f:
         rows = list(csv.DictReader(f))
     assert [(r["model"], r["subject"], r["fold"], r["metric"]) for r in rows] == [
-        ("trr-simplified", "Subject_01", "1", "nmse"), ("trr-simplified", "Subject_01", "1", "mae")]
+        ("trr-simplified", "Subject_01", "1", "nmse"), ("trr-simplified", "Subject_01", "1", "mae"),
+        ("mean", "Subject_01", "1", "nmse"), ("mean", "Subject_01", "1", "mae")]
     assert float(rows[1]["overall"]) > 0
     assert not (out / "report.md").exists()
+    assert len(list((out / "tasks").glob("*.npz"))) == 2
+    monkeypatch.undo()
+    # the same command again: no --force needed, the two stored tasks are reused
+    assert export_main(args) == 0
+    assert "6 tasks: 2 already done (reused), 4 to run" in capsys.readouterr().out
+    assert (out / "report.md").exists() and not partial.exists()
