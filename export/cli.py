@@ -24,6 +24,7 @@ from edge.cliutil import (
     save_npz,
 )
 from edge.errors import UserError
+from export.kinds import MODEL_KINDS
 
 PROG = "trr-export"
 
@@ -59,6 +60,11 @@ def cmd_train(args):
 
     out = check_run_dir(args.out, args.force)
     bands = {"paper": "trr", "simplified": "trr-simplified"}[args.bands]
+    if args.model is not None:
+        if args.bands != "paper" and args.model != bands:
+            raise UserError(f"--bands {args.bands} chooses the TRR kind {bands}; with --model "
+                            f"{args.model} leave out --bands")
+        bands = args.model
     from export.synth import split_donned
 
     files = split_donned(list_recordings(args.data, _subjects(args.subjects)),
@@ -185,20 +191,6 @@ def cmd_evaluate(args):
         raise
     _print_summary(summary)
     print(f"report in {args.out}/report.md")
-
-
-def _list_models_in_help(parser, action):
-    """Fill ``action``'s help with the model kinds when the help is shown: export.train
-    imports torch (seconds), which every other use of the parser should not pay."""
-    plain = parser.format_help
-
-    def format_help():
-        from export.train import MODEL_KINDS
-
-        action.help = f"comma-separated, of {', '.join(MODEL_KINDS)}"
-        return plain()
-
-    parser.format_help = format_help
 
 
 def cmd_demo(args):
@@ -371,7 +363,11 @@ def build_parser():
     _add_training_data_args(t)
     t.add_argument("--out", required=True, help="run directory to write")
     t.add_argument("--bands", choices=["paper", "simplified"], default="paper",
-                   help="three bands (paper) or one (simplified)")
+                   help="TRR with three bands (paper) or one (simplified)")
+    t.add_argument("--model", choices=list(MODEL_KINDS), default=None,
+                   help="model kind (default: trr, or trr-simplified with --bands simplified); "
+                   "only trr, trr-simplified and mlp-cmts can be frozen into a bundle; "
+                   "docs/evaluation/baselines.md")
     t.add_argument("--zscore", choices=["pooled", "per-subject"], default="pooled",
                    help="z-score EMG over all recordings (pooled) or per subject")
     t.add_argument("--until-annotation", action="store_true",
@@ -439,9 +435,8 @@ def build_parser():
                    help="intra-subject folds or leave-one-subject-out")
     e.add_argument("--folds", type=int_at_least(2), default=10,
                    help="contiguous folds per recording (intra)")
-    models = e.add_argument("--models", default="trr,trr-simplified,mlp-tdf,mlp-cmts",
-                            help="comma-separated model kinds")
-    _list_models_in_help(e, models)
+    e.add_argument("--models", default="trr,trr-simplified,mlp-tdf,mlp-cmts",
+                   help=f"comma-separated, of {', '.join(MODEL_KINDS)}")
     e.add_argument("--out", required=True, help="report directory")
     _add_recentre(e)
     e.add_argument("--adapt", type=positive_float, metavar="SECONDS",

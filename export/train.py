@@ -73,23 +73,10 @@ from edge.rawemg import standardised as raw_standardised
 from edge.synthetic import JOINT_NAMES
 from edge.tdf import fit_tdf_scale, tdf_features
 from export import nets
+from export.kinds import COVARIANCE_KINDS, FEATURE_NAMES, MODEL_KINDS  # noqa: F401 - re-exported
 
 log = logging.getLogger(__name__)
 
-MODEL_KINDS = {
-    "trr": {"arch": "trr", "features": "cmts", "bands": "paper"},
-    "trr-simplified": {"arch": "trr", "features": "cmts", "bands": "simplified"},
-    "mlp-cmts": {"arch": "mlp", "features": "cmts", "bands": "paper"},
-    "mlp-tdf": {"arch": "mlp", "features": "tdf", "bands": "paper"},
-    # workstation baselines on raw EMG windows (edge/rawemg.py); "bands" only picks the spec
-    "crnn-raw": {"arch": "crnn", "features": "raw", "bands": "paper"},
-    "crnn-envelope": {"arch": "crnn", "features": "envelope", "bands": "paper"},
-    "vemg2pose": {"arch": "vemg2pose", "features": "raw", "bands": "paper"},
-}
-# the kinds a bundle can hold (and the rotation augmentation applies to)
-COVARIANCE_KINDS = tuple(k for k, v in MODEL_KINDS.items() if v["features"] == "cmts")
-FEATURE_NAMES = {"cmts": "covariance features", "tdf": "time-domain features",
-                 "raw": "raw EMG windows", "envelope": "EMG envelope windows"}
 # per architecture: batch size when TrainConfig.batch is 0, learning rate when TrainConfig.lr is
 # left at its default (the paper's settings for each model)
 ARCH_DEFAULTS = {

@@ -206,3 +206,17 @@ def test_bundle_is_refused(trained, tmp_path, capsys):
                "crnn-envelope", "EMG envelope windows")
     assert not (tmp_path / "b").exists()
     assert json.loads((run / "run.json").read_text())["kind"] == "vemg2pose"
+
+
+def test_train_command_takes_any_model_kind(tmp_path, capsys):
+    from export.synth import write_synthetic
+
+    data = tmp_path / "data"
+    write_synthetic(data, subjects=1, minutes=0.3, seed=2)
+    out = tmp_path / "run"
+    assert export_main(["train", "--data", str(data), "--out", str(out), "--epochs", "1",
+                        "--model", "crnn-envelope"]) == 0
+    assert json.loads((out / "run.json").read_text())["kind"] == "crnn-envelope"
+    user_error(export_main, capsys, ["train", "--data", str(data), "--out",
+                                     str(tmp_path / "r2"), "--bands", "simplified", "--model",
+                                     "mlp-cmts"], "--bands simplified", "leave out --bands")
