@@ -540,6 +540,10 @@ def build_parser():
 
 
 def main(argv=None):
+    # progress lines of long jobs (training, evaluation) must reach a log file or a pipe as
+    # they are printed, not when a block buffer fills
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)
     return main_for(build_parser, PROG, argv)
 
 
