@@ -8,6 +8,12 @@ frequency from cpufreq and the throttling flags from ``vcgencmd get_throttled``
 (``/usr/bin/vcgencmd``, an absolute path);
 where a file or the command is absent the value is reported as "unavailable",
 never invented.  The sysfs root is a parameter so tests use a fake tree.
+
+``cpu`` is this process's CPU use from psutil.  Where the process CPU time does not advance
+at all although predictions were made over a summary window longer than
+:data:`CPU_STALL_WINDOW_S` (user-mode emulation of another CPU reports 0 for it), no
+process can have done that work for free, so the summary says ``cpu unavailable`` instead
+of claiming 0 %.  The process is a parameter so tests use a fake one.
 """
 
 import logging
@@ -25,6 +31,9 @@ UNAVAILABLE = "unavailable"
 VCGENCMD = "/usr/bin/vcgencmd"  # where Raspberry Pi OS installs it
 THROTTLE_BITS = {0: "under-voltage", 1: "frequency capped", 2: "throttled",
                  3: "soft temperature limit"}
+# A summary window longer than this with predictions in it but no CPU time at all means
+# the CPU time is not measured (shorter windows may fall between two accounting ticks).
+CPU_STALL_WINDOW_S = 1.0
 
 
 class Stats:
@@ -188,12 +197,13 @@ class Monitor:
     summary_every_s : float
         Period of the summary line (0 disables it).
     clock : callable
+    process : object or None
+        What ``cpu_percent(None)`` and ``cpu_times()`` are asked of, as of
+        ``psutil.Process``; by default this process (tests pass a fake).
     """
 
     def __init__(self, probe=None, sample_every_s=1.0, summary_every_s=10.0,
-                 clock=time.monotonic):
-        import psutil
-
+                 clock=time.monotonic, process=None):
         self.probe = probe if probe is not None else SystemProbe()
         self.sample_every_s, self.summary_every_s = sample_every_s, summary_every_s
         self.clock = clock
@@ -209,7 +219,11 @@ class Monitor:
         self.sink_errors = 0
         self.system = {"temp_c": None, "freq_mhz": None, "throttled": None, "fan": None}
         self.temperature = []  # (t, temp_c) once per sample period
-        self._proc = psutil.Process(os.getpid())
+        if process is None:
+            import psutil
+
+            process = psutil.Process(os.getpid())
+        self._proc = process
         self._proc.cpu_percent(None)
         self.cpu_percent = 0.0
         now = clock()
@@ -218,6 +232,18 @@ class Monitor:
         self._next_summary = now + summary_every_s if summary_every_s else None
         self._window_start = now
         self._window_predictions = 0
+        self._cpu_start = self._window_cpu = self._cpu_seconds()
+
+    def _cpu_seconds(self):
+        """User + system CPU time of the process so far, in seconds."""
+        times = self._proc.cpu_times()
+        return times.user + times.system
+
+    def _cpu_text(self, elapsed_s, predictions, cpu_s):
+        """``cpu N%``, or ``cpu unavailable`` where the CPU time is evidently not measured."""
+        if elapsed_s > CPU_STALL_WINDOW_S and predictions > 0 and cpu_s <= 0.0:
+            return f"cpu {UNAVAILABLE}"
+        return f"cpu {self.cpu_percent:.0f}%"
 
     def record(self, features_ms, inference_ms, total_ms, budget_ms):
         self.predictions += 1
@@ -243,12 +269,17 @@ class Monitor:
     def summary(self, now=None, whole_run=False):
         """The summary line; the rate is over the last period, or the whole run."""
         now = self.clock() if now is None else now
+        cpu_now = self._cpu_seconds()
         if whole_run:
-            rate = self.predictions / max(now - self._t_start, 1e-9)
+            start, predictions, cpu_start = self._t_start, self.predictions, self._cpu_start
         else:
-            rate = (self.predictions - self._window_predictions) / max(
-                now - self._window_start, 1e-9)
+            start = self._window_start
+            predictions = self.predictions - self._window_predictions
+            cpu_start = self._window_cpu
+        rate = predictions / max(now - start, 1e-9)
+        cpu = self._cpu_text(now - start, predictions, cpu_now - cpu_start)
         self._window_start, self._window_predictions = now, self.predictions
+        self._window_cpu = cpu_now
         lat = self.total_ms.summary()
         temp = self.system["temp_c"]
         freq = self.system["freq_mhz"]
@@ -261,7 +292,7 @@ class Monitor:
             f"overruns {self.overruns} | temp "
             f"{UNAVAILABLE if temp is None else f'{temp:.1f} C'} | freq "
             f"{UNAVAILABLE if freq is None else f'{freq:.0f} MHz'} | throttled "
-            f"{describe_throttled(self.system['throttled'])} | cpu {self.cpu_percent:.0f}% | "
+            f"{describe_throttled(self.system['throttled'])} | {cpu} | "
             f"rss {rss_mb():.0f} MB (peak {peak_rss_mb():.0f} MB) | dropped "
             f"{self.dropped_samples} | skipped windows {self.skipped_windows} | stalls "
             f"{self.stalls} | artifact windows {self.artifact_windows}"

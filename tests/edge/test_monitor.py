@@ -114,3 +114,70 @@ def test_summary_reports_current_and_peak_rss(fake_pi):
     cur, peak = re.search(r"rss (\d+) MB \(peak (\d+) MB\)", line).groups()
     assert int(peak) >= int(grown) - 1
     assert int(cur) <= int(peak)
+
+
+class FakeProcess:
+    """Stands in for psutil.Process: CPU time and percentage set by the test."""
+
+    def __init__(self, percent=0.0):
+        self.cpu_s = 0.0
+        self.percent = percent
+
+    def cpu_percent(self, interval=None):
+        return self.percent
+
+    def cpu_times(self):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(user=self.cpu_s * 0.75, system=self.cpu_s * 0.25)
+
+
+def _monitor_with(proc, now):
+    return Monitor(SystemProbe("/nonexistent", vcgencmd=None), sample_every_s=1.0,
+                   summary_every_s=10.0, clock=lambda: now[0], process=proc)
+
+
+def _predict(m, n):
+    for _ in range(n):
+        m.record(0.5, 0.3, 1.0, budget_ms=100.0)
+
+
+def test_cpu_time_that_never_advances_is_unavailable_not_zero():
+    # as under user-mode emulation: predictions for 10 s, the process CPU time stays 0
+    now, proc = [0.0], FakeProcess(percent=0.0)
+    m = _monitor_with(proc, now)
+    m.tick(0.0)
+    _predict(m, 100)
+    now[0] = 10.0
+    line = m.tick(10.0)
+    assert "| cpu unavailable |" in line
+    assert "cpu 0%" not in line
+    assert "| cpu unavailable |" in m.summary(10.0, whole_run=True)
+
+
+def test_cpu_time_that_advances_is_reported_as_measured():
+    now, proc = [0.0], FakeProcess(percent=23.0)
+    m = _monitor_with(proc, now)
+    m.tick(0.0)
+    _predict(m, 100)
+    proc.cpu_s = 2.3
+    now[0] = 10.0
+    assert "| cpu 23% |" in m.tick(10.0)
+    # the next window: CPU time stalls while predictions go on -> not a measurement
+    _predict(m, 100)
+    now[0] = 20.0
+    assert "| cpu unavailable |" in m.tick(20.0)
+    # over the whole run the CPU time did advance: measured
+    assert "| cpu 23% |" in m.summary(20.0, whole_run=True)
+
+
+@pytest.mark.parametrize(("seconds", "predictions"), [(0.5, 5), (10.0, 0)])
+def test_zero_cpu_is_believed_for_short_or_idle_windows(seconds, predictions):
+    # a window shorter than a second may fall between accounting ticks, and an idle process
+    # may well use no CPU: there 0 % is a measurement
+    now, proc = [0.0], FakeProcess(percent=0.0)
+    m = _monitor_with(proc, now)
+    m.tick(0.0)
+    _predict(m, predictions)
+    now[0] = seconds
+    assert "| cpu 0% |" in m.summary(seconds)

@@ -1,0 +1,331 @@
+"""The Python half of ``tests/platform/aarch64.sh``: the checks the shell script cannot say well.
+
+Host-side commands (the project's virtualenv):
+
+- ``mirror`` prints the Debian archive of the machine's own apt sources (deb822
+  ``/etc/apt/sources.list.d/*.sources`` or one-line ``*.list`` / ``/etc/apt/sources.list``),
+  so no mirror is ever written into the repository; ``TRR_AARCH64_MIRROR`` overrides it.
+- ``requirements WHEEL`` prints the device's requirements from the project wheel's metadata,
+  one a line, for pip: the base dependencies, the ``hand`` extra, and mne (of the ``export``
+  extra) because ``trr-edge replay`` reads FIF recordings with it.
+- ``angles HOST.npz GUEST.npz [...]`` compares replays pairwise: same prediction times, same
+  shape, all finite, and max |diff| of the angles at most ``--tol`` degrees; prints the
+  max |diff|.
+- ``predictions TELEMETRY.jsonl`` counts the predictions a ``trr-edge run`` wrote (each with
+  finite angles) and fails below ``--at-least``.
+
+Guest-side command (the emulated Python of the arm64 root):
+
+- ``imports`` imports every module of ``edge`` and ``firmware_bridge`` (walking the
+  packages), loads every ``trr_edge.sinks`` entry point, checks that the installed
+  ``trr-edge`` distribution's device requirements are installed, that the interpreter runs on
+  aarch64, and that the MindRove SDK loaded its aarch64 library.
+
+A failed check is one line on stderr and exit 1 (a :class:`CheckFailed`), as the project's
+command-line tools report user errors; the shell script shows it with its step's log.
+"""
+
+import email.parser
+import importlib
+import json
+import math
+import os
+import platform
+import re
+import sys
+import zipfile
+from pathlib import Path
+
+from edge.cliutil import ArgumentParser, run
+from edge.errors import UserError
+
+PROG = "tests/platform/compare.py"
+PACKAGES = ("edge", "firmware_bridge")
+DEVICE_EXTRAS = ("hand",)
+# packages of other extras the device needs all the same: replay of FIF recordings
+DEVICE_EXTRA_PACKAGES = {"export": ("mne",)}
+SOURCES_LIST = Path("/etc/apt/sources.list")
+SOURCES_DIR = Path("/etc/apt/sources.list.d")
+OS_RELEASE = Path("/etc/os-release")
+
+
+class CheckFailed(UserError):
+    """A check of the platform proof failed; the message says what differs and where."""
+
+
+# --- apt sources -----------------------------------------------------------------------------
+
+
+def _one_line_entries(text):
+    """(types, uris, suites) of each ``deb URI SUITE COMPONENT...`` line."""
+    for line in text.splitlines():
+        line = re.sub(r"\[[^\]]*\]", " ", line.split("#", 1)[0]).split()
+        if len(line) >= 3:
+            yield [line[0]], [line[1]], [line[2]]
+
+
+def _deb822_entries(text):
+    """(types, uris, suites) of each enabled stanza of a ``.sources`` file."""
+    for stanza in re.split(r"\n\s*\n", text):
+        fields, key = {}, None
+        for line in stanza.splitlines():
+            if line.startswith("#") or not line.strip():
+                continue
+            if line[0] in " \t" and key:  # a continuation line
+                fields[key] += " " + line.strip()
+                continue
+            key, _, value = line.partition(":")
+            key = key.strip().lower()
+            fields[key] = value.strip()
+        if fields.get("enabled", "yes").lower() == "no":
+            continue
+        yield (fields.get("types", "").split(), fields.get("uris", "").split(),
+               fields.get("suites", "").split())
+
+
+def apt_mirror(sources_list=SOURCES_LIST, sources_dir=SOURCES_DIR, os_release=OS_RELEASE):
+    """The Debian archive URI of the machine's apt sources.
+
+    Binary (``deb``) entries only, not the security archive; an entry for the machine's own
+    release (``VERSION_CODENAME`` of os-release, with or without ``-updates``) comes before
+    any other (a third-party repository of its own suite name), else the first one in apt's
+    reading order.
+    """
+    files = [Path(sources_list)] if Path(sources_list).is_file() else []
+    if Path(sources_dir).is_dir():
+        files += sorted(p for p in Path(sources_dir).iterdir()
+                        if p.suffix in (".list", ".sources") and p.is_file())
+    codename = None
+    try:
+        for line in Path(os_release).read_text().splitlines():
+            if line.startswith("VERSION_CODENAME="):
+                codename = line.split("=", 1)[1].strip().strip('"') or None
+    except OSError:
+        pass  # no os-release: the first Debian entry will do
+    candidates = []
+    for path in files:
+        try:
+            text = path.read_text()
+        except OSError:
+            continue  # an unreadable list is apt's business, not ours
+        entries = _deb822_entries(text) if path.suffix == ".sources" else _one_line_entries(text)
+        for types, uris, suites in entries:
+            if "deb" not in types:
+                continue
+            suites = [s for s in suites if not re.search(r"-security$|/updates$", s)]
+            for uri in uris:
+                if suites and uri.startswith(("http://", "https://", "file:/")):
+                    own = codename is not None and any(
+                        s.removesuffix("-updates") == codename for s in suites)
+                    candidates.append((not own, len(candidates), uri.rstrip("/")))
+    if not candidates:
+        raise CheckFailed(
+            f"no Debian archive found in the apt sources ({sources_list}, {sources_dir}/"
+            "*.sources, *.list); add one there or set TRR_AARCH64_MIRROR=URL of a Debian "
+            "mirror")
+    return min(candidates)[2]
+
+
+# --- requirements ----------------------------------------------------------------------------
+
+
+def _name(spec):
+    match = re.match(r"\s*([A-Za-z0-9][A-Za-z0-9._-]*)", spec)
+    return match.group(1).lower().replace("_", "-") if match else spec.strip()
+
+
+def device_requirements(wheel, extras=DEVICE_EXTRAS, extra_packages=None):
+    """The device's requirement lines from the ``Requires-Dist`` of a built wheel."""
+    extra_packages = DEVICE_EXTRA_PACKAGES if extra_packages is None else extra_packages
+    try:
+        with zipfile.ZipFile(wheel) as z:
+            meta = [n for n in z.namelist() if n.endswith(".dist-info/METADATA")]
+            if len(meta) != 1:
+                raise CheckFailed(f"{wheel} is not a wheel with one METADATA; build it with "
+                                  "'pip wheel --no-deps .'")
+            msg = email.parser.Parser().parsestr(z.read(meta[0]).decode())
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise CheckFailed(f"cannot read the project wheel {wheel} ({exc}); build it with "
+                          "'pip wheel --no-deps .'") from exc
+    lines = []
+    for req in msg.get_all("Requires-Dist") or []:
+        spec, _, marker = req.partition(";")
+        extra = re.fullmatch(r"""\s*extra\s*==\s*["']([^"']+)["']\s*""", marker)
+        if not marker.strip():
+            lines.append(spec.strip())
+        elif extra is None:
+            lines.append(req.strip())  # an environment marker: pip evaluates it
+        elif extra.group(1) in extras or _name(spec) in extra_packages.get(extra.group(1), ()):
+            lines.append(spec.strip())
+    if not lines:
+        raise CheckFailed(f"{wheel} declares no requirements; is it the trr-edge wheel?")
+    return lines
+
+
+# --- results ---------------------------------------------------------------------------------
+
+
+def compare_angles(pairs, tol):
+    """Max |diff| (degrees) over pairs of replay files; CheckFailed beyond ``tol``."""
+    import numpy as np
+
+    worst, report = 0.0, []
+    for host, guest in pairs:
+        try:
+            a, b = np.load(host), np.load(guest)
+            ha, ga, ht, gt = a["angles"], b["angles"], a["t"], b["t"]
+        except (OSError, KeyError, ValueError) as exc:
+            raise CheckFailed(f"cannot read the replays {host} and {guest}: {exc}") from exc
+        if ha.shape != ga.shape or ht.shape != gt.shape or not np.array_equal(ht, gt):
+            raise CheckFailed(
+                f"{guest} has {ga.shape} angles at {gt.size} times, {host} {ha.shape} at "
+                f"{ht.size}: the replays are not of the same predictions")
+        if not ha.size:
+            raise CheckFailed(f"{host} holds no predictions: the recording is too short")
+        if not (np.isfinite(ha).all() and np.isfinite(ga).all()):
+            raise CheckFailed(f"non-finite angles in {host} or {guest}")
+        diff = np.abs(ha.astype(float) - ga.astype(float))
+        i, j = np.unravel_index(int(np.argmax(diff)), diff.shape)
+        d = float(diff[i, j])
+        report.append(f"{Path(guest).name}: {ha.shape[0]} predictions x {ha.shape[1]} joints, "
+                      f"max |diff| {d:.3g} deg (prediction {i}, joint {j})")
+        if d > tol:
+            raise CheckFailed(f"aarch64 and x86 replays differ by {d:.3g} deg > {tol:g} deg at "
+                              f"prediction {i} (t {int(ht[i])}), joint {j}: {guest} vs {host}")
+        worst = max(worst, d)
+    return worst, report
+
+
+def count_predictions(path):
+    """Telemetry rows of a run, each with a non-empty list of finite angles."""
+    n = 0
+    try:
+        with open(path) as f:
+            for k, line in enumerate(f, 1):
+                row = json.loads(line)
+                angles = row.get("angles") or []
+                if not angles or not all(math.isfinite(a) for a in angles):
+                    raise CheckFailed(f"{path} line {k}: a prediction without finite angles")
+                n += 1
+    except OSError as exc:
+        raise CheckFailed(f"no telemetry at {path} ({exc.strerror}): the run made no "
+                          "prediction") from exc
+    except json.JSONDecodeError as exc:
+        raise CheckFailed(f"{path} is not JSON lines ({exc})") from exc
+    return n
+
+
+# --- the guest -------------------------------------------------------------------------------
+
+
+def module_names(package):
+    """Every module of a package, walked on disk (the package itself first)."""
+    import pkgutil
+
+    pkg = importlib.import_module(package)
+    names = [package]
+    for info in pkgutil.walk_packages(pkg.__path__, package + ".", onerror=lambda name: None):
+        names.append(info.name)
+    return names
+
+
+def check_guest(packages=PACKAGES, machine=None):
+    """Import everything; return the lines that say what was checked.
+
+    ``machine`` is the interpreter's (``platform.machine()``) unless given (tests).
+    """
+    from importlib.metadata import PackageNotFoundError, distribution, entry_points
+
+    machine = platform.machine() if machine is None else machine
+    lines = [f"{machine} Python {platform.python_version()}"]
+    if machine != "aarch64":
+        raise CheckFailed(f"this Python runs on {machine}, not aarch64: start it "
+                          "through qemu-aarch64-static")
+    failed, count = [], 0
+    for package in packages:
+        for name in module_names(package):
+            count += 1
+            try:
+                importlib.import_module(name)
+            except Exception as exc:  # noqa: BLE001 - every failure is reported, by module
+                failed.append(f"{name} ({type(exc).__name__}: {exc})")
+    if failed:
+        raise CheckFailed(f"{len(failed)} of {count} modules fail to import: "
+                          + "; ".join(failed))
+    lines.append(f"{count} modules of {', '.join(packages)} imported, edge from "
+                 f"{Path(importlib.import_module('edge').__file__).parent}")
+    sinks = entry_points(group="trr_edge.sinks")
+    for ep in sinks:
+        ep.load()
+    lines.append(f"sink entry points loaded: {', '.join(sorted(ep.name for ep in sinks))}")
+    missing = []
+    for req in distribution("trr-edge").requires or []:
+        spec, _, marker = req.partition(";")
+        if marker.strip() and not any(f'"{e}"' in marker for e in DEVICE_EXTRAS):
+            continue
+        try:
+            distribution(_name(spec))
+        except PackageNotFoundError:
+            missing.append(spec.strip())
+    if missing:
+        raise CheckFailed("device requirements not installed: " + ", ".join(missing))
+    from mindrove.board_shim import BoardControllerDLL
+
+    lib = BoardControllerDLL.get_instance().lib._name
+    if "/aarch64/" not in lib:
+        raise CheckFailed(f"the MindRove SDK loaded {lib}, not its aarch64 library")
+    lines.append(f"MindRove SDK library: {os.path.relpath(lib, Path(lib).parents[3])}")
+    return lines
+
+
+# --- command line ----------------------------------------------------------------------------
+
+
+def build_parser():
+    parser = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = sub.add_parser("mirror", help="the Debian archive of the machine's apt sources")
+    p.set_defaults(func=lambda a: print(os.environ.get("TRR_AARCH64_MIRROR") or apt_mirror()))
+    p = sub.add_parser("requirements", help="the device's requirements, one a line")
+    p.add_argument("wheel", help="the project's wheel")
+    p.set_defaults(func=lambda a: print("\n".join(device_requirements(a.wheel))))
+    p = sub.add_parser("angles", help="compare host and guest replays")
+    p.add_argument("files", nargs="+", help="HOST.npz GUEST.npz pairs")
+    p.add_argument("--tol", type=float, default=1e-3, help="degrees")
+    p.add_argument("--max-file", help="also write the max |diff| to this file")
+    p.set_defaults(func=_angles)
+    p = sub.add_parser("predictions", help="count the predictions of a run's telemetry")
+    p.add_argument("telemetry", help="the run's --telemetry file")
+    p.add_argument("--at-least", type=int, default=1, help="fewest predictions accepted")
+    p.set_defaults(func=_predictions)
+    p = sub.add_parser("imports", help="(in the emulated Python) import the device side")
+    p.set_defaults(func=lambda a: print("\n".join(check_guest())))
+    return parser
+
+
+def _angles(args):
+    if len(args.files) % 2:
+        raise CheckFailed("angles takes HOST.npz GUEST.npz pairs: give an even number of files")
+    pairs = list(zip(args.files[::2], args.files[1::2], strict=True))
+    worst, report = compare_angles(pairs, args.tol)
+    print("\n".join(report))
+    print(f"max |diff| {worst:.3g} deg (tolerance {args.tol:g} deg)")
+    if args.max_file:
+        Path(args.max_file).write_text(f"{worst:.3g}\n")
+
+
+def _predictions(args):
+    n = count_predictions(args.telemetry)
+    print(f"{n} predictions")
+    if n < args.at_least:
+        raise CheckFailed(f"{args.telemetry}: {n} predictions, expected at least "
+                          f"{args.at_least}: the daemon streamed but did not predict")
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    return run(args.func, args, PROG)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
