@@ -884,8 +884,9 @@ def _validate(pipeline, where, models):
     # the angle convention (bundles before it: told by the joint names); the limits are
     # clamped into its physical range, so no frame can carry an impossible angle
     convention = jd.get("convention", convention_of(names))
-    if convention is not None and convention not in CONVENTIONS:
-        c.fail("joints.convention", f"= {convention!r} is not known: one of "
+    if convention is not None and (not isinstance(convention, str)
+                                   or convention not in CONVENTIONS):
+        c.fail("joints.convention", f"= {convention!r} is not a known convention: one of "
                f"{', '.join(CONVENTIONS)}, or leave it out")
     lower, upper = physical_limits(lower, upper, convention)
     if CONVENTIONS.get(convention) is not None and np.any(lower >= upper):

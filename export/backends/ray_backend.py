@@ -16,6 +16,7 @@ minutes for an address that does not answer.
 """
 
 import logging
+import signal
 import socket
 
 from edge.errors import UserError
@@ -70,6 +71,9 @@ class RayBackend:
 
     def __enter__(self):
         ray = self.ray
+        # ray.init installs its own SIGTERM/SIGINT handlers in this process; ours (and the
+        # default ones) come back when the run ends (__exit__)
+        self._handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
         if ray.is_initialized():
             log.info("using the Ray instance this process is already connected to")
         elif self.address:
@@ -91,6 +95,9 @@ class RayBackend:
         if self.started:
             self.ray.shutdown()
             self.started = False
+        for sig, handler in getattr(self, "_handlers", {}).items():
+            if handler is not None and signal.getsignal(sig) is not handler:
+                signal.signal(sig, handler)
         return False
 
     def where(self, n_tasks):

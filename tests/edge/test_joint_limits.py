@@ -49,9 +49,10 @@ def test_limits_inside_the_range_are_kept(bundle_dir):
     assert b.joints.lower.min() == 20.0 and b.joints.upper.max() == 170.0
 
 
-def test_an_unknown_convention_is_refused(bundle_dir):
-    with pytest.raises(BundleError, match=r"joints.convention.*'degrees-ish'.*interior"):
-        load_bundle(edit_pipeline(bundle_dir, widen(0.0, 180.0, convention="degrees-ish")))
+@pytest.mark.parametrize("bad", ["degrees-ish", [1.0], 7, {"a": 1}])
+def test_an_unknown_convention_is_refused(bundle_dir, bad):
+    with pytest.raises(BundleError, match=r"joints.convention.*not a known convention.*interior"):
+        load_bundle(edit_pipeline(bundle_dir, widen(0.0, 180.0, convention=bad)))
 
 
 def test_limits_outside_the_whole_range_are_refused(bundle_dir):

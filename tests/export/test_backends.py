@@ -74,9 +74,12 @@ def test_local_pool_gives_the_in_process_results(data, reference, tmp_path, caps
 @pytest.fixture(scope="module")
 def ray_instance():
     ray = pytest.importorskip("ray")
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
+    for sig, handler in handlers.items():  # ray.init replaced them: later tests expect ours
+        signal.signal(sig, handler)
 
 
 def test_ray_gives_the_in_process_results(data, reference, ray_instance, tmp_path, capsys):
@@ -278,6 +281,7 @@ class FakeRay(types.SimpleNamespace):
             raise self.fail
         self.inits.append(kw)
         self.up = True
+        signal.signal(signal.SIGTERM, lambda *_: None)  # as ray.init does in this process
 
     def cluster_resources(self):
         return {"CPU": 2.0}
@@ -292,11 +296,13 @@ def test_ray_starts_and_stops_a_local_instance_and_leaves_a_cluster_running(monk
 
     fake = FakeRay()
     monkeypatch.setattr(rb, "import_ray", lambda: fake)
+    before = signal.getsignal(signal.SIGTERM)
     with make_backend("ray", workers=2) as b:
         assert fake.inits == [{"num_cpus": 2, "include_dashboard": False,
                                "log_to_driver": False}]
         assert b.where(5) == "ray (local instance, 2 CPUs)"
     assert fake.shutdowns == 1
+    assert signal.getsignal(signal.SIGTERM) is before  # ray's handler does not outlive the run
     with RayBackend(address="auto") as b:
         assert fake.inits[-1] == {"address": "auto", "log_to_driver": False}
         assert b.where(5) == "ray (cluster auto, 2 CPUs)"
