@@ -21,13 +21,20 @@ block sums, and produces each new window's vector with O(hop) work.
 :func:`fit_state` learns the z-score and the references from training data.
 """
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from edge.core.covariance import BlockCovariance, window_covariances
-from edge.core.filters import SosFilter, causal_filter, check_stable, design_bandpass, design_notch
-from edge.core.tangent import invsqrtm, n_tangent, riemannian_mean, tangent_vectors
+from edge.core.filters import (
+    FilterBank,
+    causal_filter,
+    check_stable,
+    design_bandpass,
+    design_notch,
+)
+from edge.core.tangent import TangentMap, invsqrtm, n_tangent, riemannian_mean, tangent_vectors
 from edge.errors import InvalidSignalError
 
 PAPER_BANDS = ((15.0, 40.0), (40.0, 80.0), (80.0, 150.0))
@@ -581,18 +588,11 @@ def rotate_covariances(covs, shift):
 # --------------------------------------------------------------------------- streaming form
 
 
-def _finite_tangent(check, covs, invsqrt):
-    """The window's tangent vector, or None when its numbers overflowed (``check``, the
-    covariance it came from, not finite, the eigendecomposition failing, or a non-finite
-    vector)."""
-    if not np.isfinite(check).all():
-        return None
-    try:
-        with np.errstate(all="ignore"):
-            v = tangent_vectors(covs, invsqrt).reshape(-1)
-    except np.linalg.LinAlgError:
-        return None
-    return v if np.isfinite(v).all() else None
+def _finite_sum(a):
+    """True when the entries of ``a`` sum to a finite number: here, when they are all finite
+    (the streaming covariances of skip mode are bounded by ``Z_LIMIT``, so their sum cannot
+    overflow; NaN and inf propagate)."""
+    return math.isfinite(np.add.reduce(a, axis=None))
 
 
 #: Filtered, z-scored values beyond this many standard deviations are not EMG (the daemon's
@@ -632,7 +632,20 @@ class StreamingFeatures:
     next push). When the adaptation switched to the session's geometry in this push,
     ``switch_index`` is the index of the first window computed in it (else None).
     Sample indices count from construction or the last :meth:`reset`.
+
+    Per window the work is one call per stage for all bands: one matrix product filters
+    every band and channel of the chunk (:class:`~edge.core.filters.FilterBank`), one more
+    per block gives every band's sums of x and x xᵀ
+    (:class:`~edge.core.covariance.BlockCovariance`), the z-score enters as a scaling of the
+    window's covariance (a window is mean-centred, so subtracting the training mean from
+    every sample changes nothing), and one eigendecomposition call maps the window's band
+    covariances (:class:`~edge.core.tangent.TangentMap`); every buffer is allocated once
+    (per chunk length).  The z-scored samples themselves are computed only where they are
+    looked at: while the adaptation collects its statistics, and to locate an absurd value.
     """
+
+    #: Raw work arrays are kept for at most this many chunk lengths.
+    WORK_CACHE = 16
 
     def __init__(self, spec, state, step=None, invalid="raise", saturation=None, settle=100,
                  adaptation=None):
@@ -642,21 +655,51 @@ class StreamingFeatures:
         self.spec, self.state = spec, state
         self.step = spec.check_step(step)
         self.invalid = invalid
-        self.saturation = None if saturation is None else float(saturation)
+        self._saturation = None if saturation is None else float(saturation)
         self.settle = int(settle)
         c = spec.n_channels
-        self._pre = SosFilter(spec.preprocess_sos, c)
-        self._bands = [SosFilter(s, c) for s in spec.band_sos]
         self._cov = BlockCovariance(spec.n_bands, c, spec.window, self.step)
-        self._mean = state.mean[:, :, None]
-        self._std = state.std[:, :, None]
+        # the filters output the bands already divided by the z-score's std (its mean
+        # cancels in every window's covariance), with the block sums' constant row below
+        inv_std = 1.0 / state.std
+        self._filters = FilterBank(spec.preprocess_sos, spec.band_sos, c, scale=inv_std,
+                                   last_row=self._cov.unit)
+        self._tangent = TangentMap(spec.n_bands, c)
+        self._offset = (state.mean * inv_std)[:, :, None]  # z = output - offset
+        # every output within +-this is within Z_LIMIT standard deviations
+        self._y_bound = Z_LIMIT - float(np.abs(self._offset).max())
+        self._inv_std = inv_std
         self._grow(max(4, spec.hop // self.step + 1))
         self._pend = np.zeros((c, 2 * spec.window))
+        self._raw = {}
         if adaptation is not None and adaptation.active and invalid != "skip":
             raise ValueError("adaptation and artifact gating need invalid='skip'")
         self.adaptation = adaptation if adaptation is not None and adaptation.active else None
         self.switch_index = None
+        self._limits()
         self.reset()
+
+    @property
+    def saturation(self):
+        """Samples with ``abs(x) >= saturation`` are bad (None: only non-finite ones)."""
+        return self._saturation
+
+    @saturation.setter
+    def saturation(self, value):
+        # the overflow check and the steady-state path depend on it: set them up again
+        self._saturation = None if value is None else float(value)
+        self._limits()
+
+    def _limits(self):
+        """Decide whether the overflow check can be left out, and build the steady state."""
+        # With a saturation limit every sample entering the filters is below it, so no output
+        # can exceed saturation x the chain's gain x 1/std: when that is far inside the bound,
+        # no value can be absurd and the check is left out (the filters start from zero state
+        # and restart only through that check).
+        gains = self._filters.gains() if self._saturation is not None else [None]
+        self._bounded = None not in gains and 2.0 * self._saturation * max(
+            g * float(self._inv_std[b].max()) for b, g in enumerate(gains)) <= self._y_bound
+        self._fast = self._make_fast()
 
     def _grow(self, capacity):
         self.capacity = capacity
@@ -670,9 +713,7 @@ class StreamingFeatures:
         what it collected: :meth:`edge.adapt.Adaptation.stream_reset`)."""
         if self.adaptation is not None:
             self.adaptation.stream_reset(getattr(self, "_processed", 0))
-        self._pre.reset()
-        for f in self._bands:
-            f.reset()
+        self._filters.reset()
         self._cov.reset()
         self.n_samples = 0  # samples pushed since the reset
         self._processed = 0  # of which filtered and windowed
@@ -700,11 +741,34 @@ class StreamingFeatures:
         """Of the new windows, those the artifact gate refused (they are invalid too)."""
         return self._artifact[: self._count]
 
+    def samples_to_next_window(self):
+        """Samples still to push before the next window completes (at least 1)."""
+        return max(1, self._cov.samples_to_next_end() - self._pend_n)
+
+    def _raw_work(self, n):
+        """A C-contiguous (n_channels, n) work array: the filters run in place on it."""
+        arr = self._raw.get(n)
+        if arr is None:
+            if len(self._raw) >= self.WORK_CACHE:
+                self._raw.clear()
+            arr = self._raw[n] = np.empty((self.spec.n_channels, n))
+        return arr
+
     def _clean(self, x):
+        """``x`` with its bad samples set to 0 (a copy; ``x`` itself when it has none).
+
+        In raise mode a bad sample raises :class:`InvalidSignalError` instead."""
+        flat = x.reshape(-1)
+        with np.errstate(over="ignore"):  # a huge sample overflows: inf, the slow check
+            squares = flat @ flat  # one product: below sat² no sample reaches sat; NaN fails
+        sat = self.saturation
+        if math.isfinite(squares) if sat is None else squares < sat * sat:
+            self._chunk_bad = _NO_BAD
+            return x
         bad = ~np.isfinite(x)
-        if self.saturation is not None:
+        if sat is not None:
             with np.errstate(invalid="ignore"):
-                bad |= np.abs(x) >= self.saturation
+                bad |= np.abs(x) >= sat
         if not bad.any():
             self._chunk_bad = _NO_BAD
             return x
@@ -734,6 +798,7 @@ class StreamingFeatures:
         Parameters
         ----------
         x : ndarray, shape (n_channels, n_samples)
+            Not modified.
 
         Returns
         -------
@@ -741,9 +806,10 @@ class StreamingFeatures:
             Number of windows this chunk completed.
         """
         x = np.asarray(x, dtype=float)
-        if x.ndim != 2 or x.shape[0] != self.spec.n_channels:
+        c = self.spec.n_channels
+        if x.ndim != 2 or x.shape[0] != c:
             raise ValueError(
-                f"chunk must have shape ({self.spec.n_channels}, n_samples), got {x.shape}"
+                f"chunk must have shape ({c}, n_samples), got {x.shape}"
             )
         n = x.shape[1]
         self._count = 0
@@ -753,60 +819,169 @@ class StreamingFeatures:
         if self.invalid == "raise" and self.saturation is None:
             check_finite(x, self.n_samples)
         self.n_samples += n
-        if self._pend_n + n < self._cov.samples_to_next_end():
+        pend = self._pend_n
+        if not pend and n == self.step and self._fast is not None and self._fast(x):
+            return 1
+        if pend + n < self._cov.samples_to_next_end():
             self._stash(x)
             return 0
-        if self._pend_n:
-            x = np.concatenate([self._pend[:, : self._pend_n], x], axis=1)
-            self._pend_n = 0
-        needed = x.shape[1] // self.step + 2
+        m = pend + n
+        needed = m // self.step + 2
         if needed > self.capacity:
             self._grow(needed)
+        if pend:
+            raw = self._raw_work(m)
+            raw[:, :pend] = self._pend[:, :pend]
+            raw[:, pend:] = x
+            self._pend_n = 0
+            x = raw
         x = self._clean(x)
-        pre = self._pre.process(x)
-        z = np.empty((self.spec.n_bands, self.spec.n_channels, x.shape[1]))
-        for b, f in enumerate(self._bands):
-            f.process(pre, out=z[b])
-        z -= self._mean
-        z /= self._std
-        if self.invalid == "skip":
-            z = self._contain_overflow(z)
+        # the bands over their std, the block sums' constant row below them
+        y = self._filters.process(x)
+        skip = self.invalid == "skip"
+        if skip and not self._bounded:
+            self._contain_overflow(y)
         ad = self.adaptation
         if ad is not None:
-            ad.accumulate(z, self._processed, self._chunk_bad)
-        self._cov.push(z, self._on_window)
+            if ad.collecting:
+                ad.accumulate(self._zscored(y), self._processed, self._chunk_bad)
+            self._cov.push(y, self._on_window)
+        elif skip:
+            # a window whose numbers overflow is skipped, not fatal: no warnings either
+            with np.errstate(all="ignore"):
+                self._cov.push(y, self._on_window)
+        else:
+            self._cov.push(y, self._on_window)
         if self._chunk_bad.size:
             self.last_bad = int(self._chunk_bad[-1])
-        self._processed += x.shape[1]
+        self._processed += m
         if ad is not None:
             ad.samples = ad.offset + self._processed
         return self._count
 
-    def _contain_overflow(self, z):
+    def _make_fast(self):
+        """The steady state as one function, or None where it does not apply.
+
+        On the device every chunk that completes a window holds exactly ``step`` samples
+        (the stash gathers them), which is one block of the sums, and each such chunk
+        completes one window.  ``fast(x)`` does what :meth:`push` does for such a chunk
+        with every lookup done once, here: the filter bank's matrix step
+        (:meth:`~edge.core.filters.FilterBank.process` for ``step`` samples), the block's
+        product into the ring (:meth:`~edge.core.covariance.BlockCovariance.push`), the
+        window's covariance and its tangent vector, the same operations on the same buffers
+        (so the same numbers, bit for bit).  It returns False, having changed nothing, when
+        the chunk does not complete a window by itself (before the first window, or after a
+        partial block), has a bad sample or an absurd filtered value, for the general path to
+        handle it.  It applies without an adaptation, when the step is a whole block and the
+        filter bank's matrix form takes it.
+        """
+        cov, bank, spec = self._cov, self._filters, self.spec
+        n, c = self.step, spec.n_channels
+        if self.adaptation is not None or cov.block != n or not 0 < n <= bank.block_max:
+            return None
+        bank._pinned.add(n)  # its buffers stay: they are bound here
+        block = bank._block(n)
+        mats, bufs, states, _ = block
+        scale = bank._scale
+        ins = [buf[:, :c, :n] for buf in bufs]  # a chunk's samples go here ...
+        rows = [buf[:, :c] for buf in bufs]  # ... next to the state the last chunk left
+        outs = [buf[:, :, :n] for buf in bufs]  # the bands and the constant row
+        outs_t = [o.transpose(0, 2, 1) for o in outs]
+        ring, n_blocks, window_cov = cov._ring, cov.n_blocks, cov._window
+        min_seen = spec.window - n  # from here on every block completes a window
+        tangent = self._tangent.apply
+        row = [None, None]  # self._vectors and its first row as (n_bands, n_tangent)
+        invsqrt = self.state.reference_invsqrt
+        first_end, settle = spec.window - 1, self.settle
+        skip = self.invalid == "skip"
+        check = skip and not self._bounded  # the overflow check of _contain_overflow
+        bound = self._y_bound
+        sat2 = None if self.saturation is None else self.saturation ** 2
+        errstate, isfinite = np.errstate, math.isfinite
+        low, high = np.minimum.reduce, np.maximum.reduce
+        multiply, matmul = np.multiply, np.matmul
+
+        def fast(x):
+            if cov._fill or cov.n_seen < min_seen:
+                return False
+            vectors = self._vectors
+            if vectors is not row[0]:  # (re)allocated by _grow
+                row[0], row[1] = vectors, vectors[0].reshape(spec.n_bands, -1)
+            # no floating-point warnings: an overflow here sends the chunk to the general
+            # path, and a window whose numbers overflow is skipped (raise mode: raises)
+            with errstate(all="ignore"):
+                flat = x.reshape(-1)
+                squares = flat @ flat  # as in _clean: below sat² no sample reaches sat
+                if not (isfinite(squares) if sat2 is None else squares < sat2):
+                    return False
+                i = block[3]
+                if bank._live is not states[i]:
+                    bank._move_state(states[i])
+                multiply(x, scale, out=ins[i])  # every band's input, scaled
+                matmul(rows[i], mats, out=rows[1 - i])
+                y = outs[1 - i]
+                if check and not (-bound <= low(y, axis=None) and high(y, axis=None) <= bound):
+                    return False  # the state the chunk came with is still in place
+                bank._live = states[1 - i]
+                block[3] = 1 - i
+                self._chunk_bad = _NO_BAD
+                h = cov._head
+                matmul(y, outs_t[1 - i], out=ring[h])
+                cov._head = (h + 1) % n_blocks
+                cov.n_seen += n
+                end = cov.n_seen - 1
+                self._ends[0] = end
+                self._valid[0] = end - first_end > self.last_bad + settle
+                self._count = 1
+                self._processed += n
+                ok = tangent(window_cov(), invsqrt, row[1])
+            if not ok:
+                if not skip:  # numpy's eigh raises this where the kernel gives NaN
+                    raise np.linalg.LinAlgError("Eigenvalues did not converge")
+                self._numeric_failure(0)
+            return True
+
+        return fast
+
+    def _zscored(self, y):
+        """The z-scored bands of a filter output ``y`` (rows ``:n_channels``), a new array."""
+        return y[:, : self.spec.n_channels] - self._offset
+
+    def _contain_overflow(self, y):
         """Samples whose filtered, z-scored value is absurd (beyond ``Z_LIMIT`` standard
         deviations, or overflowed: a finite input near the float limit with the saturation
         check off) are bad samples like NaN ones, and the filters restart from zero state:
         their ringing after such a sample would poison the windows for minutes. One absurd
-        sample costs some windows, never the stream."""
-        with np.errstate(invalid="ignore"):
-            bad = ~(np.abs(z) <= Z_LIMIT)
+        sample costs some windows, never the stream.
+
+        ``y`` is the filter output (bands over their std in rows ``:n_channels``, the
+        constant row, which passes the test, last); an absurd value is replaced by the
+        band's training mean (z-score 0) in place."""
+        lo, hi = np.minimum.reduce(y, axis=None), np.maximum.reduce(y, axis=None)
+        if -self._y_bound <= lo and hi <= self._y_bound:  # NaN fails it
+            return
+        with np.errstate(invalid="ignore", over="ignore"):
+            bad = ~(np.abs(self._zscored(y)) <= Z_LIMIT)
         if not bad.any():
-            return z
+            return
         cols = np.flatnonzero(bad.any(axis=(0, 1))) + self._processed
         self._chunk_bad = np.union1d(self._chunk_bad, cols)
         self.n_bad_samples += int(cols.size)
-        self._pre.reset()
-        for f in self._bands:
-            f.reset()
-        return np.where(bad, 0.0, z)
+        self._filters.reset()
+        np.copyto(y[:, : self.spec.n_channels], np.broadcast_to(self._offset, bad.shape),
+                  where=bad)
 
     def _on_window(self, end, covs):
         i = self._count
         self._ends[i] = end
         # the newest bad sample at or before this window's end taints it when it lies
         # inside the window or within the filters' settling time before it
-        k = np.searchsorted(self._chunk_bad, end, side="right")
-        latest_bad = self._chunk_bad[k - 1] if k else self.last_bad
+        bad = self._chunk_bad
+        if bad.size:
+            k = np.searchsorted(bad, end, side="right")
+            latest_bad = bad[k - 1] if k else self.last_bad
+        else:
+            latest_bad = self.last_bad
         self._valid[i] = end - self.spec.window + 1 > latest_bad + self.settle
         self._count += 1
         if self.adaptation is not None:
@@ -814,13 +989,28 @@ class StreamingFeatures:
         elif self.invalid == "skip":
             # a huge but finite window (a spike with the saturation check off) overflows
             # the covariance or its eigendecomposition: that window is skipped, not fatal
-            v = _finite_tangent(covs, covs, self.state.reference_invsqrt)
-            if v is None:
+            if not self._finite_tangent(i, None, covs, self.state.reference_invsqrt):
                 self._numeric_failure(i)
-                return
-            self._vectors[i] = v
         else:
-            self._vectors[i] = tangent_vectors(covs, self.state.reference_invsqrt).reshape(-1)
+            with np.errstate(invalid="ignore"):
+                ok = self._tangent.apply(covs, self.state.reference_invsqrt, self._vectors[i])
+            if not ok:  # numpy's eigh raises this where the kernel gives NaN
+                raise np.linalg.LinAlgError("Eigenvalues did not converge")
+
+    def _finite_tangent(self, i, check, covs, invsqrt):
+        """Write window ``i``'s tangent vector; False when its numbers overflowed (``check``,
+        the covariance it came from, not finite, the eigendecomposition failing, or a
+        non-finite vector). The caller has silenced floating-point warnings.
+
+        ``check`` None: ``covs`` is checked through the vector alone (a non-finite entry
+        propagates through the whitening into the decomposition, which then gives NaN or
+        raises)."""
+        if check is not None and not _finite_sum(check):
+            return False
+        try:
+            return self._tangent.apply(covs, invsqrt, self._vectors[i])
+        except np.linalg.LinAlgError:
+            return False
 
     def _numeric_failure(self, i):
         self._vectors[i] = 0.0
@@ -835,15 +1025,15 @@ class StreamingFeatures:
         if ad.before_window(end):
             self.switch_index = i
         self._artifact[i] = False
-        if np.isfinite(emp).all():
-            with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"):
+            if _finite_sum(emp):
                 covs = ad.covariances(covs, emp)
-        v = _finite_tangent(emp, covs, ad.invsqrt)
-        if v is None:
+            ok = self._finite_tangent(i, emp, covs, ad.invsqrt)
+        v = self._vectors[i]
+        if not ok:
             self._numeric_failure(i)
-            ad.after_window(end, emp, covs, self._vectors[i], False)
+            ad.after_window(end, emp, covs, v, False)
             return
-        self._vectors[i] = v
         if self._valid[i] and ad.is_artifact(v, emp):
             self._valid[i] = False
             self._artifact[i] = True
@@ -869,7 +1059,9 @@ class SequenceBuffer:
         self._vecs = np.zeros((self.size, spec.n_features))
         self._valid = np.zeros(self.size, dtype=bool)
         self._ends = np.zeros(self.size, dtype=np.int64)
-        self._take = np.zeros(spec.seq_len, dtype=np.int64)
+        # for each slot of the newest window, the slots of its sequence, oldest first
+        back = self.ratio * np.arange(spec.seq_len - 1, -1, -1)
+        self._takes = np.mod(np.arange(self.size)[:, None] - back, self.size)
         self.reset()
 
     def reset(self):
@@ -903,13 +1095,7 @@ class SequenceBuffer:
         """True when the newest ``seq_len`` hop-spaced windows exist and are all valid."""
         if self._n < self.size:
             return False
-        self._fill_take()
-        return bool(self._valid[self._take].all())
-
-    def _fill_take(self):
-        newest = (self._head - 1) % self.size
-        np.mod(newest - self.ratio * np.arange(self.spec.seq_len - 1, -1, -1), self.size,
-               out=self._take)
+        return bool(self._valid[self._takes[(self._head - 1) % self.size]].all())
 
     def sequence(self, out):
         """Write the newest sequence, oldest window first, into ``out`` (seq_len, n_features).
@@ -919,6 +1105,6 @@ class SequenceBuffer:
         end : int
             Last sample of the newest window.
         """
-        self._fill_take()
-        np.take(self._vecs, self._take, axis=0, out=out)
-        return int(self._ends[(self._head - 1) % self.size])
+        newest = (self._head - 1) % self.size
+        np.take(self._vecs, self._takes[newest], axis=0, out=out)
+        return int(self._ends[newest])

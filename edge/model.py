@@ -2,7 +2,15 @@
 
 One intra-op thread, sequential execution, all graph optimisations and no
 spinning: a GRU of this size is latency-bound, and spinning threads only heat
-the Pi (and starve a real-time process of its core).
+the Pi (and starve a real-time process of its core).  ``benchmarks.floor`` times the
+alternatives (optimisation levels, two threads with and without spinning, parallel
+execution, denormals as zero, a fixed batch of one, the int8 model): on the x86 it was
+first run on, none beat these settings by more than the run-to-run noise but two spinning
+threads, which keep a second core busy.
+
+One sequence at a time (the device's case) runs through an I/O binding to buffers
+allocated once: the input is copied into memory ONNX Runtime reads in place and the angles
+land in a preallocated array, so a prediction allocates nothing but its returned copy.
 """
 
 import numpy as np
@@ -65,6 +73,23 @@ class Model:
         self.seq_len, self.n_features = want
         self.n_joints = bundle.n_joints
         self._one = np.zeros((1, *want), dtype=np.float32)
+        self._out = np.zeros((1, self.n_joints), dtype=np.float32)
+        self._binding = self._bind(ort)
+
+    def _bind(self, ort):
+        """An I/O binding of the one-sequence buffers, or None where this ONNX Runtime has
+        none (then :meth:`predict_one` uses ``session.run``)."""
+        try:
+            binding = self.session.io_binding()
+            # the OrtValues wrap the numpy buffers (no copy); they live as long as the model
+            self._ort_values = (ort.OrtValue.ortvalue_from_numpy(self._one),
+                                ort.OrtValue.ortvalue_from_numpy(self._out))
+            binding.bind_ortvalue_input(INPUT_NAME, self._ort_values[0])
+            binding.bind_ortvalue_output(OUTPUT_NAME, self._ort_values[1])
+            self.session.run_with_iobinding(binding)
+        except Exception:  # noqa: BLE001 - any failure: the plain run, as before
+            return None
+        return binding
 
     def predict(self, sequences):
         """Angles in degrees for a batch of sequences.
@@ -81,8 +106,12 @@ class Model:
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: x})[0]
 
     def predict_one(self, sequence):
-        """Angles for one sequence ``(seq_len, n_features)``; reuses an input buffer."""
+        """Angles for one sequence ``(seq_len, n_features)``, a new array ``(n_joints,)``;
+        runs on buffers allocated once."""
         self._one[0] = sequence
+        if self._binding is not None:
+            self.session.run_with_iobinding(self._binding)
+            return self._out[0].copy()
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: self._one})[0][0]
 
     def predict_batched(self, sequences, batch=1024):

@@ -118,6 +118,11 @@ class Pipeline:
     def n_samples(self):
         return self.base + self.features.n_samples
 
+    def samples_wanted(self):
+        """Samples the next prediction (window) still needs: a source may wait for about
+        that many instead of polling (:attr:`edge.sources.mindrove.MindroveSource.wanted`)."""
+        return self.features.samples_to_next_window()
+
     def push(self, chunk, arrival=None):
         """Process a chunk ``(n_channels, n)``; returns the number of predictions it made.
 

@@ -1,5 +1,6 @@
 """Shared fixtures: feature specs, fitted states and synthetic EMG."""
 
+import logging
 import socket
 import sys
 import threading
@@ -108,3 +109,13 @@ def notify_socket(tmp_path):
     stop.set()
     t.join(1)
     sock.close()
+
+
+@pytest.fixture(autouse=True)
+def _edge_log_level():
+    """Commands run in-process (the benchmarks quiet the ``edge`` logger) must not change the
+    log level the next test sees."""
+    logger = logging.getLogger("edge")
+    level = logger.level
+    yield
+    logger.setLevel(level)

@@ -72,11 +72,37 @@ def window_covariances(x, ends, window):
     return oas_shrink(emp, window)
 
 
+def _oas_coefficients(traces, squares, p, n_samples, divide=1.0):
+    """``(1 - shrinkage, shrinkage * mu)`` of :func:`oas_shrink`, each divided by
+    ``divide``, from each matrix's trace and sum of squared entries (plain floats). The
+    shrinkage is homogeneous: a matrix ``k`` times the covariance gives the same shrinkage
+    and ``k`` times the shift."""
+    scale, shift = [], []
+    for tr, sq in zip(traces, squares, strict=True):
+        mu = tr / p
+        alpha = sq / (p * p)
+        mu2 = mu * mu
+        den = (n_samples + 1) * (alpha - mu2 / p)
+        shrinkage = 1.0 if den == 0 else min((alpha + mu2) / den, 1.0)
+        scale.append((1.0 - shrinkage) / divide)
+        shift.append(shrinkage * mu / divide)
+    return scale, shift
+
+
 class BlockCovariance:
     """Streaming OAS covariances from block sums of x and x xᵀ.
 
     Windows of ``window`` samples end every ``step`` samples; the first ends
     at sample ``window - 1`` (zero-based, counted from the last reset).
+
+    Each block's sums come from one matrix product of the block with a constant row
+    ``u = 1/sqrt(window)`` appended: ``[x; u] [x; u]ᵀ = [[Σ x xᵀ, u Σx], [u Σxᵀ, ·]]`` for
+    all groups at once; summed over a window's blocks, ``v = u Σx`` gives the centred
+    product as ``Σ x xᵀ - v vᵀ`` (window times the empirical covariance) with no division.
+    :meth:`work` hands out arrays laid out so (constant row set) for callers to write their
+    samples into.  Per window: one sum of the blocks' products, one outer product, one
+    subtraction, then OAS, whose trace and sum of squares come from one more product; OAS
+    is homogeneous, so the division by the window length folds into its two coefficients.
 
     Parameters
     ----------
@@ -89,6 +115,9 @@ class BlockCovariance:
         Samples between consecutive window ends.
     """
 
+    #: :meth:`work` keeps an array for at most this many chunk lengths.
+    WORK_CACHE = 16
+
     def __init__(self, n_groups, n_channels, window, step):
         if window <= 0 or step <= 0:
             raise ValueError(f"window and step must be positive, got {window}, {step}")
@@ -96,13 +125,32 @@ class BlockCovariance:
         self.window, self.step = int(window), int(step)
         self.block = math.gcd(self.window, self.step)
         self.n_blocks = self.window // self.block
+        #: The constant last row of the augmented signal.
+        self.unit = 1.0 / math.sqrt(self.window)
         g, c = self.n_groups, self.n_channels
-        self._sums = np.zeros((self.n_blocks, g, c))
-        self._outer = np.zeros((self.n_blocks, g, c, c))
-        self._cur_sum = np.zeros((g, c))
-        self._cur_outer = np.zeros((g, c, c))
-        self._tmp_outer = np.zeros((g, c, c))
+        a = c + 1
+        self._ring = np.zeros((self.n_blocks, g, a, a))  # one augmented product per block
+        self._ring_flat = self._ring.reshape(self.n_blocks, g * a * a)
+        self._ones = np.ones((1, self.n_blocks))
+        self._cur = np.zeros((g, a, a))  # the block being filled
+        self._tmp = np.zeros((g, a, a))
+        self._tot = np.zeros((g, a, a))
+        self._outer = np.zeros((g, c, c))
+        # the centred product (window x empirical covariance) lives in column 0 of
+        # _stats_in, next to the flattened identity in column 1, so that one product gives
+        # every group's sum of squares and trace
+        self._stats_in = np.zeros((g, c * c, 2))
+        self._stats_in[:, :, 1] = np.eye(c).reshape(-1)
+        self._centred = self._stats_in[:, :, 0].reshape(g, c, c)
+        self._stats = np.zeros((g, 1, 2))
+        self._scale = np.zeros((g, 1, 1))
+        self._shift = np.zeros((g, 1))
         self._emp = np.zeros((g, c, c))
+        self._emp_end = None
+        self._covs = np.zeros((g, c, c))
+        self._covs_diag = self._covs.reshape(g, c * c)[:, :: c + 1]
+        self._work = {}
+        self._window = self._make_window()
         self.reset()
 
     def reset(self):
@@ -110,8 +158,23 @@ class BlockCovariance:
         self.n_seen = 0  # samples since reset
         self._fill = 0  # samples in the current block
         self._head = 0  # next block slot
-        self._cur_sum[...] = 0.0
-        self._cur_outer[...] = 0.0
+        self._cur[...] = 0.0
+        self._emp_end = None
+
+    def work(self, n):
+        """A C-contiguous ``(n_groups, n_channels + 1, n)`` array with :attr:`unit` in its
+        last row: write a chunk into ``[:, :n_channels]`` and pass the array to :meth:`push`.
+
+        Reused for the next chunk of the same length (so valid until then).
+        """
+        arr = self._work.get(n)
+        if arr is None:
+            if len(self._work) >= self.WORK_CACHE:
+                self._work.clear()
+            arr = np.empty((self.n_groups, self.n_channels + 1, n))
+            arr[:, self.n_channels] = self.unit
+            self._work[n] = arr
+        return arr
 
     def samples_to_next_end(self):
         """Number of samples still to push before the next window ends."""
@@ -127,6 +190,8 @@ class BlockCovariance:
         Parameters
         ----------
         x : ndarray, shape (n_groups, n_channels, n_samples)
+            Or, shape ``(n_groups, n_channels + 1, n_samples)``, with :attr:`unit` in the
+            last row (an array from :meth:`work`, or a view laid out alike).
         on_window : callable
             Called as ``on_window(end, covs)`` with ``end`` the window's last sample
             index (since reset) and ``covs`` an internal buffer of shape
@@ -134,37 +199,87 @@ class BlockCovariance:
             same window's empirical covariance (before shrinkage) is :attr:`empirical`.
         """
         n = x.shape[-1]
+        if x.shape[-2] == self.n_channels:
+            aug = self.work(n)
+            aug[:, : self.n_channels] = x
+            x = aug
+        block, window, step = self.block, self.window, self.step
+        if n == block and self._fill == 0:  # the usual chunk: exactly one block
+            np.matmul(x, x.transpose(0, 2, 1), out=self._ring[self._head])
+            self._head = (self._head + 1) % self.n_blocks
+            self.n_seen += n
+            end = self.n_seen - 1
+            if end >= window - 1 and (end - window + 1) % step == 0:
+                on_window(end, self._window_cov())
+            return
         pos = 0
         while pos < n:
-            take = min(self.block - self._fill, n - pos)
+            take = min(block - self._fill, n - pos)
             seg = x[..., pos : pos + take]
-            self._cur_sum += seg.sum(axis=-1)
-            np.matmul(seg, np.swapaxes(seg, -1, -2), out=self._tmp_outer)
-            self._cur_outer += self._tmp_outer
+            segt = seg.transpose(0, 2, 1)
+            if take == block:  # a whole block at once: its product goes straight to its slot
+                np.matmul(seg, segt, out=self._ring[self._head])
+            else:
+                np.matmul(seg, segt, out=self._tmp)
+                self._cur += self._tmp
             self._fill += take
             pos += take
             self.n_seen += take
-            if self._fill == self.block:
-                self._sums[self._head] = self._cur_sum
-                self._outer[self._head] = self._cur_outer
+            if self._fill == block:
+                if take != block:
+                    self._ring[self._head] = self._cur
+                    self._cur[...] = 0.0
                 self._head = (self._head + 1) % self.n_blocks
                 self._fill = 0
-                self._cur_sum[...] = 0.0
-                self._cur_outer[...] = 0.0
                 end = self.n_seen - 1
-                if end >= self.window - 1 and (end - self.window + 1) % self.step == 0:
+                if end >= window - 1 and (end - window + 1) % step == 0:
                     on_window(end, self._window_cov())
 
     @property
     def empirical(self):
         """The last window's centred empirical covariance (1/n, before OAS), shape
         ``(n_groups, n_channels, n_channels)``: an internal buffer, valid only during the
-        ``on_window`` call (the adaptation re-scales it to another z-score exactly)."""
+        ``on_window`` call (the adaptation re-scales it to another z-score exactly);
+        computed when first asked for."""
+        if self._emp_end != self.n_seen:
+            np.divide(self._centred, self.window, out=self._emp)
+            self._emp_end = self.n_seen
         return self._emp
 
     def _window_cov(self):
-        s = self._sums.sum(axis=0)
-        np.sum(self._outer, axis=0, out=self._emp)
-        self._emp -= s[..., :, None] * s[..., None, :] / self.window
-        self._emp /= self.window
-        return oas_shrink(self._emp, self.window)
+        return self._window()
+
+    def _make_window(self):
+        """The window's OAS covariance from the ring: a closure over the buffers (the steady
+        state runs it every step, so its lookups are done once)."""
+        c, g, window = self.n_channels, self.n_groups, self.window
+        matmul, subtract, multiply, add = np.matmul, np.subtract, np.multiply, np.add
+        ones, ring_flat = self._ones, self._ring_flat
+        tot = self._tot
+        tot_flat = tot.reshape(1, -1)
+        v = tot[:, :c, c : c + 1]
+        vt = v.transpose(0, 2, 1)
+        sxx = tot[:, :c, :c]
+        outer, centred = self._outer, self._centred
+        stats_in, stats = self._stats_in, self._stats
+        stats_row = stats_in[:, :, 0][:, None, :]
+        stats_flat = stats.reshape(g, 2)
+        scale, shift = self._scale.reshape(g), self._shift.reshape(g)
+        covs, diag = self._covs, self._covs_diag
+        scale3, shift2 = self._scale, self._shift
+
+        def window_cov():
+            # the blocks' products summed (a product with ones: the ring is small)
+            matmul(ones, ring_flat, out=tot_flat)
+            matmul(v, vt, out=outer)
+            subtract(sxx, outer, out=centred)
+            # [Σ centred², trace(centred)] of every group, then OAS of centred / window
+            matmul(stats_row, stats_in, out=stats)
+            squares, traces = stats_flat.T.tolist()
+            # OAS of centred / window: the division goes into the two coefficients
+            scale[:], shift[:] = _oas_coefficients(traces, squares, c, window, window)
+            multiply(centred, scale3, out=covs)
+            add(diag, shift2, out=diag)
+            return covs
+
+        return window_cov

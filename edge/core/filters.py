@@ -2,18 +2,21 @@
 
 Only SOS is used (numerically safe for narrow bands at 500 Hz); every design
 is checked for stability when it is built.  The batch form filters a whole
-recording from zero state; the streaming form (:class:`SosFilter`) carries
-the filter state across chunks, so chunked filtering equals one-shot
-filtering sample for sample.
+recording from zero state; the streaming forms (:class:`SosFilter`, one cascade, and
+:class:`FilterBank`, a shared cascade followed by parallel band cascades) carry the filter
+state across chunks, so chunked filtering equals one-shot filtering sample for sample.
+
+Importing this module does not import ``scipy.signal`` (a few hundred modules and tens of
+MB that the device does not need): the designs and the batch form import it when they run,
+and the streaming forms call the compiled kernel behind ``sosfilt``, loaded on its own.
 """
 
-import numpy as np
-from scipy import signal
+import importlib.machinery
+import importlib.util
+import os
+import sys
 
-try:  # scipy's compiled kernel behind sosfilt: in place, without the wrapper's overhead
-    from scipy.signal._sosfilt import _sosfilt as _sosfilt_kernel
-except ImportError:  # pragma: no cover - another scipy layout
-    _sosfilt_kernel = None
+import numpy as np
 
 # A pole this close to the unit circle is treated as unstable: float64 SOS
 # sections beyond it ring for minutes and amplify rounding.
@@ -68,6 +71,8 @@ def design_bandpass(low_hz, high_hz, fs, order=4):
         raise ValueError(
             f"band ({low_hz}, {high_hz}) Hz must satisfy 0 < low < high < fs/2 = {fs / 2}"
         )
+    from scipy import signal
+
     sos = signal.butter(order, [low_hz, high_hz], btype="bandpass", fs=fs, output="sos")
     return check_stable(sos, f"band-pass {low_hz}-{high_hz} Hz")
 
@@ -83,6 +88,8 @@ def design_notch(freq_hz, width_hz, fs):
         raise ValueError(f"notch at {freq_hz} Hz must lie in (0, fs/2 = {fs / 2})")
     if width_hz <= 0:
         raise ValueError(f"notch width must be positive, got {width_hz}")
+    from scipy import signal
+
     b, a = signal.iirnotch(freq_hz, freq_hz / width_hz, fs=fs)
     return check_stable(signal.tf2sos(b, a), f"notch {freq_hz} Hz")
 
@@ -100,26 +107,84 @@ def causal_filter(sos, x):
     y : ndarray, shape (..., n_times)
         A new array; ``x`` is not modified.
     """
+    from scipy import signal
+
     return signal.sosfilt(sos, x, axis=-1)
 
 
-def _kernel_matches_sosfilt():
-    """Use the compiled kernel only if it reproduces ``signal.sosfilt`` bit for bit here."""
+def _load_kernel():
+    """scipy's compiled ``_sosfilt(sos, x, zi)`` (in place, ``zi`` as (n_signals, n_sections,
+    2)), or None.
+
+    Importing ``scipy.signal._sosfilt`` the usual way runs ``scipy.signal/__init__`` first,
+    which imports all of ``scipy.signal`` (with ``scipy.stats``, ``interpolate``,
+    ``optimize``...); the extension module itself needs only numpy, so it is loaded from its
+    file under its own name (and shared with ``scipy.signal`` if that is imported later).
+    """
+    name = "scipy.signal._sosfilt"
+    try:
+        module = sys.modules.get(name)
+        if module is None:
+            spec = importlib.util.find_spec("scipy")
+            if spec is None or not spec.submodule_search_locations:
+                return None
+            folder = os.path.join(next(iter(spec.submodule_search_locations)), "signal")
+            for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+                path = os.path.join(folder, "_sosfilt" + suffix)
+                if os.path.isfile(path):
+                    break
+            else:
+                return None
+            loader = importlib.machinery.ExtensionFileLoader(name, path)
+            module = importlib.util.module_from_spec(
+                importlib.util.spec_from_file_location(name, path, loader=loader))
+            loader.exec_module(module)
+            sys.modules[name] = module
+        return module._sosfilt
+    except Exception:  # noqa: BLE001 - any failure means: use the public function
+        return None
+
+
+_sosfilt_kernel = _load_kernel()
+
+
+def _reference_sosfilt(sos, x, zi):
+    """The recursion of ``sosfilt`` (transposed direct form II, a0 = 1) in numpy, vectorised
+    over signals: what the compiled kernel must compute. ``x`` and ``zi`` are updated in
+    place (``zi`` as (n_signals, n_sections, 2))."""
+    for n in range(x.shape[1]):
+        cur = x[:, n].copy()
+        for s, (b0, b1, b2, _a0, a1, a2) in enumerate(sos):
+            new = b0 * cur + zi[:, s, 0]
+            zi[:, s, 0] = b1 * cur - a1 * new + zi[:, s, 1]
+            zi[:, s, 1] = b2 * cur - a2 * new
+            cur = new
+        x[:, n] = cur
+
+
+def _kernel_is_sosfilt():
+    """Use the compiled kernel only if it computes the ``sosfilt`` recursion (state layout,
+    in place) here; checked against :func:`_reference_sosfilt` without importing
+    ``scipy.signal`` (the tests also check it bit for bit against ``sosfilt`` itself)."""
     if _sosfilt_kernel is None:
         return False
     try:
-        sos = signal.butter(4, [15, 150], btype="bandpass", fs=500, output="sos")
-        x = np.random.default_rng(0).standard_normal((3, 64))
-        want, want_zf = signal.sosfilt(sos, x, axis=-1, zi=np.zeros((sos.shape[0], 3, 2)))
-        got, got_zf = x.copy(), np.zeros((3, sos.shape[0], 2))
-        _sosfilt_kernel(sos, got, got_zf)
-        return bool(np.array_equal(got, want) and
-                    np.array_equal(got_zf, want_zf.transpose(1, 0, 2)))
+        # a 15-150 Hz band-pass at 500 Hz (order 2), rounded: no design (scipy.signal) needed
+        sos = np.array([[0.33068255, 0.6613651, 0.33068255, 1.0, 0.30916771, 0.2275924],
+                        [1.0, -2.0, 1.0, 1.0, -1.73526003, 0.77072873]])
+        x = np.random.default_rng(0).standard_normal((3, 24))
+        zi = np.random.default_rng(1).standard_normal((3, sos.shape[0], 2))
+        want, want_zi = x.copy(), zi.copy()
+        _reference_sosfilt(sos, want, want_zi)
+        got, got_zi = x.copy(), zi.copy()
+        _sosfilt_kernel(sos, got, got_zi)
+        return bool(np.allclose(got, want, rtol=1e-12, atol=1e-12) and
+                    np.allclose(got_zi, want_zi, rtol=1e-12, atol=1e-12))
     except Exception:  # noqa: BLE001 - any failure means: use the public function
         return False
 
 
-FAST_KERNEL = _kernel_matches_sosfilt()
+FAST_KERNEL = _kernel_is_sosfilt()
 
 
 class SosFilter:
@@ -127,7 +192,7 @@ class SosFilter:
 
     On the device chunks are small, where ``scipy.signal.sosfilt``'s Python
     wrapper costs several times the filtering itself; when scipy's compiled
-    kernel is importable and reproduces ``sosfilt`` exactly (checked once at
+    kernel is loadable and computes the ``sosfilt`` recursion (checked once at
     import), it is called directly.
 
     Parameters
@@ -172,9 +237,213 @@ class SosFilter:
                 out[...] = x
             _sosfilt_kernel(self.sos, out, self._zi)
             return out
+        from scipy import signal
+
         y, zf = signal.sosfilt(self.sos, x, axis=-1, zi=self._zi)
         self._zi[...] = zf
         if out is not None:
             out[...] = y
             return out
         return y
+
+
+#: An SOS section that passes its input unchanged (pads cascades to a common length).
+_IDENTITY_SECTION = np.array([1.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+
+
+def _run_cascade(sos, x, zi):
+    """Filter the rows of ``x`` in place through ``sos``, state ``zi`` (n_rows, n_sections, 2)
+    updated in place: the compiled kernel, or ``sosfilt`` where it is not usable."""
+    if FAST_KERNEL:
+        _sosfilt_kernel(sos, x, zi)
+        return
+    from scipy import signal
+
+    y, zf = signal.sosfilt(sos, x, axis=-1, zi=np.moveaxis(zi, 1, 0))
+    x[...] = y
+    zi[...] = np.moveaxis(zf, 0, 1)
+
+
+def block_matrix(sos, n):
+    """The cascade ``sos`` over ``n`` samples as one linear map.
+
+    With ``s`` the state of the cascade (its sections' two delays, in the kernel's
+    (n_sections, 2) order, flattened) and ``u`` a chunk of ``n`` samples, the chunk's output
+    ``y`` and the state after it are ``[y, s'] = [u, s] @ M``, row vectors. Column ``j`` of
+    ``M`` is the response to a unit sample (rows ``:n``) or a unit state (rows ``n:``),
+    computed by the recursion itself.
+
+    Parameters
+    ----------
+    sos : ndarray, shape (n_sections, 6)
+    n : int
+
+    Returns
+    -------
+    M : ndarray, shape (n + 2 * n_sections, n + 2 * n_sections)
+    """
+    k = 2 * sos.shape[0]
+    x = np.zeros((n + k, n))
+    x[:n] = np.eye(n)
+    zi = np.zeros((n + k, k))
+    zi[n:] = np.eye(k)
+    zi = zi.reshape(n + k, sos.shape[0], 2)
+    _run_cascade(np.ascontiguousarray(sos, dtype=np.float64), x, zi)
+    return np.concatenate([x, zi.reshape(n + k, k)], axis=1)
+
+
+class FilterBank:
+    """Streaming form of a shared cascade followed by parallel cascades on its output.
+
+    The feature filters: the preprocessing chain on every channel, then each band's
+    band-pass on the preprocessed signal.  Each band's chain (the shared sections, then its
+    own; all padded with pass-through sections to one length) is a linear time-invariant
+    system, so a chunk of ``n`` samples maps to its output and the next state by one
+    matrix (:func:`block_matrix`): every band and channel of a chunk costs **one** matrix
+    product, ``[u, s_b] @ M_b`` for all bands ``b`` at once, instead of one recursion per
+    cascade (scipy's kernel runs one cascade per call and is bound by the latency of its
+    recursion).  The matrices are built on the first chunk of each length up to
+    ``block_max`` samples (a few per stream: the chunk that completes a window has about
+    ``step`` samples); longer chunks run the recursion (the compiled ``sosfilt`` kernel)
+    on each band's chain.  Both carry the same state, so chunked filtering equals
+    ``causal_filter(band, causal_filter(shared, x))`` sample for sample (to rounding: the
+    matrix form sums in another order).
+
+    The filters are linear, so a per band and channel factor on the output (``scale``: the
+    z-score's 1/std) is applied to the input instead, in the copy every chunk needs anyway;
+    the state is kept in those units.
+
+    Parameters
+    ----------
+    shared_sos : ndarray, shape (n_shared, 6)
+    band_sos : sequence of ndarray, each shape (n_sections_b, 6)
+    n_channels : int
+    block_max : int
+        Longest chunk filtered by matrix products (0: always the recursion).
+    scale : ndarray, shape (n_bands, n_channels), optional
+        Factor of each band's output per channel (default 1).
+    last_row : float
+        Value of the extra last row of the output (the block sums' constant row).
+    """
+
+    #: Block matrices are kept for at most this many chunk lengths.
+    CACHE = 8
+
+    def __init__(self, shared_sos, band_sos, n_channels, block_max=64, scale=None,
+                 last_row=1.0):
+        self.n_channels = int(n_channels)
+        shared = check_stable(shared_sos)
+        bands = [check_stable(s) for s in band_sos]
+        self.n_bands = len(bands)
+        k = shared.shape[0] + max(b.shape[0] for b in bands)
+        self.n_sections = k
+        self.chains = [np.ascontiguousarray(np.vstack(
+            [shared, b, np.tile(_IDENTITY_SECTION, (k - shared.shape[0] - b.shape[0], 1))]))
+            for b in bands]
+        self.block_max = int(block_max)
+        self.fast = FAST_KERNEL
+        scale = np.ones((self.n_bands, self.n_channels)) if scale is None else \
+            np.array(scale, dtype=float)
+        if scale.shape != (self.n_bands, self.n_channels):
+            raise ValueError(f"scale must have shape {(self.n_bands, self.n_channels)}, "
+                             f"got {scale.shape}")
+        self.scale = scale
+        self._scale = np.ascontiguousarray(scale[:, :, None])
+        self.last_row = float(last_row)
+        # every band's chain state in the kernel's layout: (n_bands, n_channels, n_sections, 2)
+        self._state = np.zeros((self.n_bands, self.n_channels, k, 2))
+        self._flat_state = self._state.reshape(self.n_bands, self.n_channels, 2 * k)
+        # where the current state lives: _flat_state, or the state columns of the last block
+        # output (which the next chunk of the same length reads in place: no copy)
+        self._live = self._flat_state
+        self._blocks = {}
+        self._pinned = set()  # lengths whose block survives a cache clear (bound elsewhere)
+        self._outs = {}
+
+    def reset(self):
+        """Return to zero state (as at the start of a recording)."""
+        self._live[...] = 0.0
+
+    def _block(self, n):
+        """``[matrices, buffers, state views, index of the next input]`` for ``n`` samples.
+
+        Two buffers of shape (n_bands, n_channels + 1, n + 2 n_sections), ``last_row`` in
+        their last row, take turns as input and output: a chunk writes its samples into the
+        input's first ``n`` columns, whose last columns hold the state the previous chunk
+        wrote."""
+        got = self._blocks.get(n)
+        if got is None:
+            if len(self._blocks) >= self.CACHE:
+                self._move_state(self._flat_state)
+                self._blocks = {k: v for k, v in self._blocks.items() if k in self._pinned}
+            g, c, k2 = self.n_bands, self.n_channels, 2 * self.n_sections
+            mats = np.stack([block_matrix(chain, n) for chain in self.chains])
+            bufs = [np.zeros((g, c + 1, n + k2)) for _ in range(2)]
+            for buf in bufs:
+                buf[:, c] = self.last_row
+            got = self._blocks[n] = [mats, bufs, [buf[:, :c, n:] for buf in bufs], 0]
+        return got
+
+    def gains(self, n=None):
+        """Per band, the sum of the absolute impulse response of its chain (the largest
+        ``|output| / max |input|`` any input can give), or None where the response has not
+        died out within ``n`` samples (default: 60 s at 500 Hz)."""
+        n = 30000 if n is None else int(n)
+        out = []
+        for chain in self.chains:
+            h = np.zeros((1, n))
+            h[0, 0] = 1.0
+            _run_cascade(chain, h, np.zeros((1, chain.shape[0], 2)))
+            tail = np.abs(h[0, -n // 10:]).max()
+            out.append(None if not tail <= 1e-12 * np.abs(h).max() else float(np.abs(h).sum()))
+        return out
+
+    def _move_state(self, dest):
+        if self._live is not dest:
+            dest[...] = self._live
+            self._live = dest
+
+    def _out(self, n):
+        arr = self._outs.get(n)
+        if arr is None:
+            if len(self._outs) >= self.CACHE:
+                self._outs.clear()
+            arr = self._outs[n] = np.empty((self.n_bands, self.n_channels + 1, n))
+            arr[:, self.n_channels] = self.last_row
+        return arr
+
+    def process(self, x):
+        """Filter one chunk through every band's chain and carry the state.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n_channels, n_samples)
+            Not modified.
+
+        Returns
+        -------
+        out : ndarray, shape (n_bands, n_channels + 1, n_samples)
+            Band ``b``'s output (times ``scale``) in ``out[b, :n_channels]`` and
+            ``last_row`` in the last row (the layout
+            :meth:`edge.core.covariance.BlockCovariance.push` takes); an internal buffer (a
+            view), valid until the next call.
+        """
+        n = x.shape[-1]
+        c = self.n_channels
+        if 0 < n <= self.block_max:
+            block = self._block(n)
+            mats, bufs, states, i = block
+            self._move_state(states[i])  # a no-op when the last chunk had this length
+            inp, out = bufs[i], bufs[1 - i]
+            # every band's input, scaled; the state the last chunk left is in inp already
+            np.multiply(x, self._scale, out=inp[:, :c, :n])
+            np.matmul(inp[:, :c], mats, out=out[:, :c])
+            self._live = states[1 - i]
+            block[3] = 1 - i
+            return out[:, :, :n]
+        self._move_state(self._flat_state)
+        out = self._out(n)
+        np.multiply(x, self._scale, out=out[:, :c])
+        for b, chain in enumerate(self.chains):
+            _run_cascade(chain, out[b, :c], self._state[b])
+        return out

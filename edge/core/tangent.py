@@ -8,8 +8,13 @@ is pyriemann's ``TangentSpace(metric='riemann')``.
 
 The reference is the Riemannian (affine-invariant) mean of the training
 covariances.  A missing reference is an error, never a silent identity.
+
+:func:`tangent_vectors` is the batch form; :class:`TangentMap` maps one window's stack of
+band covariances with preallocated buffers and one eigendecomposition call for all bands
+(the streaming form), computing the same arithmetic.
 """
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -18,6 +23,32 @@ import numpy as np
 # all-constant window (a zero covariance) still gives a finite vector.  No
 # covariance of real, z-scored EMG comes near it.
 EIGEN_FLOOR = 1e-12
+
+
+def _eigh_gufunc():
+    """numpy's eigendecomposition kernel without the ``numpy.linalg.eigh`` wrapper (its
+    checks and error-state setup cost about half as much as an 8x8 decomposition), or None.
+
+    Used only if it returns exactly what ``numpy.linalg.eigh`` returns (checked once here);
+    where the decomposition fails it gives NaN instead of raising, which the callers check.
+    """
+    try:
+        from numpy.linalg import _umath_linalg
+
+        kernel = _umath_linalg.eigh_lo
+        rng = np.random.default_rng(0)
+        a = rng.standard_normal((3, 8, 20))
+        mats = a @ np.swapaxes(a, -1, -2)
+        vals, vecs = np.linalg.eigh(mats)
+        got_vals, got_vecs = kernel(mats, signature="d->dd")
+        if np.array_equal(vals, got_vals) and np.array_equal(vecs, got_vecs):
+            return kernel
+    except Exception:  # noqa: BLE001 - any failure means: use numpy.linalg.eigh
+        pass
+    return None
+
+
+_EIGH = _eigh_gufunc()
 
 
 def _eig_fn(mats, fn):
@@ -112,3 +143,87 @@ def riemannian_mean(covs, tol=1e-10, max_iter=100):
         if crit < tol:
             break
     return (mean + mean.T) / 2
+
+
+class TangentMap:
+    """Tangent vectors of one window's band covariances: the streaming form of
+    :func:`tangent_vectors` for a stack of ``n_groups`` matrices, with every intermediate
+    preallocated and one eigendecomposition call for the whole stack.
+
+    Parameters
+    ----------
+    n_groups, n_channels : int
+    """
+
+    def __init__(self, n_groups, n_channels):
+        g, c = int(n_groups), int(n_channels)
+        self.n_groups, self.n_channels = g, c
+        rows, cols, weights = upper_coefficients(c)
+        # the weighted upper triangle of a flattened matrix as one product: a single
+        # non-zero (1 or sqrt(2)) per column, so it gives exactly ``m[rows, cols] * weights``
+        self._select = np.zeros((c * c, len(rows)))
+        self._select[rows * c + cols, np.arange(len(rows))] = weights
+        self._a = np.zeros((g, c, c))
+        self._white = np.zeros((g, c, c))
+        self._vals = np.zeros((g, c))
+        self._vals_flat = self._vals.reshape(-1)
+        self._ones = np.ones(g * c)
+        self._vecs = np.zeros((g, c, c))
+        #: Whether the last call's numbers were all finite (its eigenvalues were: numpy's
+        #: kernel gives NaN eigenvalues and vectors together where it fails).
+        self.finite = True
+        self.apply = self._make_apply()
+
+    def __call__(self, covs, ref_invsqrt, out):
+        """Write the tangent vectors of ``covs`` at the reference into ``out``.
+
+        Parameters
+        ----------
+        covs : ndarray, shape (n_groups, n_channels, n_channels)
+        ref_invsqrt : ndarray, shape (n_groups, n_channels, n_channels)
+            ``R^-1/2`` of each group's reference.
+        out : ndarray, shape (n_groups * n_tangent,) or (n_groups, n_tangent)
+            C-contiguous.
+
+        Returns
+        -------
+        out : ndarray
+            Non-finite where the decomposition failed, and then :attr:`finite` is False;
+            with numpy's own ``eigh`` (no kernel here) such a failure raises ``LinAlgError``
+            instead.
+        """
+        self.finite = self.apply(covs, ref_invsqrt, out)
+        return out
+
+    def _make_apply(self):
+        """``apply(covs, ref_invsqrt, out) -> finite``: :meth:`__call__` as a closure over
+        the buffers (the device runs it every window, so its lookups are done once)."""
+        g, c = self.n_groups, self.n_channels
+        a, white, vals, vecs = self._a, self._white, self._vals, self._vecs
+        vecs_t = vecs.transpose(0, 2, 1)
+        white_flat = white.reshape(g, c * c)
+        vals_flat, ones, select = self._vals_flat, self._ones, self._select
+        vals_col = vals[:, None, :]
+        matmul, multiply, maximum, log = np.matmul, np.multiply, np.maximum, np.log
+        eigh = _EIGH
+        isfinite = math.isfinite
+
+        def apply(covs, ref_invsqrt, out):
+            matmul(ref_invsqrt, covs, out=a)
+            matmul(a, ref_invsqrt, out=white)
+            if eigh is not None:
+                eigh(white, signature="d->dd", out=(vals, vecs))
+                v, e = vals, vecs
+            else:
+                v, e = np.linalg.eigh(white)
+            maximum(v, EIGEN_FLOOR, out=vals)
+            log(vals, out=vals)
+            # finite eigenvalues (and so vectors) give a finite vector: logs are at most ~700
+            finite = isfinite(vals_flat @ ones)
+            # logm = V diag(log λ) Vᵀ, of which only the weighted upper triangle is kept
+            multiply(e, vals_col, out=a)
+            matmul(a, vecs_t if e is vecs else e.transpose(0, 2, 1), out=white)
+            matmul(white_flat, select, out=out if out.ndim == 2 else out.reshape(g, -1))
+            return finite
+
+        return apply

@@ -9,6 +9,15 @@ gyroscope 23–25, package number 26, timestamp 27, marker 28.  A jump in the
 package number means lost packets: they are counted and reported as a gap.
 After each chunk, ``last_packages`` and ``last_timestamps`` hold that chunk's package numbers
 and SDK time stamps (one per sample), for callers that keep them (``trr-export record``).
+
+Each poll of the SDK is a few foreign calls (a fraction of a millisecond of CPU when the
+caches are cold, as they are after a sleep). A reader that says how many samples it can
+use next (:attr:`MindroveSource.wanted`: the daemon sets it to the samples until its next
+window) is polled only as often as that needs: the source asks the SDK how many samples
+it holds (one call) and, when too few, sleeps until the missing ones can have arrived
+(they cannot arrive before their time), then polls every ``poll_ms`` as before. The
+latency stays within one poll period; at 10 Hz a window costs two or three polls
+instead of twenty.
 """
 
 import logging
@@ -51,6 +60,10 @@ class MindroveSource(Source):
     """
 
     name = "mindrove"
+    #: Samples the reader can use next (a hint, None: unknown); see the module docstring.
+    wanted = None
+    #: The longest sleep of one read with a hint (the daemon's stall check runs between reads).
+    MAX_WAIT_S = 0.1
 
     def __init__(self, playback_file=None, ip_address=None, ip_port=None, timeout_s=5.0,
                  buffer_samples=5000, package_modulo=256, poll_ms=5.0):
@@ -129,12 +142,26 @@ class MindroveSource(Source):
             except Exception as exc:  # noqa: BLE001 - stopping must always finish
                 log.debug("%s: %s", call.__name__, exc)
 
+    def _wait_s(self):
+        """Seconds to sleep before the next poll (see the module docstring)."""
+        if not self.wanted:
+            return self.poll_s
+        missing = self.wanted - int(self._board.get_board_data_count())
+        if missing <= 0:
+            return 0.0
+        return min(max(self.poll_s, missing / self.fs), self.MAX_WAIT_S)
+
     def read(self):
         if self._board is None:
             raise SourceError(f"the {self.name} board is not started")
-        # a fixed poll period, data or not: the SDK's buffer fills a sample every 2 ms, and
-        # polling faster only costs CPU (each poll is a few foreign calls)
-        time.sleep(self.poll_s)
+        # without a hint a fixed poll period, data or not: the SDK's buffer fills a sample
+        # every 2 ms, and polling faster only costs CPU (each poll is a few foreign calls)
+        try:
+            wait = self._wait_s()
+        except Exception as exc:
+            raise SourceError(f"{self.name} board read failed: {exc}") from exc
+        if wait:
+            time.sleep(wait)
         try:
             data = self._board.get_board_data()
         except Exception as exc:
@@ -149,9 +176,12 @@ class MindroveSource(Source):
     def _check_packages(self, pkg):
         pkg = pkg.astype(np.int64)
         prev = self._last_package
-        seq = pkg if prev is None else np.concatenate([[prev], pkg])
-        steps = np.mod(np.diff(seq), self.package_modulo)
-        lost = int(np.sum(np.where(steps == 0, 0, steps - 1)))
+        steps = np.empty(len(pkg), dtype=np.int64)  # from the previous chunk's last package
+        steps[0] = pkg[0] - (pkg[0] - 1 if prev is None else prev)
+        np.subtract(pkg[1:], pkg[:-1], out=steps[1:])
+        np.remainder(steps, self.package_modulo, out=steps)
+        # a step of k > 0 is k - 1 lost packages; 0 is a repeated package, none lost
+        lost = int(steps.sum()) - int(np.count_nonzero(steps))
         if lost:
             self.dropped += lost
             self._gap = True

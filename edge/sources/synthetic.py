@@ -1,12 +1,22 @@
 """The live synthetic source: the generator of :mod:`edge.synthetic`, paced at 500 Hz.
 
-The daemon's built-in default, so ``trr-edge run`` works with no hardware.
+The daemon's built-in default, so ``trr-edge run`` works with no hardware.  Delivery is
+paced as before (a chunk every ``chunk_ms``, once it is due); the samples are synthesised
+ahead, :data:`GENERATE_S` at a time while the source would wait anyway: a call of the
+generator costs about the same for 10 samples as for 250, so the source's own CPU drops
+from a few percent of a core to a fraction of one.  The generator is chunk-invariant, so
+the stream is sample for sample what it was.
 """
 
 import time
 
+import numpy as np
+
 from edge.sources import Source
 from edge.synthetic import SyntheticSubject
+
+#: Seconds of signal synthesised per call of the generator.
+GENERATE_S = 0.5
 
 
 class SyntheticSource(Source):
@@ -30,21 +40,33 @@ class SyntheticSource(Source):
         self.chunk_s = chunk_ms / 1000.0
         self.clock = clock
         self._gen = None
+        self._sent = 0  # samples delivered
+        self._ahead = self._empty  # synthesised, not yet delivered
 
     def start(self):
         if self._gen is None:
             self._gen = SyntheticSubject(self.seed, self.subject, self.fs)
-        self._t0 = self.clock() - self._gen.n_generated / self.fs
-        self._sent = self._gen.n_generated
+        self._t0 = self.clock() - self._sent / self.fs
+
+    def _top_up(self, n):
+        """Synthesise ahead until at least ``n`` samples wait to be delivered."""
+        if self._ahead.shape[1] < n:
+            more = max(n - self._ahead.shape[1], int(round(GENERATE_S * self.fs)))
+            emg, _, _ = self._gen.generate(more)
+            self._ahead = np.concatenate([self._ahead, emg], axis=1)
 
     def read(self):
         chunk = max(1, int(round(self.chunk_s * self.fs)))
         wait = (self._sent + chunk) / self.fs - (self.clock() - self._t0)
         if wait > 0:
-            time.sleep(wait)  # until a whole chunk is due, as an armband packet would be
+            self._top_up(chunk)  # in the time this read waits anyway
+            wait = (self._sent + chunk) / self.fs - (self.clock() - self._t0)
+            if wait > 0:
+                time.sleep(wait)  # until a whole chunk is due, as an armband packet would be
         due = int((self.clock() - self._t0) * self.fs) - self._sent
         if due <= 0:
             return self._empty
-        emg, _, _ = self._gen.generate(due)
+        self._top_up(due)
+        emg, self._ahead = self._ahead[:, :due].copy(), self._ahead[:, due:]
         self._sent += due
         return emg
