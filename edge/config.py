@@ -106,6 +106,13 @@ class PotatoConfig:
     threshold_sigma: float = 3.0
 
 
+# --- LSL (docs/lsl.md): the lsl:NAME source's options
+@dataclass
+class LslConfig:
+    resolve_s: float = 2.0  # how long a start/reconnect looks for the stream
+# --- end LSL
+
+
 @dataclass
 class Config:
     bundle: str | None = None
@@ -116,6 +123,7 @@ class Config:
     duration_s: float | None = None
     quantized: bool = False
     log_level: str = "info"
+    view: int | str | None = None  # live view: "[HOST:]PORT" or a port; null: off (edge/view)
     mindrove: MindroveConfig = field(default_factory=MindroveConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
@@ -126,6 +134,10 @@ class Config:
     monitor: MonitorConfig = field(default_factory=MonitorConfig)
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
     potato: PotatoConfig = field(default_factory=PotatoConfig)
+    # --- LSL: observer outputs beside the hand (lsl[:NAME], stdout) and the lsl source
+    also: list | None = None
+    lsl: LslConfig = field(default_factory=LslConfig)
+    # --- end LSL
 
 
 CHOICES = {"guard.smoothing": ("none", "one_euro"),
@@ -202,6 +214,7 @@ RANGES = {
     "adapt.seconds": Range(0, hi=3600),  # 0: off; beyond an hour it never switches in practice
     "adapt.rate": Range(0, hi=0.5),  # geodesic step per window; 0: off
     "potato.threshold_sigma": Range(0, hi=100),  # 0: off; below 1 see check_values
+    "lsl.resolve_s": Range(0, lo_open=True, hi=60),  # LSL: a start blocks the loop this long
 }
 
 
@@ -221,6 +234,17 @@ def _coerce(value, tp, key, where=""):
     optional = False
     if typing.get_origin(tp) in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
+        # --- a key of several types (view: a port number or a "[HOST:]PORT" string)
+        if len(args) > 1 and value is not None:
+            for a in args:
+                try:
+                    return _coerce(value, a, key, where)
+                except UserError:
+                    pass
+            raise UserError(f"{_prefix(where)}config key '{key}' must be "
+                            f"{' or '.join(_describe(a) for a in args)} or null, got "
+                            f"{_short(value)} ({type(value).__name__})")
+        # --- end
         optional, tp = True, args[0]
     if value is None:
         if optional:

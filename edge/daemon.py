@@ -18,6 +18,8 @@ Faults in the inputs never end the loop:
   knock): skipped like a NaN window, counted as ``artifact windows``; the guard holds and the
   hand goes safe if they persist;
 - a failing hand sink: retried in the background (:class:`edge.sinks.ResilientSink`);
+- a failing observer (``also``: an LSL outlet, stdout): retried in the background by its own
+  wrapper (:class:`edge.sinks.Observers`); the hand never sees it;
 - a failing telemetry file (full disk): reported once, telemetry off;
 - no prediction for ``guard.safe_after_ms``: safe pose (and the hand sinks' writer threads
   send it by themselves when targets stop, even while this loop is blocked);
@@ -60,7 +62,14 @@ from edge.guard import Guard, OneEuro
 from edge.monitor import Monitor, SystemProbe
 from edge.notify import Notifier
 from edge.pipeline import Pipeline, adapt_options, step_for_rate
-from edge.sinks import ResilientSink, TelemetryWriter, open_sink
+from edge.sinks import (  # Observers, SampleClock, open_observer: LSL / --also (docs/lsl.md)
+    Observers,
+    ResilientSink,
+    SampleClock,
+    TelemetryWriter,
+    open_observer,
+    open_sink,
+)
 from edge.sources import SourceError, open_source
 from edge.validate import check_guard, validate
 
@@ -73,7 +82,9 @@ LOG_REPEAT_S = 10.0
 #: once, the hand's writer thread has its own copy of ``guard.safe_after_ms``, the monitor and
 #: the log level are set at start. They keep their running values until a restart.
 RESTART_ONLY = ("source", "mindrove", "synthetic", "replay", "hand", "serial", "leap",
-                "guard.safe_after_ms", "monitor", "log_level", "duration_s")
+                "guard.safe_after_ms", "monitor", "log_level", "duration_s",
+                "view",  # view: the server binds its port once, at start
+                "also", "lsl")  # also, lsl: observers and the LSL inlet are opened once
 
 
 def _get(cfg, key):
@@ -138,10 +149,23 @@ class Daemon:
         validate(cfg, bundle, source=source is None, hand=sink is None)  # as `check` does
         self.cfg, self.bundle, self.model = cfg, bundle, model
         self.source = source if source is not None else open_source(cfg.source, cfg)
+        if hasattr(self.source, "expect"):  # LSL: the stream is checked once resolved
+            self.source.expect(bundle.spec.fs, bundle.spec.n_channels, bundle.check_source)
         bundle.check_source(self.source.fs, self.source.n_channels)
         self.step = step_for_rate(bundle.spec, cfg.rate_hz)
         inner = sink if sink is not None else open_sink(cfg.hand, bundle, cfg)
         self.sink = ResilientSink(inner, cfg.stream.reconnect_min_s, cfg.stream.reconnect_max_s)
+        # --- LSL / --also (docs/lsl.md): observers beside the hand, isolated from it; LSL
+        # sinks stamp each prediction with its newest sample's time (SampleClock, per chunk)
+        self.observers = Observers([open_observer(t, bundle, cfg) for t in cfg.also or ()],
+                                   cfg.stream.reconnect_min_s, cfg.stream.reconnect_max_s)
+        self.sample_clock = None
+        for s in [inner, *self.observers.inner()]:
+            if hasattr(s, "use_clock"):
+                self.sample_clock = self.sample_clock or SampleClock(bundle.spec.fs)
+                s.use_clock(self.sample_clock)
+        self._observe = self.observers if self.observers else None
+        # --- end LSL
         self.guard = make_guard(bundle, cfg)
         self.notifier = notifier if notifier is not None else Notifier()
         self.monitor = Monitor(SystemProbe(cfg.monitor.sysfs_root),
@@ -149,7 +173,11 @@ class Daemon:
         self.telemetry = TelemetryWriter(cfg.telemetry) if cfg.telemetry else None
         self.pipeline = Pipeline(bundle, model, self.step, self.guard, self.sink,
                                  self.telemetry, self.monitor, cfg.stream.saturation_uv,
-                                 cfg.stream.settle_samples, **adapt_options(cfg))
+                                 cfg.stream.settle_samples, **adapt_options(cfg),
+                                 on_prediction=self._observe)  # LSL / --also
+        # a source with a ``wanted`` hint (the armband's) is told the samples the next
+        # window needs before each read, and polls accordingly
+        self._wants = hasattr(self.source, "wanted")
         self.stop_event = threading.Event()
         self.reload_event = threading.Event()
         self.config_loader = None
@@ -164,6 +192,13 @@ class Daemon:
         self.stalls_in_a_row = 0  # stalls since the source last delivered samples
         self._stall_log = RateLimitedLog(LOG_REPEAT_S)
         self._t_start = None
+        # --- live view (edge/view): served from its own threads; the loop does nothing for it
+        self.view = None
+        if getattr(cfg, "view", None) is not None:
+            from edge.view import start_view
+
+            self.view = start_view(cfg.view, self, getattr(cfg, "where", ""))
+        # --- end live view
 
     # ------------------------------------------------------------------ control
     def request_stop(self, *_):
@@ -246,6 +281,7 @@ class Daemon:
 
     def _loop(self, duration_s):
         self.sink.open()
+        self.observers.open()  # LSL / --also: a failing open is retried in the background
         self._t_start = t_start = time.monotonic()
         if not self._connect(first=True):
             return
@@ -261,6 +297,8 @@ class Daemon:
                 last_data = time.monotonic()
                 self.notifier.watchdog_ping()
                 continue
+            if self._wants:  # the source polls only as often as the next window needs
+                self.source.wanted = self.pipeline.samples_wanted()
             try:
                 chunk = self.source.read()
             except Exception as exc:  # noqa: BLE001 - SourceError, or a driver's own error
@@ -287,7 +325,11 @@ class Daemon:
                     self.monitor.dropped_samples = self.source.dropped
                     self.pipeline.reset()
                     log.warning("samples lost: filters restarted")
-                if self.pipeline.push(chunk, time.perf_counter()):
+                arrival = time.perf_counter()
+                if self.sample_clock is not None:  # LSL: where this chunk's samples sit in time
+                    self.sample_clock.chunk(self.pipeline.n_samples, chunk.shape[1], arrival,
+                                            getattr(self.source, "stamps", None))
+                if self.pipeline.push(chunk, arrival):
                     self.safe = False
                 last_data = now
             elif self.source.finished and not self.source.paced:
@@ -383,7 +425,8 @@ class Daemon:
         self.guard, self.telemetry = guard, telemetry
         self.pipeline = Pipeline(bundle, model, step, guard, self.sink, telemetry,
                                  self.monitor, cfg.stream.saturation_uv,
-                                 cfg.stream.settle_samples, **adapt_options(cfg))
+                                 cfg.stream.settle_samples, **adapt_options(cfg),
+                                 on_prediction=self._observe)  # LSL / --also
         self.pipeline.base = sample
         self.stall_s = cfg.stream.stall_ms / 1000.0
         self.sink.retry_min_s = cfg.stream.reconnect_min_s
@@ -425,12 +468,15 @@ class Daemon:
             self.sink.safe_pose()
             self.sink.close()
         finally:
+            self.observers.close()  # LSL / --also
             self.state = "stopped"
             try:
                 self.source.stop()
             finally:
                 if self.telemetry is not None:
                     self.telemetry.close()
+        if self.view is not None:  # live view: last, so it shows "stopped" meanwhile
+            self.view.close()
         log.info("stopped: %d predictions", self.monitor.predictions)
 
 

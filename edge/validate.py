@@ -21,7 +21,12 @@ What it checks:
   is checked when run opens it), the rate against the bundle's hop
   (:func:`edge.pipeline.step_for_rate`), ``guard.safe_pose`` against its joint count,
   ``quantized`` against its files, and the hand again with the bundle (its joint order);
-- the telemetry file's directory.
+- the telemetry file's directory;
+- each ``also`` entry (an observer: ``lsl[:NAME]`` or ``stdout``), built with
+  :func:`edge.sinks.open_observer` as the daemon builds it, never opened; ``lsl`` sources and
+  sinks need the ``lsl`` extra installed (looked up, not imported);
+- the live view's address (``view``, :func:`edge.view.address.parse_view`; the port itself
+  is bound only by ``run``, so a port in use is found there).
 
 Nothing here connects to the armband, reads a recording or opens a port.
 """
@@ -92,6 +97,11 @@ def validate(cfg, bundle=None, where=None, source=True, hand=True):
         except UserError as exc:
             raise _again(where, exc) from exc
     _check_telemetry(cfg.telemetry, where)
+    # --- live view: the address `run` would bind (the port itself is only bound by run)
+    from edge.view.address import parse_view
+
+    parse_view(getattr(cfg, "view", None), where)
+    # --- end live view
     if bundle is not None:
         from edge.pipeline import step_for_rate
 
@@ -116,3 +126,12 @@ def validate(cfg, bundle=None, where=None, source=True, hand=True):
             open_sink(cfg.hand, bundle, cfg)  # built, never opened: no port, no thread
         except UserError as exc:
             raise _again(where, exc) from exc
+    # --- also: observer outputs, built (never opened) as the daemon builds them
+    from edge.sinks import open_observer
+
+    for text in cfg.also or ():
+        try:
+            open_observer(text, bundle, cfg)
+        except UserError as exc:
+            raise _again(where, exc) from exc
+    # --- end also

@@ -274,7 +274,8 @@ def cmd_record(args):
 
     check_session_dir(args.out, args.force)
     result = record(args.out, args.minutes, source=args.source, camera=args.camera,
-                    hand=args.hand, preview=args.preview, force=args.force, progress=print)
+                    hand=args.hand, preview=args.preview, force=args.force, progress=print,
+                    view=args.view)
     if result.status == "interrupted":
         raise KeyboardInterrupt(f"{result.message}; the session so far is in {result.out}")
     if result.status == "fault":
@@ -314,7 +315,7 @@ def _add_recentre(p):
                    "behaviour before re-centring)")
 
 
-def _add_record_args(p):
+def _add_record_args(p, record_only=False):
     p.add_argument("--minutes", type=positive_float, default=8.0,
                    help="length of the session")
     p.add_argument("--source", default="mindrove",
@@ -326,6 +327,10 @@ def _add_record_args(p):
                    "serial:PORT[,BAUD] or leap:PORT")
     p.add_argument("--preview", action="store_true",
                    help="show the camera image with the hand status (needs a display)")
+    if record_only:  # live view of the session (edge/view, docs/view.md)
+        p.add_argument("--view", metavar="[HOST:]PORT",
+                       help="serve a read-only live view of the camera's hand and the EMG "
+                       "counters on this port (host 127.0.0.1 unless given)")
 
 
 def build_parser():
@@ -510,7 +515,7 @@ def build_parser():
                      "with the data written (exit 1). See docs/record.md. Needs the record "
                      "extra: pip install 'trr-edge[record]'.")
     rc.add_argument("--out", required=True, help="session directory to write")
-    _add_record_args(rc)
+    _add_record_args(rc, record_only=True)
     add_force(rc, "existing session files in --out")
     rc.set_defaults(func=cmd_record)
 

@@ -2,7 +2,8 @@
 and the live synthetic generator.  All deliver chunks of shape ``(8, n)`` in µV.
 
 A source string selects one: ``synthetic``, ``mindrove``, ``playback:FILE.csv``,
-``replay:REC.fif`` (or ``.csv``).  :func:`parse_source` checks a string without opening
+``replay:REC.fif`` (or ``.csv``), ``lsl:NAME`` (a Lab Streaming Layer stream,
+:mod:`edge.sources.lsl`).  :func:`parse_source` checks a string without opening
 anything (``trr-edge check`` uses it); :func:`open_source` builds the source from it.
 """
 
@@ -80,7 +81,7 @@ class Source:
 
 
 REPLAY_SUFFIXES = (".fif", ".h5", ".hdf5", ".csv", ".tsv", ".txt")  # what replay.read_emg reads
-SOURCE_FORMS = "synthetic, mindrove, playback:FILE.csv or replay:REC.fif"
+SOURCE_FORMS = "synthetic, mindrove, playback:FILE.csv, replay:REC.fif or lsl:NAME"
 
 
 def parse_source(text):
@@ -120,6 +121,12 @@ def parse_source(text):
             raise UserError(f"cannot replay {arg}: use a .fif or emg2pose .hdf5 recording or an "
                             "SDK .csv file")
         return kind, arg
+    # --- lsl:NAME (edge/sources/lsl.py): parsed without the network; needs the lsl extra
+    if kind == "lsl":
+        from edge.sources.lsl import check_name
+
+        return kind, check_name(text, arg)
+    # --- end lsl
     raise UserError(f"unknown source {text!r}; use {SOURCE_FORMS}")
 
 
@@ -162,6 +169,12 @@ def open_source(text, config=None):
                               ip_port=m.ip_port, timeout_s=m.timeout_s,
                               buffer_samples=m.buffer_samples,
                               package_modulo=m.package_modulo, poll_ms=m.poll_ms)
+    # --- lsl:NAME: resolved when started (docs/lsl.md)
+    if kind == "lsl":
+        from edge.sources.lsl import LslSource
+
+        return LslSource(arg, resolve_s=cfg.lsl.resolve_s)
+    # --- end lsl
     from edge.sources.replay import ReplaySource
 
     return ReplaySource(arg, realtime=cfg.replay.realtime, chunk=cfg.replay.chunk)

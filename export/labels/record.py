@@ -538,7 +538,7 @@ def check_session_dir(out, force):
 def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview=False,
            force=False, config=None, labels=None, tracker=None, capture=None,
            progress=print, drop_limit_s=DROP_LIMIT_S, progress_every_s=PROGRESS_EVERY_S,
-           camera_timeout_s=2.0, install_signals=True):
+           camera_timeout_s=2.0, install_signals=True, view=None):
     """Record a session into the directory ``out`` (see the module docstring).
 
     Parameters
@@ -554,6 +554,9 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
         Stand-ins for the hand model and OpenCV's capture (see :class:`CameraLabels`).
     drop_limit_s : float
         EMG silence that ends the session (a shorter one is reconnected through).
+    view : str, int or None
+        ``"[HOST:]PORT"``: serve the live view (:mod:`edge.view`) of the session: the camera's
+        hand and the EMG counters (this session runs no model, so there is one hand).
 
     Returns
     -------
@@ -566,6 +569,10 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
 
     cfg = config or Config()
     out = check_session_dir(out, force)
+    if view is not None:  # live view: a bad address is refused before anything opens
+        from edge.view.address import parse_view
+
+        parse_view(view, "--view")
     seconds = float(minutes) * 60.0
     if not (math.isfinite(seconds) and seconds > 0):
         raise UserError(f"--minutes {minutes} must be a positive number of minutes, e.g. 8")
@@ -597,6 +604,18 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     store = EmgStore(src.n_channels, src.fs, getattr(src, "package_modulo", 256),
                      capacity=int((seconds + 30) * src.fs))
     lstore = LabelStore()
+    # --- live view: built in the view's threads from the stores; the EMG loop does nothing
+    server = None
+    if view is not None:
+        from edge.view.server import ViewServer
+
+        try:
+            server = ViewServer(view, RecordView(store, lstore, source_text, teleop),
+                                where="--view").start()
+        except UserError:
+            _close(src, None, None, pv, _Signals(False))
+            raise
+    # --- end live view
     signals = _Signals(install_signals)
     start_mono, start_unix = time.monotonic(), time.time()
     status, message = "complete", ""
@@ -620,11 +639,46 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
             log.error("recording failed", exc_info=True)
         if store.n == 0 and lt is None:
             _close(src, lt, sink, pv, signals)
+            if server is not None:  # live view
+                server.close()
             raise
     _close(src, lt, sink, pv, signals)
+    if server is not None:  # live view
+        server.close()
     summary = _write_session(out, store, lstore, labels, src, source_text, camera, hand, cfg,
                              start_mono, start_unix, status, message, teleop, progress)
     return SessionResult(status, message, out, summary)
+
+
+class RecordView:
+    """The live view's snapshot of a session (``record(view=...)``), built in the view's own
+    threads: the newest camera angles (NaN: no hand, drawn as none) and the EMG counters. The
+    label store's lock is taken for a copy of one row; the EMG loop is never waited for."""
+
+    def __init__(self, store, lstore, source, teleop=None):
+        self.store, self.lstore, self.source, self.teleop = store, lstore, source, teleop
+        self._t0 = time.monotonic()
+        self._last = (self._t0, 0)
+        self._rate = None
+
+    def __call__(self):
+        with self.lstore._lock:  # a copy of the newest row, under the labeller's own lock
+            n = self.lstore.rows.n
+            angles = self.lstore.rows["ang"][n - 1].copy() if n else None
+        hand = None if angles is None or not np.isfinite(angles).all() else angles.tolist()
+        now = time.monotonic()
+        t, k = self._last
+        if now - t >= 1.0:
+            self._rate, self._last = (n - k) / (now - t), (now, n)
+        streaming = self.store.n > 0
+        return {"mode": "record", "joints": list(JOINT_NAMES), "hands": {"camera": hand},
+                "predictions": int(n), "pred_per_s": self._rate,
+                "dropped": int(self.store.packets_lost), "source": self.source,
+                "stream": "streaming" if streaming else "no data",
+                "safe_pose": self.teleop is not None and hand is None,
+                "stale": not streaming or hand is None,
+                "frames_with_hand": int(self.lstore.detected), "emg_samples": int(self.store.n),
+                "uptime_s": now - self._t0}
 
 
 def _close(src, lt, sink, pv, signals):

@@ -1,4 +1,5 @@
-"""Where guarded angles go: nothing, JSON lines on stdout, a hand (plug-in), telemetry.
+"""Where guarded angles go: nothing, JSON lines on stdout, a hand (plug-in), an LSL outlet,
+telemetry.
 
 Telemetry rows made after the adaptation's switch carry ``"adapt": "adapted"``; before it,
 or with adaptation off, the key is absent (``docs/adaptation.md``).
@@ -9,6 +10,13 @@ A sink has ``open()``, ``write(t, angles)`` (never blocks the loop),
 entry-point group ``trr_edge.sinks``, so this package does not import the hand
 bridge.  :class:`ResilientSink` wraps a sink so that its failures are retried in
 the background while processing goes on.
+
+Observers (``--also SINK``, config ``also: [SINK, ...]``; ``docs/lsl.md``) are outputs beside
+the hand: ``lsl[:NAME]`` (:mod:`edge.sinks.lsl`, needs the ``lsl`` extra) and ``stdout``. Each
+is wrapped in its own :class:`ResilientSink`, so a failing observer is retried in the
+background and never reaches the hand. ``lsl[:NAME]`` may also be the hand itself
+(``--hand lsl``: no hand, only the stream). :class:`SampleClock` gives LSL sinks the time of a
+sample index on LSL's clock.
 """
 
 import json
@@ -72,9 +80,10 @@ class ResilientSink:
         Back-off between reopen attempts.
     """
 
-    def __init__(self, sink, retry_min_s=0.5, retry_max_s=5.0):
+    def __init__(self, sink, retry_min_s=0.5, retry_max_s=5.0, role="hand"):
         self.sink = sink
         self.name = getattr(sink, "name", type(sink).__name__)
+        self.role = role  # "hand" or "observer": what the log lines call it
         self.retry_min_s, self.retry_max_s = retry_min_s, retry_max_s
         self.errors = 0
         self.reopens = 0
@@ -97,8 +106,8 @@ class ResilientSink:
     def _fail(self, what, exc):
         self.errors += 1
         self._ok = False
-        log.warning("hand sink %s: %s failed (%s); retrying in the background", self.name,
-                    what, exc)
+        log.warning("%s sink %s: %s failed (%s); retrying in the background", self.role,
+                    self.name, what, exc)
         with self._lock:
             if self._retry is None or not self._retry.is_alive():
                 self._retry = threading.Thread(target=self._reopen, name=f"sink-{self.name}",
@@ -115,12 +124,12 @@ class ResilientSink:
                     pass
                 self.sink.open()
             except Exception as exc:  # noqa: BLE001
-                log.debug("hand sink %s: reopen failed: %s", self.name, exc)
+                log.debug("%s sink %s: reopen failed: %s", self.role, self.name, exc)
                 delay = min(delay * 2, self.retry_max_s)
                 continue
             self.reopens += 1
             self._ok = True
-            log.info("hand sink %s reopened", self.name)
+            log.info("%s sink %s reopened", self.role, self.name)
             return
 
     def write(self, t, angles):
@@ -144,7 +153,7 @@ class ResilientSink:
         try:
             self.sink.close()
         except Exception as exc:  # noqa: BLE001 - closing must finish
-            log.warning("hand sink %s: close failed: %s", self.name, exc)
+            log.warning("%s sink %s: close failed: %s", self.role, self.name, exc)
 
 
 def plugin_sinks():
@@ -153,7 +162,8 @@ def plugin_sinks():
 
 
 def open_sink(text, bundle=None, config=None):
-    """Build a sink from its string (``none``, ``stdout``, ``serial:PORT[,BAUD]``, ``leap:PORT``).
+    """Build a sink from its string (``none``, ``stdout``, ``lsl[:NAME]``, ``serial:PORT[,BAUD]``,
+    ``leap:PORT``).
 
     The sink is built, not opened: ``trr-edge check`` calls this too (through
     :func:`edge.validate.validate`) and discards the result, so a factory must check its
@@ -162,13 +172,17 @@ def open_sink(text, bundle=None, config=None):
     ``ValueError`` from one is a bad hand string or option and becomes a :class:`UserError`.
     """
     if not isinstance(text, str):
-        raise UserError(f"hand must be a string (none, stdout, serial:PORT[,BAUD], "
+        raise UserError(f"hand must be a string (none, stdout, lsl[:NAME], serial:PORT[,BAUD], "
                         f"leap:PORT), got {type(text).__name__}")
     kind, sep, arg = text.partition(":")
     if kind in ("none", "stdout"):
         if sep:
             raise UserError(f"hand {text!r}: {kind} takes no argument; write '{kind}'")
         return NullSink() if kind == "none" else StdoutSink()
+    if kind == "lsl":
+        from edge.sinks.lsl import LslOutlet
+
+        return LslOutlet.from_text(text, arg, sep, bundle=bundle, config=config)
     plugins = plugin_sinks()
     if kind in plugins:
         if not arg.strip():
@@ -177,8 +191,105 @@ def open_sink(text, bundle=None, config=None):
             return plugins[kind].load()(arg, bundle=bundle, config=config)
         except ValueError as exc:
             raise UserError(f"hand {text!r} cannot be used: {exc}") from exc
-    known = ", ".join(["none", "stdout", *(f"{k}:PORT" for k in sorted(plugins))])
+    known = ", ".join(["none", "stdout", "lsl[:NAME]", *(f"{k}:PORT" for k in sorted(plugins))])
     raise UserError(f"unknown hand {text!r}; use one of {known}")
+
+
+OBSERVER_FORMS = "lsl[:NAME] or stdout"
+
+
+def open_observer(text, bundle=None, config=None):
+    """Build (not open) one observer output of ``also``: ``lsl[:NAME]`` or ``stdout``.
+
+    Built the same way for ``check`` and ``run`` (:func:`edge.validate.validate`), so both
+    refuse the same strings; a hand (``serial:``, ``leap:``) belongs in ``hand``.
+    """
+    if not isinstance(text, str):
+        raise UserError(f"also: each entry must be a string ({OBSERVER_FORMS}), got "
+                        f"{type(text).__name__}")
+    kind = text.partition(":")[0]
+    if kind not in ("lsl", "stdout"):
+        raise UserError(f"also {text!r} is not an observer output; use {OBSERVER_FORMS} "
+                        "(a hand goes in --hand / 'hand:')")
+    return open_sink(text, bundle, config)
+
+
+class Observers:
+    """The ``also`` outputs, each isolated in a :class:`ResilientSink` (role "observer").
+
+    Called as the pipeline's ``on_prediction(t, raw, guarded)``: each observer gets the
+    guarded angles the hand got; a failure is counted, logged and retried in the background
+    by its own wrapper, so it never reaches the hand or stops the loop.
+    """
+
+    def __init__(self, sinks, retry_min_s=0.5, retry_max_s=5.0):
+        self.sinks = [ResilientSink(s, retry_min_s, retry_max_s, role="observer")
+                      for s in sinks]
+
+    def __bool__(self):
+        return bool(self.sinks)
+
+    def __call__(self, t, raw, guarded):
+        for s in self.sinks:
+            s.write(t, guarded)
+
+    @property
+    def errors(self):
+        return sum(s.errors for s in self.sinks)
+
+    def inner(self):
+        """The wrapped sinks themselves."""
+        return [s.sink for s in self.sinks]
+
+    def open(self):
+        for s in self.sinks:
+            s.open()
+
+    def close(self):
+        for s in self.sinks:
+            s.close()
+
+
+class SampleClock:
+    """The time of a sample index on LSL's clock, for the chunk being processed.
+
+    The daemon, per chunk and only when an LSL sink is in use, calls :meth:`chunk` (four
+    attribute assignments) before pushing it; a sink then asks :meth:`stamp` for the newest
+    sample ``t`` of a prediction, which always lies in that chunk.  With the source's own
+    per-sample stamps (an LSL inlet) the stamp is the source's; otherwise it is the chunk's
+    arrival (``time.perf_counter()``, mapped to LSL's clock by :attr:`offset`, measured when
+    an LSL sink opens) minus the samples that came after ``t`` in the chunk, at ``fs``.
+    """
+
+    def __init__(self, fs):
+        self.fs = float(fs)
+        self.start, self.n, self.arrival, self.stamps = 0, 0, None, None
+        self.offset = 0.0  # LSL clock minus perf_counter
+
+    def calibrate(self, local_clock):
+        """Measure LSL's clock against ``time.perf_counter`` (the arrival clock)."""
+        best = None
+        for _ in range(5):  # the tightest bracket wins: the reading between is the offset
+            a = time.perf_counter()
+            c = local_clock()
+            b = time.perf_counter()
+            if best is None or b - a < best[0]:
+                best = (b - a, c - (a + b) / 2)
+        self.offset = best[1]
+
+    def chunk(self, start, n, arrival, stamps=None):
+        """The chunk about to be pushed: sample indices ``start .. start+n-1``."""
+        self.start, self.n, self.arrival, self.stamps = start, n, arrival, stamps
+
+    def stamp(self, t):
+        """LSL time of sample index ``t``; None before the first chunk."""
+        i = t - self.start
+        s = self.stamps
+        if s is not None and 0 <= i < len(s):
+            return float(s[i])
+        if self.arrival is None:
+            return None
+        return self.arrival + self.offset - (self.n - 1 - i) / self.fs
 
 
 class TelemetryWriter:

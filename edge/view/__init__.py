@@ -1,0 +1,26 @@
+"""The live view: a read-only web page served by the daemon itself (``--view [HOST:]PORT``).
+
+- :mod:`edge.view.address` — the one check of ``--view`` / ``view:`` (light: no server).
+- :mod:`edge.view.server` — :class:`~edge.view.server.ViewServer`, the bounded, read-only HTTP
+  server (``/``, ``/static/...``, ``/state.json``, ``/events``) in threads of its own.
+- :mod:`edge.view.state` — :class:`~edge.view.state.DaemonState`, the snapshot of a running
+  daemon, built in the server's threads from fields the loop sets anyway.
+- ``static/`` — the page (index.html, app.js, style.css): plain JS and SVG, nothing fetched
+  from elsewhere.
+
+The processing loop never waits for a viewer; see ``docs/view.md``.
+"""
+
+
+def start_view(address, daemon, where=""):
+    """Serve the view of ``daemon`` on ``address`` (``"[HOST:]PORT"`` or a port); the server.
+
+    Raises
+    ------
+    edge.errors.UserError
+        A bad address, or one that cannot be bound (the port in use, ...).
+    """
+    from edge.view.server import ViewServer
+    from edge.view.state import DaemonState
+
+    return ViewServer(address, DaemonState(daemon), where=where).start()

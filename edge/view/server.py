@@ -1,0 +1,371 @@
+"""The view's HTTP server: read-only, bounded, in threads of its own.
+
+Contract
+--------
+- Started by :class:`ViewServer` (standard-library ``ThreadingHTTPServer``, daemon threads, one
+  thread per connection, one request per connection). It never calls into the processing
+  loop: it calls ``snapshot()`` (a callable returning a JSON-able dict, built from fields the
+  loop already sets) in its own threads, at most :attr:`ViewServer.rate_hz` times a second
+  whatever the number of viewers, and caches the encoded result.
+- Endpoints: ``/`` (the page), ``/static/<file>`` (only the files shipped in
+  ``edge/view/static/``, read at start; no listing, no path is ever joined to a directory),
+  ``/state.json`` (one snapshot), ``/events`` (Server-Sent Events: one snapshot per message at
+  the view's rate). Anything else: 404.
+- Read-only: GET and HEAD only (405 otherwise, with ``Allow``); no endpoint changes anything.
+- Bounds: request line :data:`MAX_LINE` bytes (414), headers :data:`MAX_HEADER_BYTES` bytes /
+  :data:`MAX_HEADERS` lines (431), :data:`REQUEST_TIMEOUT_S` to send a request, a token bucket
+  per client address (429 beyond ``requests_per_s`` with a burst of ``burst``), at most
+  ``max_streams`` concurrent ``/events`` clients (503), at most :data:`MAX_CONNECTIONS` open
+  connections (more are closed unanswered).
+- A slow client costs the loop nothing: every socket write happens in that client's thread with
+  a send timeout (``send_timeout_s``); a client that does not keep up is sent the newest
+  snapshot when its socket accepts again (older ones are dropped, never queued), and one that
+  stops reading is disconnected once the send times out.
+- Binding: a port in use, an address not on this machine or a port needing privileges is a
+  :class:`~edge.errors.UserError` naming the address and the fix. A non-loopback host logs a
+  warning that anyone on the network can read the angles.
+"""
+
+import io
+import json
+import logging
+import math
+import socket
+import threading
+import time
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+from edge.errors import UserError
+from edge.view.address import is_loopback, parse_view
+
+log = logging.getLogger(__name__)
+
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+STATIC_FILES = {"index.html": "text/html; charset=utf-8",
+                "app.js": "text/javascript; charset=utf-8",
+                "style.css": "text/css; charset=utf-8"}
+MAX_LINE = 2048  # request line, bytes
+MAX_HEADER_BYTES = 8192  # all header lines together
+MAX_HEADERS = 40
+REQUEST_TIMEOUT_S = 5.0  # to send the whole request (a silent client is dropped)
+MAX_CONNECTIONS = 32
+SSE_SNDBUF = 32 * 1024  # small kernel buffer: a client that stops reading is found out soon
+_HEADERS = {"Cache-Control": "no-store",
+            "X-Content-Type-Options": "nosniff",
+            "X-Frame-Options": "DENY",
+            "Referrer-Policy": "no-referrer",
+            "Content-Security-Policy": "default-src 'self'; img-src 'self' data:"}
+
+
+def _clean(value):
+    """JSON-safe: NaN and infinities become null, floats are rounded for the wire."""
+    if isinstance(value, float):
+        return round(value, 3) if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    return value
+
+
+class _RateLimit:
+    """A token bucket per client address (bounded table)."""
+
+    def __init__(self, per_s, burst, clock=time.monotonic, max_clients=1024):
+        self.per_s, self.burst, self.clock = float(per_s), float(burst), clock
+        self.max_clients = max_clients
+        self._buckets = {}
+        self._lock = threading.Lock()
+
+    def allow(self, key):
+        now = self.clock()
+        with self._lock:
+            tokens, last = self._buckets.get(key, (self.burst, now))
+            tokens = min(self.burst, tokens + (now - last) * self.per_s)
+            ok = tokens >= 1.0
+            if ok:
+                tokens -= 1.0
+            if key not in self._buckets and len(self._buckets) >= self.max_clients:
+                self._buckets.clear()  # a flood of addresses: start afresh, stay bounded
+            self._buckets[key] = (tokens, now)
+            return ok
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server_version = "trr-edge-view"
+    sys_version = ""
+    protocol_version = "HTTP/1.0"
+    timeout = REQUEST_TIMEOUT_S
+
+    def log_message(self, format, *args):  # noqa: A002 - the base class's signature
+        log.debug("view %s: %s", self.address_string(), format % args)
+
+    def end_headers(self):
+        for k, v in _HEADERS.items():
+            self.send_header(k, v)
+        super().end_headers()
+
+    def handle(self):
+        self.close_connection = True
+        self.handle_one_request()
+
+    def _fail(self, code, message=None, extra=None):
+        self.send_response(code, message)
+        body = f"{code} {HTTPStatus(code).phrase}\n".encode()
+        self.send_header("Content-Type", "text/plain; charset=utf-8")
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Connection", "close")
+        for k, v in (extra or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def handle_one_request(self):
+        self.command, self.requestline, self.request_version = "", "", "HTTP/1.0"
+        view = self.server.view
+        try:
+            line = self.rfile.readline(MAX_LINE + 1)
+            if not line:
+                return
+            self.raw_requestline = line
+            if len(line) > MAX_LINE:
+                return self._fail(414)
+            head, count = b"", 0
+            while True:
+                h = self.rfile.readline(MAX_HEADER_BYTES + 1)
+                head += h
+                count += 1
+                if len(head) > MAX_HEADER_BYTES or count > MAX_HEADERS:
+                    return self._fail(431)
+                if h in (b"\r\n", b"\n", b""):
+                    break
+            original, self.rfile = self.rfile, io.BytesIO(head)
+            try:
+                if not self.parse_request():
+                    return
+            finally:
+                self.rfile = original
+            if self.command not in ("GET", "HEAD"):
+                return self._fail(405, extra={"Allow": "GET, HEAD"})
+            if not view.limiter.allow(self.client_address[0]):
+                return self._fail(429, extra={"Retry-After": "1"})
+            self._route(view)
+        except (OSError, ValueError) as exc:  # the client went away or timed out
+            log.debug("view client %s: %s", self.client_address[0], exc)
+
+    def _route(self, view):
+        path = self.path.split("?", 1)[0].split("#", 1)[0]
+        if path == "/":
+            return self._file(view, "index.html")
+        if path.startswith("/static/"):
+            return self._file(view, path[len("/static/"):])
+        if path == "/state.json":
+            return self._send(200, "application/json", view.latest())
+        if path == "/events":
+            return self._events(view)
+        self._fail(404)
+
+    def _send(self, code, ctype, body):
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def _file(self, view, name):
+        # only names of the shipped files: nothing from the request is joined to a path
+        if name not in view.files:
+            return self._fail(404)
+        self._send(200, STATIC_FILES[name], view.files[name])
+
+    def _events(self, view):
+        if not view.streams.acquire(blocking=False):
+            return self._fail(503, extra={"Retry-After": "5"})
+        try:
+            view.stream_clients += 1
+            self.send_response(200)
+            self.send_header("Content-Type", "text/event-stream")
+            self.end_headers()
+            if self.command == "HEAD":
+                return
+            sock = self.connection
+            sock.settimeout(view.send_timeout_s)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SSE_SNDBUF)
+            except OSError:
+                pass
+            self.wfile.write(f"retry: {int(view.retry_ms)}\n\n".encode())
+            period = 1.0 / view.rate_hz
+            due = time.monotonic()
+            while not view.stopping.is_set():
+                # the newest snapshot; those produced while a write blocked are never queued
+                self.wfile.write(b"data: " + view.latest() + b"\n\n")
+                view.messages_sent += 1
+                now = time.monotonic()
+                due += period
+                if due < now:  # this client fell behind: skip the missed ticks
+                    view.snapshots_dropped += int((now - due) / period) + 1
+                    due = now + period
+                if view.stopping.wait(due - now):
+                    break
+        except (OSError, ValueError) as exc:
+            view.clients_dropped += 1
+            log.debug("view stream client %s dropped: %s", self.client_address[0], exc)
+        finally:
+            view.stream_clients -= 1
+            view.streams.release()
+
+
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+    block_on_close = False
+    request_queue_size = 16
+
+    def process_request(self, request, client_address):
+        if not self.view.connections.acquire(blocking=False):
+            self.shutdown_request(request)  # too many open connections: refuse unanswered
+            return
+        super().process_request(request, client_address)
+
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.view.connections.release()
+
+    def handle_error(self, request, client_address):
+        log.debug("view: error serving %s", client_address[0], exc_info=True)
+
+
+class _Server6(_Server):
+    address_family = socket.AF_INET6
+
+
+class ViewServer:
+    """The read-only view of a running loop.
+
+    Parameters
+    ----------
+    address : str, int or tuple
+        ``"[HOST:]PORT"``, a port, or ``(host, port)`` (port 0: any free port, for tests).
+    snapshot : callable
+        Returns a JSON-able dict; called in the server's threads only.
+    rate_hz : float
+        Snapshots per second (the SSE message rate), independent of the prediction rate.
+    max_streams : int
+        Concurrent ``/events`` clients; more get 503.
+    send_timeout_s : float
+        A stream write blocked longer than this drops the client.
+    requests_per_s, burst : float
+        Per-client-address request rate bound (token bucket).
+    where : str
+        Origin for messages.
+    """
+
+    def __init__(self, address, snapshot, rate_hz=10.0, max_streams=4, send_timeout_s=2.0,
+                 requests_per_s=10.0, burst=30, where=""):
+        if isinstance(address, tuple):
+            self.host, self.port = address
+            explicit = True
+        else:
+            self.host, self.port, explicit = parse_view(address, where)
+        self.explicit = explicit
+        self.snapshot = snapshot
+        self.rate_hz = float(rate_hz)
+        self.send_timeout_s = float(send_timeout_s)
+        self.retry_ms = 1000
+        self.streams = threading.BoundedSemaphore(max_streams)
+        self.connections = threading.BoundedSemaphore(MAX_CONNECTIONS)
+        self.limiter = _RateLimit(requests_per_s, burst)
+        self.stopping = threading.Event()
+        self.files = {name: (STATIC_DIR / name).read_bytes() for name in STATIC_FILES}
+        self.stream_clients = 0
+        self.messages_sent = 0
+        self.snapshots_built = 0
+        self.snapshots_dropped = 0
+        self.clients_dropped = 0
+        self._lock = threading.Lock()
+        self._cached, self._cached_at = b"{}", -math.inf
+        self._httpd = None
+        self._thread = None
+
+    def latest(self):
+        """The encoded snapshot, rebuilt at most ``rate_hz`` times a second."""
+        with self._lock:  # the server's own threads only; the loop never takes it
+            now = time.monotonic()
+            if now - self._cached_at >= 0.9 / self.rate_hz:
+                try:
+                    data = _clean(self.snapshot())
+                    self._cached = json.dumps(data, separators=(",", ":"),
+                                              allow_nan=False).encode()
+                except Exception:  # noqa: BLE001 - a view bug must not end the daemon
+                    log.error("view: building the snapshot failed", exc_info=True)
+                self._cached_at = now
+                self.snapshots_built += 1
+            return self._cached
+
+    @property
+    def url(self):
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/"
+
+    def start(self):
+        """Bind and serve in a daemon thread; returns self.
+
+        Raises
+        ------
+        UserError
+            The port is in use, the address is not this machine's, or needs privileges.
+        """
+        cls = _Server6 if ":" in self.host else _Server
+        httpd = cls((self.host, self.port), _Handler, bind_and_activate=False)
+        httpd.view = self
+        try:
+            httpd.server_bind()
+            httpd.server_activate()
+        except OSError as exc:
+            httpd.server_close()
+            raise UserError(self._bind_message(exc)) from exc
+        self.port = httpd.server_address[1]
+        self._httpd = httpd
+        self._thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},
+                                        name="view-server", daemon=True)
+        self._thread.start()
+        if not is_loopback(self.host):
+            log.warning("view on %s: anyone on the network who can reach this address can read "
+                        "the joint angles and the device's state (read-only); bind to "
+                        "127.0.0.1 (--view %d) to keep it on this machine", self.url, self.port)
+        else:
+            log.info("view on %s", self.url)
+        return self
+
+    def _bind_message(self, exc):
+        import errno
+
+        where = f"{self.host}:{self.port}"
+        if exc.errno == errno.EADDRINUSE:
+            return (f"view port {self.port} on {self.host} is in use by another program; pass "
+                    f"another port (--view {self.port + 1 if self.port < 65535 else 8080}) or "
+                    "stop the program using it")
+        if exc.errno == errno.EACCES:
+            return (f"view port {self.port} needs privileges on this system; use a port of "
+                    "1024 or above (--view 8080)")
+        if exc.errno == errno.EADDRNOTAVAIL:
+            return (f"view address {self.host} is not an address of this machine; use "
+                    "127.0.0.1, 0.0.0.0 (every interface) or one of its own addresses")
+        return f"cannot serve the view on {where}: {exc.strerror or exc}; try another port"
+
+    def close(self):
+        """Stop serving; stream clients end within one period."""
+        self.stopping.set()
+        if self._httpd is not None:
+            self._httpd.shutdown()
+            self._httpd.server_close()
+            self._httpd = None
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None

@@ -1,0 +1,123 @@
+"""Snapshots of a running daemon for the view, built in the view server's threads.
+
+Contract: :class:`DaemonState` reads only fields the processing loop sets anyway
+(``Pipeline.last_angles``, ``n_predictions``, ``last_prediction_time``, the
+:class:`~edge.monitor.Monitor` counters and latency rings, ``Daemon.state``, ``Daemon.safe``);
+the loop does no work at all for the view, takes no lock and never waits for it. Values are
+read without a lock, so a snapshot may mix counters of two neighbouring predictions, and the
+angles (the guard's output buffer) may be caught while the guard writes the next ones; the
+next snapshot, a view period later, is whole again. Nothing here is written back.
+
+Snapshot fields (the page and ``/state.json`` read them; ``docs/view.md`` lists them):
+``mode`` (``run``), ``joints``, ``hands`` (``{"model": [15 angles] or null}``),
+``predictions``, ``pred_per_s``, ``latency`` (``features``/``inference``/``total``:
+``p50``/``p99`` ms), ``budget_ms``, ``overruns``, ``dropped``, ``skipped_windows``,
+``artifact_windows``, ``stalls``, ``reconnects``, ``sink_errors``, ``system`` (``temp_c``,
+``freq_mhz``, ``throttled`` bits, ``throttling`` now, ``throttle_text``), ``cpu_percent``,
+``stream`` (``streaming``, ``warming up``, ``stalled``, ``reconnecting``, ``no data``,
+``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``rate_hz``, ``uptime_s``.
+"""
+
+import collections
+import time
+
+import numpy as np
+
+from edge.monitor import describe_throttled
+
+#: Throttling "now" bits of ``vcgencmd get_throttled`` (under-voltage, capped, throttled, soft
+#: temperature limit); the bits from 16 on say "since boot".
+THROTTLE_NOW_MASK = 0xF
+
+
+def latency(stats):
+    """``{"p50", "p99"}`` in ms of a :class:`~edge.monitor.Stats` ring (None when empty)."""
+    v = stats.values().copy()  # the loop keeps writing the ring: work on a copy
+    if not v.size:
+        return {"p50": None, "p99": None}
+    p50, p99 = np.percentile(v, [50, 99])
+    return {"p50": float(p50), "p99": float(p99)}
+
+
+def system_fields(system):
+    bits = system.get("throttled")
+    return {"temp_c": system.get("temp_c"), "freq_mhz": system.get("freq_mhz"),
+            "throttled": bits,
+            "throttling": None if bits is None else bool(bits & THROTTLE_NOW_MASK),
+            "throttle_text": describe_throttled(bits)}
+
+
+class RateMeter:
+    """Events per second over the last ``window_s``, from (time, count) readings."""
+
+    def __init__(self, window_s=2.0):
+        self.window_s = window_s
+        self._points = collections.deque(maxlen=256)
+
+    def rate(self, now, count):
+        pts = self._points
+        pts.append((now, count))
+        while len(pts) > 2 and now - pts[0][0] > self.window_s:
+            pts.popleft()
+        t0, c0 = pts[0]
+        return (count - c0) / (now - t0) if now - t0 > 0.2 else None
+
+
+class DaemonState:
+    """``snapshot()`` of an :class:`edge.daemon.Daemon` (see the module docstring)."""
+
+    def __init__(self, daemon, clock=time.perf_counter):
+        self.daemon = daemon
+        self.clock = clock
+        self._rate = RateMeter()
+        self._t0 = time.monotonic()
+
+    def stream_state(self, now):
+        d = self.daemon
+        p = d.pipeline
+        if d.state in ("stopping", "stopped"):
+            return "stopped"
+        if d.samples_received == 0:
+            return "no data"
+        if d.state == "reconnecting":
+            return "reconnecting"
+        last = p.last_prediction_time
+        if last is None:
+            return "warming up"
+        # stale: more than the stall time, and more than three prediction periods, without one
+        if now - last > max(d.stall_s, 3.0 * p.budget_ms / 1000.0):
+            return "stalled"
+        return "streaming"
+
+    def __call__(self):
+        d = self.daemon
+        p, m = d.pipeline, d.monitor
+        now = self.clock()
+        angles = p.last_angles
+        stream = self.stream_state(now)
+        return {
+            "mode": "run",
+            "joints": list(d.bundle.joints.names),
+            "hands": {"model": None if angles is None else [float(a) for a in angles]},
+            "predictions": int(m.predictions),
+            "pred_per_s": self._rate.rate(time.monotonic(), int(m.predictions)),
+            "latency": {"features": latency(m.features_ms), "inference": latency(m.inference_ms),
+                        "total": latency(m.total_ms)},
+            "budget_ms": float(p.budget_ms),
+            "overruns": int(m.overruns),
+            "dropped": int(m.dropped_samples),
+            "skipped_windows": int(m.skipped_windows),
+            "artifact_windows": int(m.artifact_windows),
+            "stalls": int(m.stalls),
+            "reconnects": int(m.reconnects),
+            "sink_errors": int(getattr(d.sink, "errors", m.sink_errors)),
+            "system": system_fields(m.system),
+            "cpu_percent": float(m.cpu_percent),
+            "stream": stream,
+            "safe_pose": bool(d.safe),
+            "stale": stream != "streaming",
+            "adapt": p.adapt_state(),
+            "rate_hz": float(d.cfg.rate_hz),
+            "source": d.source.name,
+            "uptime_s": time.monotonic() - self._t0,
+        }

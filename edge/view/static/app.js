@@ -1,0 +1,208 @@
+// TRR Edge live view: reads /events (Server-Sent Events, one JSON snapshot per message) and
+// draws the hand(s), the joint traces and the device's health. Read-only: nothing is sent back.
+"use strict";
+
+const SVG = "http://www.w3.org/2000/svg";
+const TRACE_LEN = 300;      // messages kept for the joint traces (30 s at 10 Hz)
+const SYSTEM_LEN = 600;     // messages kept for the temperature / frequency curves
+const COLOURS = ["#5aa9ff", "#ff8a4c", "#2fb36b", "#c77dff", "#e0a526", "#4dd0e1"];
+const DEFAULT_TRACES = ["Index_PIP", "Middle_PIP", "Thumb_MCP"];
+
+// A simple hand model: finger bases on the palm (x, y), axis direction (degrees from
+// straight up, clockwise), segment lengths from the palm out; the thumb starts low on the side.
+const FINGERS = [
+  { name: "Thumb", base: [-40, -14], dir: -55, len: [36, 30, 26] },
+  { name: "Index", base: [-30, -70], dir: -9, len: [46, 28, 22] },
+  { name: "Middle", base: [-10, -74], dir: -2, len: [50, 32, 24] },
+  { name: "Ring", base: [10, -72], dir: 5, len: [47, 30, 22] },
+  { name: "Pinky", base: [28, -64], dir: 13, len: [38, 23, 19] },
+];
+const OBLIQUE = 0.45;  // a three-quarter view: flexion also shows as a sideways curl
+
+const el = (id) => document.getElementById(id);
+let joints = [];
+let history = [];   // [{t, angles}]
+let system = [];    // [{t, temp, freq, throttling}]
+let messages = 0;
+let firstPredictions = null;
+
+function make(tag, attrs, parent) {
+  const node = document.createElementNS(SVG, tag);
+  for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, v);
+  if (parent) parent.appendChild(node);
+  return node;
+}
+
+// 2D forward kinematics: flexion = 180 - interior angle at each joint; each finger is a chain
+// in its own plane, projected onto the page: along the finger's axis by the cosine of the
+// summed flexion (a fist folds the fingers back over the palm), across it by OBLIQUE times
+// its sine (a three-quarter view, so a curl stays visible).
+function fingerPoints(finger, interior) {
+  const pts = [finger.base.slice()];
+  const a = (finger.dir * Math.PI) / 180;
+  const ux = Math.sin(a), uy = -Math.cos(a);
+  let flex = 0, [x, y] = finger.base;
+  for (let i = 0; i < 3; i++) {
+    flex += (180 - interior[i]) * Math.PI / 180;
+    const along = finger.len[i] * Math.cos(flex);
+    const across = OBLIQUE * finger.len[i] * Math.sin(flex);
+    x += ux * along - uy * across; y += uy * along + ux * across;
+    pts.push([x, y]);
+  }
+  return pts;
+}
+
+function flexColour(interior) {
+  const f = Math.max(0, Math.min(1, (180 - interior) / 110));
+  return `hsl(${140 - 140 * f}, 70%, 55%)`;
+}
+
+function drawHand(svg, angles) {
+  svg.textContent = "";
+  if (!angles) {
+    make("text", { x: -60, y: -60, fill: "#8a94a3" }, svg).textContent = "no angles yet";
+    svg.setAttribute("data-angles", "");
+    return;
+  }
+  make("path", { class: "palm", d: "M-40,-76 L40,-68 L44,14 Q0,34 -44,14 Z" }, svg);
+  FINGERS.forEach((finger, k) => {
+    const interior = angles.slice(3 * k, 3 * k + 3);
+    const pts = fingerPoints(finger, interior);
+    make("polyline", { class: "bone", points: pts.map((p) => p.join(",")).join(" ") }, svg);
+    pts.slice(0, 3).forEach((p, i) => {
+      make("circle", { class: "joint", cx: p[0], cy: p[1], r: 5.5, fill: flexColour(interior[i]),
+        "data-joint": joints[3 * k + i] || "", "data-angle": interior[i].toFixed(1) }, svg);
+    });
+  });
+  svg.setAttribute("data-angles", angles.map((a) => a.toFixed(1)).join(","));
+}
+
+function setupJoints(names) {
+  joints = names;
+  const sel = el("trace-joints");
+  sel.textContent = "";
+  names.forEach((n) => {
+    const o = document.createElement("option");
+    o.value = n; o.textContent = n; o.selected = DEFAULT_TRACES.includes(n);
+    sel.appendChild(o);
+  });
+  sel.addEventListener("change", drawTraces);
+}
+
+function drawTraces() {
+  const svg = el("traces");
+  svg.textContent = "";
+  for (const v of [0, 90, 180]) {
+    const y = 170 - (v / 180) * 160;
+    make("line", { class: "grid", x1: 0, x2: 600, y1: y, y2: y }, svg);
+    make("text", { x: 2, y: y - 2 }, svg).textContent = `${v}°`;
+  }
+  const chosen = [...el("trace-joints").selectedOptions].map((o) => o.value);
+  const legend = el("trace-legend");
+  legend.textContent = "";
+  chosen.forEach((name, c) => {
+    const j = joints.indexOf(name);
+    const colour = COLOURS[c % COLOURS.length];
+    const off = TRACE_LEN - history.length;  // the newest at the right edge
+    const pts = history.map((h, i) => `${((off + i) / (TRACE_LEN - 1)) * 600},${
+      170 - (h.angles[j] / 180) * 160}`);
+    make("polyline", { points: pts.join(" "), stroke: colour, "data-joint": name }, svg);
+    const s = document.createElement("span");
+    s.style.color = colour; s.textContent = name;
+    legend.appendChild(s);
+  });
+}
+
+function drawSystem() {
+  const svg = el("system");
+  svg.textContent = "";
+  const x = (i) => ((SYSTEM_LEN - system.length + i) / (SYSTEM_LEN - 1)) * 600;
+  system.forEach((s, i) => {
+    if (s.throttling) make("rect", { class: "throttled", x: x(i), y: 0, width: 600 / SYSTEM_LEN + 0.5,
+      height: 140 }, svg);
+  });
+  const temps = system.filter((s) => s.temp !== null);
+  const freqs = system.filter((s) => s.freq !== null);
+  if (!temps.length && !freqs.length) {
+    make("text", { x: 200, y: 70 }, svg).textContent = "temperature and frequency unavailable";
+  }
+  // temperature 30..90 °C, frequency 0..max seen
+  const fmax = Math.max(1, ...freqs.map((s) => s.freq)) * 1.1;
+  const tpts = system.map((s, i) => (s.temp === null ? null :
+    `${x(i)},${130 - ((s.temp - 30) / 60) * 120}`)).filter(Boolean);
+  const fpts = system.map((s, i) => (s.freq === null ? null :
+    `${x(i)},${130 - (s.freq / fmax) * 120}`)).filter(Boolean);
+  make("polyline", { points: tpts.join(" "), stroke: "var(--temp)", id: "temp-curve" }, svg);
+  make("polyline", { points: fpts.join(" "), stroke: "var(--freq)", id: "freq-curve" }, svg);
+}
+
+function fmt(v, digits = 2) { return v === null || v === undefined ? "-" : v.toFixed(digits); }
+
+function setCount(id, v) { const n = el(id); n.textContent = v; n.setAttribute("data-value", v); }
+
+function update(s) {
+  messages += 1;
+  document.body.setAttribute("data-messages", messages);
+  if (!joints.length && s.joints) setupJoints(s.joints);
+  el("mode").textContent = s.mode === "record" ? "recording session" : "live view";
+  const hands = s.hands || {};
+  for (const name of ["camera", "model"]) {
+    const fig = document.querySelector(`figure[data-hand="${name}"]`);
+    fig.hidden = !(name in hands);
+    if (name in hands) drawHand(el(`hand-${name}`), hands[name]);
+  }
+  const main = hands.model || hands.camera;
+  if (main) {
+    history.push({ angles: main });
+    if (history.length > TRACE_LEN) history.shift();
+  }
+  drawTraces();
+  if (firstPredictions === null) {
+    firstPredictions = s.predictions;
+    document.body.setAttribute("data-first-predictions", s.predictions);
+  }
+  setCount("predictions", s.predictions);
+  el("pred-per-s").textContent = fmt(s.pred_per_s, 1);
+  setCount("overruns", s.overruns ?? "-");
+  el("dropped").textContent = s.dropped ?? "-";
+  el("skipped-windows").textContent = s.skipped_windows ?? "-";
+  el("artifact-windows").textContent = s.artifact_windows ?? "-";
+  el("stalls").textContent = s.stalls === undefined ? "-" : `${s.stalls} / ${s.reconnects}`;
+  el("sink-errors").textContent = s.sink_errors ?? "-";
+  el("adapt").textContent = s.adapt ?? "-";
+  el("source").textContent = s.source ?? "-";
+  el("cpu").textContent = s.cpu_percent === undefined ? "-" : `${fmt(s.cpu_percent, 0)} %`;
+  for (const stage of ["features", "inference", "total"]) {
+    const l = (s.latency || {})[stage] || {};
+    el(`lat-${stage}-p50`).textContent = fmt(l.p50);
+    el(`lat-${stage}-p99`).textContent = fmt(l.p99);
+  }
+  el("budget").textContent = s.budget_ms ? `budget ${fmt(s.budget_ms, 0)} ms per prediction` +
+    ` at ${fmt(s.rate_hz, 0)} Hz` : "";
+  const sys = s.system || {};
+  system.push({ temp: sys.temp_c ?? null, freq: sys.freq_mhz ?? null, throttling: !!sys.throttling });
+  if (system.length > SYSTEM_LEN) system.shift();
+  drawSystem();
+  el("temp").textContent = sys.temp_c == null ? "unavailable" : `${fmt(sys.temp_c, 1)} °C`;
+  el("freq").textContent = sys.freq_mhz == null ? "unavailable" : `${fmt(sys.freq_mhz, 0)} MHz`;
+  el("throttle").textContent = `throttling: ${sys.throttle_text ?? "-"}`;
+  el("throttle").className = sys.throttling ? "c-throttle" : "muted";
+  const badge = el("stream-state");
+  badge.textContent = s.stream; badge.setAttribute("data-state", s.stream);
+  const banner = el("banner");
+  banner.setAttribute("data-safe", String(!!s.safe_pose));
+  banner.setAttribute("data-stale", String(!!s.stale));
+  document.body.setAttribute("data-safe", String(!!s.safe_pose));
+  banner.textContent = s.safe_pose ? `HAND IN SAFE POSE (stream: ${s.stream})`
+    : s.stale ? `STREAM ${String(s.stream).toUpperCase()}: angles are not fresh`
+      : "streaming: the hand follows the model";
+}
+
+function connect() {
+  const es = new EventSource("/events");
+  es.onopen = () => { el("link-state").textContent = "view: live"; };
+  es.onmessage = (e) => update(JSON.parse(e.data));
+  es.onerror = () => { el("link-state").textContent = "view: reconnecting"; };
+}
+
+connect();
