@@ -247,6 +247,29 @@ def _runs(mask):
     return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
 
 
+def emg2pose_rate(path, attrs, time_s=None):
+    """The sampling rate of an emg2pose file: its ``sample_rate`` attribute or, in older files
+    without it, the rate its ``time`` stamps say (``time_s``: at least two of them).
+
+    Raises
+    ------
+    UserError
+        No usable rate.
+    """
+    fs = attrs.get("sample_rate")
+    if fs is None and time_s is not None and len(time_s) > 1:
+        fs = 1.0 / float(np.median(np.diff(time_s)))
+    try:
+        fs = float(fs)
+    except (TypeError, ValueError):
+        fs = float("nan")
+    if not (np.isfinite(fs) and fs > 0):
+        raise UserError(f"{path}: no usable sampling rate (attribute sample_rate = "
+                        f"{attrs.get('sample_rate')!r}); set sample_rate (Hz) on the "
+                        f"'{EMG2POSE_GROUP}' group")
+    return fs
+
+
 def _read_emg2pose(path):
     """Read an emg2pose HDF5 recording (layout in the module docstring).
 
@@ -301,18 +324,7 @@ def _read_emg2pose(path):
     if n_ch is not None and int(n_ch) != emg.shape[1]:
         raise UserError(f"{path}: attribute num_channels = {n_ch} but 'emg' has "
                         f"{emg.shape[1]} channels; {fix}")
-    fs = attrs.get("sample_rate")
-    if fs is None and n > 1:
-        # older files may lack the attribute: the clock says the rate
-        fs = 1.0 / float(np.median(np.diff(time_s)))
-    try:
-        fs = float(fs)
-    except (TypeError, ValueError):
-        fs = float("nan")
-    if not (np.isfinite(fs) and fs > 0):
-        raise UserError(f"{path}: no usable sampling rate (attribute sample_rate = "
-                        f"{attrs.get('sample_rate')!r}); set sample_rate (Hz) on the "
-                        f"'{EMG2POSE_GROUP}' group")
+    fs = emg2pose_rate(path, attrs, time_s if n > 1 else None)
     ik_fail = (np.abs(rad) < IK_FAIL_RAD).all(axis=1)
     ann = [(a / fs, (b - a) / fs, IK_ANNOTATION) for a, b in _runs(ik_fail)]
     meta = {k: attrs[k] for k in EMG2POSE_META if k in attrs}

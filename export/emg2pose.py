@@ -49,6 +49,7 @@ from edge.recordings import (
     _runs,
     _text,
     bad_mask,
+    emg2pose_rate,
     is_hdf5,
     read_recording,
 )
@@ -206,22 +207,13 @@ def index_files(paths):
                 attrs = {k: _text(v) for k, v in group.attrs.items()}
                 attrs.update({k: _text(v) for k, v in ds.attrs.items()})  # as the reader
                 n = int(ds.shape[0]) if ds.shape else 0
-                fs = attrs.get("sample_rate")
-                if fs is None and n > 1:  # as the reader: the clock says the rate
-                    t = ds[:2]["time"]
-                    fs = 1.0 / float(t[1] - t[0])
+                # as the reader: the attribute, else the clock of the first samples
+                stamps = ds[: min(n, 64)]["time"] if "sample_rate" not in attrs else None
                 n_ch = ds.dtype["emg"].shape[0] if "emg" in (ds.dtype.names or ()) else 0
         except OSError as exc:
             raise UserError(f"{path} is an HDF5 file h5py cannot open ({exc}); check that the "
                             "file is complete or write it again") from exc
-        try:
-            fs = float(fs)
-        except (TypeError, ValueError):
-            fs = float("nan")
-        if not (np.isfinite(fs) and fs > 0):
-            raise UserError(f"{path}: no usable sampling rate (attribute sample_rate = "
-                            f"{attrs.get('sample_rate')!r}); set sample_rate (Hz) on the "
-                            f"'{EMG2POSE_GROUP}' group")
+        fs = emg2pose_rate(path, attrs, stamps)
         missing = [k for k in ("user", "session") if k not in attrs]
         if missing:
             raise UserError(f"{path} has no {' or '.join(missing)} attribute, which --users "
