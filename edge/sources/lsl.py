@@ -116,6 +116,7 @@ class LslSource(Source):
         self.inlets = 0  # inlets opened over the run
         self._inlet = None
         self._last_stamp = None
+        self.first_stamp = None  # the stamp of the first sample this source delivered
         self._new_inlet = False
         self._check = None
 
@@ -204,6 +205,8 @@ class LslSource(Source):
                 self._gap = True
                 self.dropped += max(int(round(jump * self.fs)) - 1, 0)
         self._new_inlet = False
+        if self.first_stamp is None:
+            self.first_stamp = float(ts[0])
         self._last_stamp = ts[-1]
         self.stamps = ts
         chunk = np.array(data, dtype=float).T

@@ -276,7 +276,11 @@ def test_daemon_angle_stream_is_stamped_with_the_emg_stamps(loaded, caplog):
     # the same guarded angles as the hand, exactly (float32)
     np.testing.assert_array_equal(got, np.stack([e[3] for e in sent]).astype(np.float32))
     t = np.asarray([e[2] for e in sent])
-    err = got_ts - sender.stamp(t)
+    # the daemon's sample 0 is the first sample its inlet received: the sender may have
+    # pushed a few chunks before the inlet's subscription took them
+    k0 = round((d.source.first_stamp - sender.t0) * FS)
+    assert 0 <= k0 < 1000
+    err = got_ts - sender.stamp(t + k0)
     print(f"LSL source -> angles: {len(t)} samples, timestamp alignment error "
           f"max {1e3 * np.abs(err).max():.4f} ms, median {1e3 * np.median(np.abs(err)):.4f} ms")
     assert np.abs(err).max() < 1e-3  # loopback clock sync: microseconds
