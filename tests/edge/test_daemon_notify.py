@@ -74,8 +74,10 @@ def test_ready_status_watchdog_and_no_watchdog_while_stalled(tiny_bundle, notify
     assert len(before) >= 8 and len(after) >= 4
     gaps = sorted(b - a for a, b in zip(before, before[1:], strict=False))
     # one ping per WATCHDOG_USEC/2 = 0.2 s: never faster, typically a loop cycle late, and
-    # always well inside the 0.4 s watchdog timeout
-    assert gaps[0] >= 0.2 - 1e-3
+    # always well inside the 0.4 s watchdog timeout.  The times are the listener thread's
+    # arrival stamps: on a loaded machine one ping can be stamped a few ms late and the next
+    # on time (seen: a 198.6 ms gap), hence the 5 ms allowance; pings at 0.1 s still fail
+    assert gaps[0] >= 0.2 - 5e-3
     assert gaps[len(gaps) // 2] < 0.2 + 0.05
     assert gaps[-1] < 0.4
 
