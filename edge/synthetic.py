@@ -52,8 +52,8 @@ source streams exactly the recording the offline writer would write.
 """
 
 import numpy as np
-from scipy import signal
 
+from edge.core.filters import SosFilter, butter_sos
 from edge.joints import JOINT_NAMES  # noqa: F401 - the recordings name their angles by it
 
 EMG_NAMES = tuple(f"EMG {i}" for i in range(1, 9))
@@ -154,9 +154,9 @@ class SyntheticSubject:
         centre = np.where(self.extensor, rng.uniform(75, 120, m), rng.uniform(35, 75, m))
         centre *= rng.uniform(0.9, 1.1)
         self.centre_hz = centre
-        self._src_sos = [
-            signal.butter(2, [c * 0.6, min(c * 1.5, 0.45 * self.fs)], btype="bandpass",
-                          fs=self.fs, output="sos")
+        self._src = [
+            SosFilter(butter_sos(2, [c * 0.6, min(c * 1.5, 0.45 * self.fs)], self.fs,
+                                 "bandpass"), 1)
             for c in centre
         ]
         # geometry: muscle angle around the forearm (rad), spread, depth gain
@@ -176,17 +176,14 @@ class SyntheticSubject:
         self.line_uv = rng.uniform(5.0, 30.0, k)
         self.line_phase = rng.uniform(0, 2 * np.pi, (3, k))
         self.drift_uv = rng.uniform(50.0, 200.0, k)
-        self._act_sos = signal.butter(1, 1.0 / (2 * np.pi * 0.030), fs=self.fs, output="sos")
-        self._drift_sos = signal.butter(1, 0.3, fs=self.fs, output="sos")
-        self._orient_sos = signal.butter(2, 0.5, fs=self.fs, output="sos")
+        self._act = SosFilter(butter_sos(1, 1.0 / (2 * np.pi * 0.030), self.fs), m)
+        self._drift = SosFilter(butter_sos(1, 0.3, self.fs), k)
+        self._orient = SosFilter(butter_sos(2, 0.5, self.fs), 3)
 
     def _init_state(self):
-        m = self.n_muscles
         self.n_generated = 0
-        self._src_zi = [np.zeros((s.shape[0], 2)) for s in self._src_sos]
-        self._act_zi = np.zeros((self._act_sos.shape[0], m, 2))
-        self._drift_zi = np.zeros((self._drift_sos.shape[0], self.n_emg, 2))
-        self._orient_zi = np.zeros((self._orient_sos.shape[0], 3, 2))
+        for f in (*self._src, self._act, self._drift, self._orient):
+            f.reset()
         self._orient_prev = np.zeros((3, 1))
         self._q_from = np.zeros(N_LATENT)
         self._q_to = self._draw_posture()
@@ -274,11 +271,10 @@ class SyntheticSubject:
         hold = np.where(self.extensor[:, None], 0.5 * ext_hold, flex)
         move = np.where(self.extensor[:, None], np.maximum(-vel, 0), np.maximum(vel, 0))
         act = 0.05 + 0.5 * hold + 0.3 * move
-        act, self._act_zi = signal.sosfilt(self._act_sos, act, axis=-1, zi=self._act_zi)
-        act = np.maximum(act, 0.0)
+        act = np.maximum(self._act.process(act), 0.0)
         src = np.empty((m, n))
-        for i, sos in enumerate(self._src_sos):
-            src[i], self._src_zi[i] = signal.sosfilt(sos, noise[i], zi=self._src_zi[i])
+        for i, f in enumerate(self._src):
+            src[i] = f.process(noise[i : i + 1])[0]
         emg = self.amplitude_uv * (self.mixing @ (act * src * 3.0))
         t = (self.n_generated + np.arange(n)) / self.fs
         line_mod = 1 + 0.3 * np.sin(2 * np.pi * 0.05 * t)
@@ -286,12 +282,9 @@ class SyntheticSubject:
             emg += (rel * self.line_uv[:, None] * line_mod
                     * np.sin(2 * np.pi * 50 * (h + 1) * t + self.line_phase[h][:, None]))
         emg += self.noise_uv * noise[m : m + self.n_emg]
-        drift, self._drift_zi = signal.sosfilt(
-            self._drift_sos, noise[m + self.n_emg : m + 2 * self.n_emg] * 30.0, axis=-1,
-            zi=self._drift_zi)
-        emg += self.drift_uv[:, None] * drift
-        orient, self._orient_zi = signal.sosfilt(
-            self._orient_sos, noise[m + 2 * self.n_emg :] * 2.0, axis=-1, zi=self._orient_zi)
+        emg += self.drift_uv[:, None] * self._drift.process(
+            noise[m + self.n_emg : m + 2 * self.n_emg] * 30.0)
+        orient = self._orient.process(noise[m + 2 * self.n_emg :] * 2.0)
         # backward difference against the previous chunk's last sample keeps it chunk-invariant
         prev = np.concatenate([self._orient_prev, orient], axis=1)
         gyro = np.diff(prev, axis=1) * self.fs * np.degrees(1.0)

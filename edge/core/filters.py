@@ -77,6 +77,83 @@ def design_bandpass(low_hz, high_hz, fs, order=4):
     return check_stable(sos, f"band-pass {low_hz}-{high_hz} Hz")
 
 
+def butter_sos(order, cutoff, fs, btype="lowpass"):
+    """Digital Butterworth low-pass or band-pass as SOS, in numpy alone.
+
+    The design of ``scipy.signal.butter(order, cutoff, btype, fs=fs, output="sos")``: the
+    analog prototype's poles, scaled (low-pass) or transformed (band-pass) at pre-warped edges,
+    the bilinear transform, then second-order sections from the conjugate pole pairs, those
+    nearest the unit circle last, each with the remaining zeros nearest to it, the gain in the
+    first.  The coefficients equal scipy's to rounding, except for odd low-pass orders, where
+    the zeros are spread over the sections differently (the same filter: the tests compare
+    outputs).  For code that must not import ``scipy.signal`` (the synthetic source runs
+    inside the daemon).
+
+    Parameters
+    ----------
+    order : int
+        At least 1.
+    cutoff : float or (float, float)
+        Hz; a pair for ``btype="bandpass"``; ``0 < cutoff < fs / 2``.
+    fs : float
+    btype : {"lowpass", "bandpass"}
+
+    Returns
+    -------
+    sos : ndarray, shape (n_sections, 6)
+    """
+    order, fs = int(order), float(fs)
+    if order < 1:
+        raise ValueError(f"order must be >= 1, got {order}")
+    edges = np.atleast_1d(np.asarray(cutoff, dtype=float))
+    want = {"lowpass": 1, "bandpass": 2}.get(btype)
+    if want is None:
+        raise ValueError(f"btype must be 'lowpass' or 'bandpass', got {btype!r}")
+    if edges.size != want or not np.all((edges > 0) & (edges < fs / 2)) or \
+            (want == 2 and edges[0] >= edges[1]):
+        raise ValueError(f"{btype} edges {edges.tolist()} Hz must be {want} increasing value(s) "
+                         f"in (0, fs/2 = {fs / 2})")
+    fs2 = 2.0 * fs
+    warped = fs2 * np.tan(np.pi * edges / fs)  # analog edges (rad/s) after pre-warping
+    proto = -np.exp(1j * np.pi * np.arange(-order + 1, order, 2) / (2 * order))
+    if want == 1:
+        poles, zeros, gain = proto * warped[0], np.zeros(0), warped[0] ** order
+    else:
+        bw, w0 = warped[1] - warped[0], np.sqrt(warped[0] * warped[1])
+        lp = proto * bw / 2
+        root = np.sqrt(lp**2 - w0**2)
+        poles, zeros, gain = np.concatenate([lp + root, lp - root]), np.zeros(order), bw**order
+    # bilinear transform; the analog zeros at infinity land at z = -1
+    gain = gain * np.real(np.prod(fs2 - zeros) / np.prod(fs2 - poles))
+    zd = np.concatenate([(fs2 + zeros) / (fs2 - zeros), -np.ones(poles.size - zeros.size)])
+    pd = (fs2 + poles) / (fs2 - poles)
+    return _zpk_to_sos(np.real(zd), pd, gain)
+
+
+def _zpk_to_sos(zeros, poles, gain):
+    """Second-order sections from real ``zeros`` and conjugate-symmetric ``poles``: one pole
+    pair (or a lone real pole) per section, those nearest the unit circle last, each paired
+    with the remaining zeros nearest to it; the gain in the first section."""
+    upper = poles[poles.imag > 1e-12]
+    real = np.sort(np.real(poles[np.abs(poles.imag) <= 1e-12]))
+    groups = [np.array([p, np.conj(p)]) for p in upper]
+    groups += [real[i : i + 2] for i in range(0, real.size, 2)]
+    groups.sort(key=lambda g: -np.max(np.abs(g)))  # nearest the unit circle first
+    left = list(zeros)
+    sections = []
+    for g in groups:
+        take = min(g.size, len(left))
+        chosen = sorted(left, key=lambda z: np.min(np.abs(g - z)))[:take]
+        for z in chosen:
+            left.remove(z)
+        b = np.real(np.poly(chosen)) if chosen else np.ones(1)
+        a = np.real(np.poly(g))
+        sections.append(np.concatenate([np.pad(b, (0, 3 - b.size)), np.pad(a, (0, 3 - a.size))]))
+    sos = np.array(sections[::-1])
+    sos[0, :3] *= gain
+    return sos
+
+
 def design_notch(freq_hz, width_hz, fs):
     """Second-order IIR notch at ``freq_hz`` with -3 dB width ``width_hz``, as SOS.
 

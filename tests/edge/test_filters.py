@@ -100,3 +100,42 @@ def test_compiled_kernel_path_equals_public_sosfilt(monkeypatch):
         out = np.empty((4, hi - lo))
         np.testing.assert_array_equal(fast.process(x[:, lo:hi], out=out),
                                       slow.process(x[:, lo:hi]))
+
+
+@pytest.mark.parametrize("fs", [500.0, 2000.0])
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 5])
+def test_numpy_butterworth_is_scipys_design(order, fs):
+    """butter_sos (numpy alone, for the synthetic source in the daemon) against
+    scipy.signal.butter: the same coefficients (odd low-pass orders: the same filter, its
+    zeros spread over the sections otherwise), the same output."""
+    from scipy import signal
+
+    from edge.core.filters import butter_sos
+
+    rng = np.random.default_rng(order)
+    x = rng.standard_normal(2000)
+    for _ in range(10):
+        cut = rng.uniform(0.3, 0.45 * fs)
+        lo = rng.uniform(0.5, 0.3 * fs)
+        hi = rng.uniform(1.1 * lo, 0.49 * fs)
+        for ours, theirs, same_sections in (
+            (butter_sos(order, cut, fs), signal.butter(order, cut, fs=fs, output="sos"),
+             order % 2 == 0),
+            (butter_sos(order, [lo, hi], fs, "bandpass"),
+             signal.butter(order, [lo, hi], btype="bandpass", fs=fs, output="sos"), True),
+        ):
+            assert ours.shape == theirs.shape
+            if same_sections:
+                np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(signal.sosfilt(ours, x), signal.sosfilt(theirs, x),
+                                       rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("args", [(0, 10.0, 500.0), (2, 0.0, 500.0), (2, 250.0, 500.0),
+                                  (2, [50.0, 40.0], 500.0, "bandpass"),
+                                  (2, 10.0, 500.0, "bandpass"), (2, 10.0, 500.0, "highpass")])
+def test_numpy_butterworth_refuses_bad_designs(args):
+    from edge.core.filters import butter_sos
+
+    with pytest.raises(ValueError):
+        butter_sos(*args)

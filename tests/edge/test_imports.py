@@ -59,9 +59,9 @@ sys.exit(code)
 """
 
 NEVER_ON_THE_DEVICE = ("mne", "matplotlib", "torch", "pyriemann", "sklearn")
-# the synthetic source's generator designs its filters with scipy.signal; the armband's path
-# (the playback board) needs none of it
-NOT_ON_THE_ARMBAND_PATH = ("scipy.signal", "scipy.stats", "scipy.interpolate", "scipy.optimize")
+# neither source's path needs scipy's larger packages (the synthetic generator designs its
+# filters in numpy: edge.core.filters.butter_sos)
+NOT_ON_THE_DEVICE_PATH = ("scipy.signal", "scipy.stats", "scipy.interpolate", "scipy.optimize")
 
 
 def modules_at_first_prediction(bundle, source):
@@ -86,13 +86,15 @@ def playback_csv(tmp_path_factory):
 def test_the_daemon_on_the_synthetic_source_imports_no_workstation_library(tiny_bundle):
     modules = modules_at_first_prediction(tiny_bundle / "bundle", "synthetic")
     assert "edge.daemon" in modules and "onnxruntime" in modules  # the run path was taken
-    assert not modules & set(NEVER_ON_THE_DEVICE), sorted(modules & set(NEVER_ON_THE_DEVICE))
+    assert "edge.synthetic" in modules
+    bad = modules & set(NEVER_ON_THE_DEVICE + NOT_ON_THE_DEVICE_PATH)
+    assert not bad, sorted(bad)
 
 
 def test_the_daemon_on_the_armband_path_imports_no_scipy_signal(tiny_bundle, playback_csv):
     modules = modules_at_first_prediction(tiny_bundle / "bundle", f"playback:{playback_csv}")
     assert "edge.sources.mindrove" in modules
-    bad = modules & set(NEVER_ON_THE_DEVICE + NOT_ON_THE_ARMBAND_PATH)
+    bad = modules & set(NEVER_ON_THE_DEVICE + NOT_ON_THE_DEVICE_PATH)
     assert not bad, sorted(bad)
 
 
