@@ -119,3 +119,51 @@ def _edge_log_level():
     level = logger.level
     yield
     logger.setLevel(level)
+
+
+#: Seconds the test process may take to end after the last test: past them, every thread's
+#: stack is printed and the process exits with the suite's status (CI must never wait on a
+#: leftover thread or pool for its whole time limit).
+EXIT_GRACE_S = 120.0
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Name what could keep the process from ending (non-daemon threads, child processes),
+    and bound the time it may take."""
+    import faulthandler
+    import os
+
+    threads = [t.name for t in threading.enumerate()
+               if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    children = _children()
+    out = sys.__stderr__
+    if threads or children:
+        print(f"\nleft running after the tests: threads {threads or 'none'}, "
+              f"child processes {children or 'none'}", file=out, flush=True)
+
+    def bounded():
+        time.sleep(EXIT_GRACE_S)
+        print(f"\nthe test process did not end {EXIT_GRACE_S:.0f} s after the last test; "
+              "its threads:", file=out, flush=True)
+        faulthandler.dump_traceback(file=out, all_threads=True)
+        print(f"child processes still running: {_children() or 'none'}", file=out, flush=True)
+        os._exit(int(exitstatus))
+
+    threading.Thread(target=bounded, name="exit-guard", daemon=True).start()
+
+
+def _children():
+    """This process's running descendants, as 'PID command' strings."""
+    import psutil
+
+    found = []
+    try:
+        for p in psutil.Process().children(recursive=True):
+            try:
+                if p.status() != psutil.STATUS_ZOMBIE:
+                    found.append(f"{p.pid} {' '.join(p.cmdline()[:4])}")
+            except psutil.Error:
+                pass
+    except psutil.Error:
+        pass
+    return found

@@ -34,6 +34,8 @@
 #   TRR_AARCH64_PYTHON  the host's project virtualenv Python (default: .venv/bin/python)
 #   TRR_AARCH64_MIRROR  a Debian mirror (default: the one of the machine's own apt sources)
 #   TRR_AARCH64_RUN_S   seconds of each emulated 'trr-edge run' (default: 5)
+#   TRR_AARCH64_LIMIT_S seconds any one download or emulated command may take (default: 900;
+#                       past it the step fails, so a hung mirror never holds CI to its limit)
 set -euo pipefail
 
 REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
@@ -42,6 +44,7 @@ WORK=${TRR_AARCH64_WORK:-$REPO/.cache/aarch64}
 SUITE=${TRR_AARCH64_SUITE:-bookworm}
 HOST_PY=${TRR_AARCH64_PYTHON:-$REPO/.venv/bin/python}
 RUN_S=${TRR_AARCH64_RUN_S:-5}
+LIMIT_S=${TRR_AARCH64_LIMIT_S:-900}
 TOL_DEG=1e-3
 PLATFORMS=(--platform manylinux2014_aarch64 --platform manylinux_2_28_aarch64)
 # Bump when the way the tools or the root are made changes: cached ones are then rebuilt.
@@ -62,6 +65,9 @@ INCLUDE=python3,python$PYVER,libstdc++6,libgomp1
 if ! [[ $RUN_S =~ ^[0-9]+$ ]] || ((RUN_S < 2)); then
     die "TRR_AARCH64_RUN_S='$RUN_S' must be a whole number of seconds, at least 2"
 fi
+if ! [[ $LIMIT_S =~ ^[0-9]+$ ]] || ((LIMIT_S < 60)); then
+    die "TRR_AARCH64_LIMIT_S='$LIMIT_S' must be a whole number of seconds, at least 60"
+fi
 [[ -x $HOST_PY ]] || die "no Python at $HOST_PY: set up the project's virtualenv first" \
     "(README.md, 'set up and pass the tests') or point TRR_AARCH64_PYTHON at one"
 HOST_BIN=$(dirname "$HOST_PY")
@@ -69,7 +75,7 @@ for tool in "$HOST_BIN/trr-export" "$HOST_BIN/trr-edge"; do
     [[ -x $tool ]] || die "$tool not found: install the project into that virtualenv" \
         "with its export extra (pip install -e '.[export]')"
 done
-for tool in apt-get dpkg-deb tar wget perl; do
+for tool in apt-get dpkg-deb tar wget perl timeout; do
     command -v "$tool" >/dev/null 2>&1 || die "'$tool' not found: this script needs a Debian" \
         "machine (apt-get, dpkg-deb, tar, wget, perl)"
 done
@@ -93,6 +99,14 @@ if command -v flock >/dev/null 2>&1 && ! flock -n 9; then
 fi
 rm -rf "$RUN"
 mkdir -p "$LOGS"
+
+# bounded COMMAND...: COMMAND, stopped after LIMIT_S seconds (exit 124, said in the log)
+bounded() {
+    local rc=0
+    timeout --kill-after=10 "$LIMIT_S" "$@" || rc=$?
+    ((rc != 124 && rc != 137)) || echo "stopped after ${LIMIT_S} s (TRR_AARCH64_LIMIT_S): $1 ..."
+    return "$rc"
+}
 
 now_us() { echo "${EPOCHREALTIME/[.,]/}"; }
 
@@ -140,6 +154,7 @@ step() {
 guest() {
     env -u PYTHONDONTWRITEBYTECODE -u PYTHONHOME PYTHONNOUSERSITE=1 \
         PYTHONPATH="$PROJECT:$DEPS" \
+        timeout --kill-after=10 "$LIMIT_S" \
         "$QEMU" -cpu cortex-a76 -L "$ROOT" "$ROOT/usr/bin/python3" "$@"
 }
 
@@ -176,11 +191,11 @@ get_tools() {
     rm -rf "$TOOLS" "$TOOLS.tmp" "$debs"
     mkdir -p "$debs" "$TOOLS.tmp"
     cd "$debs"
-    if ! apt-get download qemu-user-static debootstrap; then
+    if ! bounded apt-get download qemu-user-static debootstrap; then
         # a machine without package lists (a fresh container) needs them once
         ((EUID == 0)) || { echo "apt-get update needs root: run it once, then again"; return 1; }
-        apt-get update
-        apt-get download qemu-user-static debootstrap
+        bounded apt-get update
+        bounded apt-get download qemu-user-static debootstrap
     fi
     for deb in ./*.deb; do
         dpkg-deb -x "$deb" "$TOOLS.tmp"
@@ -203,7 +218,7 @@ download_root() {
     echo "mirror: $mirror"
     echo "$mirror" >"$NOTE"
     rm -rf "$ROOT" "$ROOT.tmp"
-    if ! DEBOOTSTRAP_DIR=$TOOLS/usr/share/debootstrap "$TOOLS/usr/sbin/debootstrap" \
+    if ! DEBOOTSTRAP_DIR=$TOOLS/usr/share/debootstrap bounded "$TOOLS/usr/sbin/debootstrap" \
         --download-only --arch=arm64 --variant=minbase --include="$INCLUDE" \
         "$SUITE" "$ROOT.tmp" "$mirror"; then
         tail -n 30 "$ROOT.tmp/debootstrap/debootstrap.log" || true
@@ -259,7 +274,7 @@ build_wheel() {
         tar -C "$REPO" --exclude=./.git --exclude=./.venv --exclude=./.cache --exclude=./build \
             --exclude='*.egg-info' --exclude="./${rel:-.cache}" -c . | tar -x -C "$stage"
     fi
-    "$HOST_PY" -m pip wheel -q --no-deps "$stage" -w "$RUN/wheel"
+    bounded "$HOST_PY" -m pip wheel -q --no-deps "$stage" -w "$RUN/wheel"
     basename "$(wheel_file)" >"$NOTE"
 }
 
@@ -272,7 +287,8 @@ get_deps() {
         return
     fi
     rm -rf "$DEPS" "$DEPS.tmp"
-    "$HOST_PY" -m pip install -q --only-binary=:all: "${PLATFORMS[@]}" --python-version "$PYVER" \
+    bounded "$HOST_PY" -m pip install -q --only-binary=:all: "${PLATFORMS[@]}" \
+        --python-version "$PYVER" \
         --implementation cp --target "$DEPS.tmp" -r "$reqs"
     cp "$reqs" "$NOTE"
     echo "$key" >"$DEPS.tmp/.trr-deps"
