@@ -872,13 +872,17 @@ class StreamingFeatures:
         (so the same numbers, bit for bit).  It returns False, having changed nothing, when
         the chunk does not complete a window by itself (before the first window, or after a
         partial block), has a bad sample or an absurd filtered value, for the general path to
-        handle it.  It applies without an adaptation, when the step is a whole block and the
-        filter bank's matrix form takes it.
+        handle it.  It applies when the step is a whole block and the filter bank's matrix
+        form takes it; with an adaptation it calls the adaptation's per-chunk and per-window
+        steps where the general path does (:meth:`_adapted_window`, so the same numbers and
+        the same switch).
         """
         cov, bank, spec = self._cov, self._filters, self.spec
         n, c = self.step, spec.n_channels
-        if self.adaptation is not None or cov.block != n or not 0 < n <= bank.block_max:
+        if cov.block != n or not 0 < n <= bank.block_max:
             return None
+        ad = self.adaptation
+        adapted_window, zscored = self._adapted_window, self._zscored
         bank._pinned.add(n)  # its buffers stay: they are bound here
         block = bank._block(n)
         mats, bufs, states, _ = block
@@ -933,6 +937,13 @@ class StreamingFeatures:
                 self._ends[0] = end
                 self._valid[0] = end - first_end > self.last_bad + settle
                 self._count = 1
+                if ad is not None:  # in the general path's order
+                    if ad.collecting:
+                        ad.accumulate(zscored(y), self._processed, _NO_BAD)
+                    adapted_window(0, end, window_cov())  # the gate and switch included
+                    self._processed += n
+                    ad.samples = ad.offset + self._processed
+                    return True
                 self._processed += n
                 ok = tangent(window_cov(), invsqrt, row[1])
             if not ok:

@@ -260,3 +260,49 @@ def test_config_keys_defaults_and_ranges(tmp_path):
     p.write_text("adapt:\n  seconds: 0\n  rate: 0.01\npotato:\n  threshold_sigma: 0\n")
     cfg = load_config(p)
     assert cfg.adapt.seconds == 0 and cfg.potato.threshold_sigma == 0
+
+
+@pytest.mark.parametrize("step", [50, 10])
+def test_the_fused_steady_state_step_adapts_as_the_general_path(setup, step):
+    """The device's one-step chunks take the fused step (StreamingFeatures._fast) with an
+    adaptation too: the same windows, flags, switch and adaptation state, bit for bit, as
+    the general path, through collection, the switch (with a rotation), drift following
+    and the artifact gate."""
+    spec, state, train, _ = setup
+    emg = np.roll(train, 1, axis=0)  # the ring rotated by one electrode
+    emg[:, 9000:10000] *= 30.0  # an artifact burst after the switch
+    emg[3, 11000:11004] = np.nan  # bad samples: those chunks take the general path
+    out = []
+    for fused in (True, False):
+        ad = Adaptation(spec, state, step, seconds=4.0, rate=0.05, rotation=True,
+                        potato_sigma=3.0)
+        sf = StreamingFeatures(spec, state, step=step, invalid="skip", adaptation=ad)
+        assert sf._fast is not None
+        calls = []
+        if fused:
+            fast = sf._fast
+
+            def spy(x, fast=fast, calls=calls):
+                calls.append(fast(x))
+                return calls[-1]
+
+            sf._fast = spy
+        else:
+            sf._fast = None
+        rows, switch = [], None
+        for i in range(0, emg.shape[1], step):
+            sf.push(emg[:, i : i + step])
+            if sf.switch_index is not None:
+                switch = len(rows) + sf.switch_index
+            rows += [(e, v.copy(), ok, art) for e, v, ok, art in
+                     zip(sf.ends, sf.vectors, sf.valid, sf.artifact, strict=True)]
+        out.append((rows, switch, ad, sum(calls)))
+    (fused, s1, ad1, n_fused), (general, s2, ad2, _) = out
+    assert n_fused > 0.9 * len(general)  # nearly every window took the fused step
+    assert s1 == s2 is not None and ad1.shift == ad2.shift == -1
+    assert len(fused) == len(general)
+    for a, b in zip(fused, general, strict=True):
+        assert a[0] == b[0] and a[2] == b[2] and a[3] == b[3]
+        np.testing.assert_array_equal(a[1], b[1])
+    assert ad1.n_artifacts == ad2.n_artifacts > 0
+    np.testing.assert_array_equal(ad1.reference, ad2.reference)
