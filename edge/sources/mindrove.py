@@ -13,11 +13,12 @@ and SDK time stamps (one per sample), for callers that keep them (``trr-export r
 Each poll of the SDK is a few foreign calls (a fraction of a millisecond of CPU when the
 caches are cold, as they are after a sleep). A reader that says how many samples it can
 use next (:attr:`MindroveSource.wanted`: the daemon sets it to the samples until its next
-window) is polled only as often as that needs: the source asks the SDK how many samples
-it holds (one call) and, when too few, sleeps until the missing ones can have arrived
-(they cannot arrive before their time), then polls every ``poll_ms`` as before. The
-latency stays within one poll period; at 10 Hz a window costs two or three polls
-instead of twenty.
+window) is polled only as often as that needs: every read drains the SDK's buffer, so what it holds
+later is what arrived since, at the armband's rate; when that is too few the source sleeps
+until the missing samples can have arrived (they cannot arrive before their time), then
+polls every ``poll_ms`` as before (the first read, with nothing known yet, asks the SDK
+how many samples it holds). The latency stays within one poll period; at 10 Hz a window
+costs two or three polls instead of twenty, and a poll is one read of the SDK's buffer.
 """
 
 import logging
@@ -100,6 +101,7 @@ class MindroveSource(Source):
         self._empty = np.zeros((self.n_channels, 0))
         self._board = None
         self._last_package = None
+        self._t_drained = None  # monotonic time of the last read (it drains the buffer)
 
     def start(self):
         ids, shim, params_cls = _sdk()
@@ -128,6 +130,7 @@ class MindroveSource(Source):
             raise SourceError(f"cannot start the {self.name} board: {exc}") from exc
         self._board = board
         self._last_package = None
+        self._t_drained = None
         self.finished = False
         log.info("%s board streaming (%g Hz, %d EMG channels)", self.name, self.fs,
                  self.n_channels)
@@ -146,7 +149,11 @@ class MindroveSource(Source):
         """Seconds to sleep before the next poll (see the module docstring)."""
         if not self.wanted:
             return self.poll_s
-        missing = self.wanted - int(self._board.get_board_data_count())
+        if self._t_drained is None:
+            held = int(self._board.get_board_data_count())
+        else:  # drained at the last read: what arrived since, at the armband's rate
+            held = (time.monotonic() - self._t_drained) * self.fs
+        missing = self.wanted - held
         if missing <= 0:
             return 0.0
         return min(max(self.poll_s, missing / self.fs), self.MAX_WAIT_S)
@@ -165,7 +172,9 @@ class MindroveSource(Source):
         try:
             data = self._board.get_board_data()
         except Exception as exc:
+            self._t_drained = None
             raise SourceError(f"{self.name} board read failed: {exc}") from exc
+        self._t_drained = time.monotonic()
         if data.shape[1] == 0:
             return self._empty
         self._check_packages(data[self.package_row])

@@ -162,3 +162,28 @@ def test_a_huge_spike_without_saturation_check_skips_windows(loaded, spike):
     ts = [t for k, t in d.sink.sink.events if k == "angles"]
     assert ts and max(ts) > 1000 + 700  # predictions resume after the spike
     assert np.all(np.diff(ts) > 0)
+
+
+def test_a_telemetry_row_is_the_json_row_of_its_values(tmp_path):
+    """The writer formats rows itself (one step, no json.dumps per prediction): each parses
+    as JSON with the values json.dumps of the rounded values would give."""
+    from edge.sinks import TelemetryWriter
+
+    rng = np.random.default_rng(0)
+    w = TelemetryWriter(str(tmp_path / "t.jsonl"))
+    cases = [(rng.uniform(-200, 200, 15), rng.uniform(-200, 200, 15), "adapting (3 s left)"),
+             (np.full(20, -0.0001), np.zeros(20), None),
+             (rng.uniform(0, 180, 15), np.full(15, np.nan), "adapted")]  # NaN: json's way
+    for guarded, raw, adapt in cases:
+        w.write(7, raw, guarded, 0.12345, 0.3, 1.23456, adapt=adapt)
+    w.close()
+    lines = (tmp_path / "t.jsonl").read_text().splitlines()
+    assert len(lines) == len(cases)
+    for line, (guarded, raw, adapt) in zip(lines, cases, strict=True):
+        row = json.loads(line)
+        assert row["t"] == 7 and abs(row["time"] - time.time()) < 60
+        assert row["angles"] == [round(float(a), 3) for a in guarded]
+        np.testing.assert_array_equal(row["raw"], [round(float(a), 3) for a in raw])
+        assert (row["features_ms"], row["inference_ms"], row["total_ms"]) == \
+            (0.1235, 0.3, 1.2346)
+        assert row.get("adapt") == adapt
