@@ -788,6 +788,26 @@ class StreamingFeatures:
         self._pend[:, self._pend_n : self._pend_n + n] = x
         self._pend_n += n
 
+    def _fast_split(self, x, pend):
+        """The fused step on the stashed samples and the first of ``x`` that make up one
+        step (a source's chunks are rarely exactly a step: a sleep overshoots, packets
+        bunch), the rest of ``x`` stashed for the next window; False, having changed
+        nothing, where the fused step does not apply."""
+        if not pend and x.shape[1] == self.step:
+            return self._fast(x)
+        k = self.step - pend
+        if k <= 0:  # before the first window the stash holds more than a step
+            return False
+        buf = self._raw_work(self.step)
+        buf[:, :pend] = self._pend[:, :pend]
+        buf[:, pend:] = x[:, :k]
+        if not self._fast(buf):
+            return False
+        self._pend_n = 0
+        if k < x.shape[1]:
+            self._stash(x[:, k:])
+        return True
+
     def push(self, x):
         """Feed a chunk of raw EMG.
 
@@ -820,12 +840,19 @@ class StreamingFeatures:
             check_finite(x, self.n_samples)
         self.n_samples += n
         pend = self._pend_n
-        if not pend and n == self.step and self._fast is not None and self._fast(x):
-            return 1
+        if self._fast is not None and self.step <= pend + n < 2 * self.step:
+            if self._fast_split(x, pend):
+                return 1
         if pend + n < self._cov.samples_to_next_end():
             self._stash(x)
             return 0
         m = pend + n
+        upto = m
+        if self._fast is not None:
+            # whole steps only, up to the last window this completes: the rest waits (raw,
+            # in the stash), so no partial block keeps the next window from the fused step
+            first = self._cov.samples_to_next_end()
+            upto = first + (m - first) // self.step * self.step
         needed = m // self.step + 2
         if needed > self.capacity:
             self._grow(needed)
@@ -835,6 +862,9 @@ class StreamingFeatures:
             raw[:, pend:] = x
             self._pend_n = 0
             x = raw
+        tail = None
+        if upto < m:
+            x, tail = x[:, :upto], x[:, upto:]
         x = self._clean(x)
         # the bands over their std, the block sums' constant row below them
         y = self._filters.process(x)
@@ -854,9 +884,11 @@ class StreamingFeatures:
             self._cov.push(y, self._on_window)
         if self._chunk_bad.size:
             self.last_bad = int(self._chunk_bad[-1])
-        self._processed += m
+        self._processed += upto
         if ad is not None:
             ad.samples = ad.offset + self._processed
+        if tail is not None:
+            self._stash(tail)
         return self._count
 
     def _make_fast(self):

@@ -173,6 +173,37 @@ def test_steady_state_path_equals_batch(specs, emg_factory, step, invalid, satur
     np.testing.assert_allclose(np.concatenate(vecs), want, rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("step", [50, 10])
+def test_uneven_chunks_take_the_steady_state_path_too(specs, emg_factory, step):
+    """A source's chunks are a step give or take a few samples (a sleep overshoots, packets
+    bunch): the steady-state step takes one step of them and the rest waits for the next
+    window; the windows are the batch form's."""
+    spec = specs["paper"]
+    emg = emg_factory(5000, seed=14)
+    state = fit_state(spec, [emg_factory(6000, seed=5)])
+    want_ends, want = batch_features(spec, state, emg, step=step)
+    sf = StreamingFeatures(spec, state, step=step, invalid="skip", saturation=1e5)
+    calls = []
+    fast = sf._fast
+
+    def spy(x):
+        calls.append(fast(x))
+        return calls[-1]
+
+    sf._fast = spy
+    rng = np.random.default_rng(3)
+    ends, vecs, i = [], [], 0
+    while i < emg.shape[1]:
+        n = int(rng.integers(max(1, step - 3), step + 4))  # step - 3 .. step + 3
+        sf.push(emg[:, i : i + n])
+        ends.append(sf.ends.copy())
+        vecs.append(sf.vectors.copy())
+        i += n
+    assert sum(calls) > 0.8 * len(want_ends)
+    np.testing.assert_array_equal(np.concatenate(ends), want_ends)
+    np.testing.assert_allclose(np.concatenate(vecs), want, rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize("saturation", [1e5, None])
 def test_steady_state_hands_bad_samples_to_the_general_path(specs, emg_factory, saturation):
     spec = specs["paper"]
