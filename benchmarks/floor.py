@@ -679,14 +679,18 @@ def run_daemon(bundle_path, source, rate, seconds, workdir, tree=None):
     }
 
 
-def source_alone_cpu(make, seconds=3.0):
-    """CPU % of a source read in real time, as the daemon does, with nothing else."""
+def source_alone_cpu(make, seconds=3.0, read=True):
+    """CPU % of a source read in real time, as the daemon does, with nothing else (``read``
+    False: started and never read, what its own threads cost)."""
     src = make()
     src.start()
     try:
         t0, c0 = time.monotonic(), time.process_time()
         while time.monotonic() - t0 < seconds:
-            src.read()
+            if read:
+                src.read()
+            else:
+                time.sleep(0.02)
         return 100.0 * (time.process_time() - c0) / (time.monotonic() - t0)
     finally:
         src.stop()
@@ -717,6 +721,16 @@ def daemon_phase(bundle, bundle_path, args, work, before_tree):
             old = load_before(before_tree)
             old_src = importlib.import_module(f"{old.__name__}.sources.synthetic")
             alone["synthetic, before"] = source_alone_cpu(old_src.SyntheticSource)
+    if "playback" in args.sources:
+        from edge.sources.mindrove import MindroveSource
+
+        def board():
+            return MindroveSource(playback_file=str(playback))
+
+        # the SDK's playback board runs a thread of its own, which the armband's board does not
+        alone["playback board, never read (the SDK's thread)"] = source_alone_cpu(board,
+                                                                                  read=False)
+        alone["playback, ours"] = source_alone_cpu(board)
     return {"runs": runs, "source_alone_cpu_percent": alone,
             "context_s": bundle.spec.context / bundle.spec.fs}
 
@@ -842,7 +856,7 @@ def markdown(res):
                 f"{_ms(r['inference_ms'])} | {r['first_prediction_s']:.2f} s | "
                 f"{r['first_prediction_overhead_s']:.2f} s | {_loads(r['load_average'])} |")
         if d.get("source_alone_cpu_percent"):
-            lines += ["", "The synthetic source alone, read in real time: " + ", ".join(
+            lines += ["", "The sources alone, read in real time: " + ", ".join(
                 f"{k} {v:.1f} %" for k, v in d["source_alone_cpu_percent"].items()) + "."]
         lines += ["", "Imported at the first prediction (of the heavy or workstation modules: "
                   f"{', '.join(WATCHED_MODULES)}):", "",

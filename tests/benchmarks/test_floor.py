@@ -47,6 +47,9 @@ def test_runs_end_to_end_and_writes_its_files(run):
     assert d["source"] == "playback" and d["rate_hz"] == 50 and d["predictions"] > 0
     assert d["first_prediction_s"] > d["first_prediction_overhead_s"] > 0
     assert "scipy.signal" not in d["at_first_prediction"]["watched_present"]
+    # what the SDK's playback board costs by itself, apart from the daemon
+    assert set(res["daemon"]["source_alone_cpu_percent"]) == {
+        "playback board, never read (the SDK's thread)", "playback, ours"}
     e = res["floor"]["estimate"]
     assert e["floor_ms"] == pytest.approx(e["features_floor_ms"] + e["inference_floor_ms"])
     report = (out / "report.md").read_text()
