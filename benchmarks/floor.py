@@ -36,7 +36,10 @@ phase, the machine is usually shared):
    record-playback`` calls) at each rate: CPU % once predictions flow, current and peak RSS,
    hop → write latency (telemetry ``total_ms``), time from process start to the first
    prediction and its overhead beyond the signal the first window sequence needs; with
-   ``--before`` the older tree's daemon alternates with ours;
+   ``--before`` the older tree's daemon alternates with ours; then each source alone (the
+   SDK's playback board also started and never read: its own thread) and the pipeline
+   alone paced as the daemon is (:func:`paced_pipeline_cpu`), which say how much of the
+   daemon's CPU is the source's and how much the computation's after each wake-up;
 5. **floor** -- FLOPs per prediction (features by stage, the model from its ONNX Runtime
    profile), the single-core FLOP rate of this machine (a single-threaded numpy matrix
    product in a subprocess), the floor time and our distance to it.
@@ -696,6 +699,38 @@ def source_alone_cpu(make, seconds=3.0, read=True):
         src.stop()
 
 
+def paced_pipeline_cpu(bundle, model, rate, seconds, emg):
+    """CPU % of the pipeline alone (features, model, guard; the daemon's default stream and
+    adaptation options, no source, sink or telemetry) paced as the daemon is: sleep until
+    the next step's samples are due, push them. The part of the daemon's CPU that this
+    machine's cold wake-ups leave to the computation itself."""
+    from edge.config import Config
+    from edge.daemon import make_guard
+    from edge.pipeline import Pipeline, adapt_options, step_for_rate
+
+    cfg = Config()
+    step = step_for_rate(bundle.spec, rate)
+    pipe = Pipeline(bundle, model, step, make_guard(bundle, cfg),
+                    saturation=cfg.stream.saturation_uv, settle=cfg.stream.settle_samples,
+                    **adapt_options(cfg))
+    i = bundle.spec.context
+    pipe.push(emg[:, :i])  # past the first window sequence
+    made, due = 0, time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
+    while time.monotonic() - t0 < seconds:
+        due += step / bundle.spec.fs
+        wait = due - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        if i + step > emg.shape[1]:
+            i = 0
+        made += pipe.push(emg[:, i : i + step])
+        i += step
+    cpu = time.process_time() - c0
+    return {"rate_hz": rate, "cpu_percent": 100.0 * cpu / (time.monotonic() - t0),
+            "predictions": made, "ms_per_prediction": 1000.0 * cpu / max(made, 1)}
+
+
 def daemon_phase(bundle, bundle_path, args, work, before_tree):
     """Every (source, rate) for our tree and, alternating, the older one."""
     playback = write_playback(Path(work) / "playback.csv", args.daemon_seconds, args.seed)
@@ -731,7 +766,14 @@ def daemon_phase(bundle, bundle_path, args, work, before_tree):
         alone["playback board, never read (the SDK's thread)"] = source_alone_cpu(board,
                                                                                   read=False)
         alone["playback, ours"] = source_alone_cpu(board)
-    return {"runs": runs, "source_alone_cpu_percent": alone,
+    from edge.model import Model
+    from edge.synthetic import synthetic_recording
+
+    emg = synthetic_recording(seed=args.seed, minutes=0.5)[0]
+    log.info("the pipeline alone, paced, at %s Hz", ", ".join(f"{r:g}" for r in args.rates))
+    paced = [paced_pipeline_cpu(bundle, Model(bundle), rate, min(10.0, args.daemon_seconds),
+                                emg) for rate in args.rates]
+    return {"runs": runs, "source_alone_cpu_percent": alone, "paced_pipeline": paced,
             "context_s": bundle.spec.context / bundle.spec.fs}
 
 
@@ -855,6 +897,13 @@ def markdown(res):
                 f"{_ms(r['total_ms'], 'p99')} | {_ms(r['features_ms'])} | "
                 f"{_ms(r['inference_ms'])} | {r['first_prediction_s']:.2f} s | "
                 f"{r['first_prediction_overhead_s']:.2f} s | {_loads(r['load_average'])} |")
+        if d.get("paced_pipeline"):
+            lines += ["", "The pipeline alone, paced as the daemon is (sleep until the next "
+                      "step is due, push it; features, model and guard with the default "
+                      "options, no source, sink or telemetry): " + ", ".join(
+                          f"{p['rate_hz']:g} Hz {p['cpu_percent']:.1f} % "
+                          f"({p['ms_per_prediction']:.2f} ms of CPU per prediction)"
+                          for p in d["paced_pipeline"]) + "."]
         if d.get("source_alone_cpu_percent"):
             lines += ["", "The sources alone, read in real time: " + ", ".join(
                 f"{k} {v:.1f} %" for k, v in d["source_alone_cpu_percent"].items()) + "."]

@@ -50,6 +50,8 @@ def test_runs_end_to_end_and_writes_its_files(run):
     # what the SDK's playback board costs by itself, apart from the daemon
     assert set(res["daemon"]["source_alone_cpu_percent"]) == {
         "playback board, never read (the SDK's thread)", "playback, ours"}
+    (paced,) = res["daemon"]["paced_pipeline"]
+    assert paced["rate_hz"] == 50 and paced["predictions"] > 0 and paced["cpu_percent"] > 0
     e = res["floor"]["estimate"]
     assert e["floor_ms"] == pytest.approx(e["features_floor_ms"] + e["inference_floor_ms"])
     report = (out / "report.md").read_text()
