@@ -60,3 +60,16 @@ def edit_pipeline(bundle_dir, fn):
     (bundle_dir / "pipeline.json").write_text(json.dumps(p, indent=1))
     rehash(bundle_dir, "pipeline.json")
     return bundle_dir
+
+
+def count_fused(features):
+    """Wrap a StreamingFeatures' fused steady-state step; the list returned collects what each
+    call of it returned (True: that chunk went through it)."""
+    calls, fused = [], features._fast
+
+    def spy(x):
+        calls.append(fused(x))
+        return calls[-1]
+
+    features._fast = spy
+    return calls

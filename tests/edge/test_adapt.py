@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from testkit import count_fused
 
 from edge.adapt import MIN_WINDOWS, Adaptation
 from edge.config import load_config
@@ -278,17 +279,10 @@ def test_the_fused_steady_state_step_adapts_as_the_general_path(setup, step):
                         potato_sigma=3.0)
         sf = StreamingFeatures(spec, state, step=step, invalid="skip", adaptation=ad)
         assert sf._fast is not None
-        calls = []
         if fused:
-            fast = sf._fast
-
-            def spy(x, fast=fast, calls=calls):
-                calls.append(fast(x))
-                return calls[-1]
-
-            sf._fast = spy
+            calls = count_fused(sf)
         else:
-            sf._fast = None
+            calls, sf._fast = [], None
         rows, switch = [], None
         for i in range(0, emg.shape[1], step):
             sf.push(emg[:, i : i + step])

@@ -8,6 +8,7 @@ beyond the end-to-end parity of test_features.py.
 
 import numpy as np
 import pytest
+from testkit import count_fused
 
 from edge.core.covariance import BlockCovariance, oas_shrink, window_covariances
 from edge.core.filters import FilterBank, SosFilter, block_matrix, causal_filter
@@ -155,14 +156,7 @@ def test_steady_state_path_equals_batch(specs, emg_factory, step, invalid, satur
     want_ends, want = batch_features(spec, state, emg, step=step)
     sf = StreamingFeatures(spec, state, step=step, invalid=invalid, saturation=saturation)
     assert sf._fast is not None
-    calls = []
-    fast = sf._fast
-
-    def spy(x):
-        calls.append(fast(x))
-        return calls[-1]
-
-    sf._fast = spy
+    calls = count_fused(sf)
     ends, vecs = [], []
     for i in range(0, emg.shape[1], step):  # the armband's steady state: a step per push
         sf.push(emg[:, i : i + step])
@@ -183,14 +177,7 @@ def test_uneven_chunks_take_the_steady_state_path_too(specs, emg_factory, step):
     state = fit_state(spec, [emg_factory(6000, seed=5)])
     want_ends, want = batch_features(spec, state, emg, step=step)
     sf = StreamingFeatures(spec, state, step=step, invalid="skip", saturation=1e5)
-    calls = []
-    fast = sf._fast
-
-    def spy(x):
-        calls.append(fast(x))
-        return calls[-1]
-
-    sf._fast = spy
+    calls = count_fused(sf)
     rng = np.random.default_rng(3)
     ends, vecs, i = [], [], 0
     while i < emg.shape[1]:
