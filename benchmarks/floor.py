@@ -713,8 +713,9 @@ def paced_pipeline_cpu(bundle, model, rate, seconds, emg):
     pipe = Pipeline(bundle, model, step, make_guard(bundle, cfg),
                     saturation=cfg.stream.saturation_uv, settle=cfg.stream.settle_samples,
                     **adapt_options(cfg))
-    i = bundle.spec.context
-    pipe.push(emg[:, :i])  # past the first window sequence
+    chunks = hops_of(emg, step)
+    for _ in range(bundle.spec.context // step):  # past the first window sequence
+        pipe.push(next(chunks))
     made, due = 0, time.monotonic()
     t0, c0 = time.monotonic(), time.process_time()
     while time.monotonic() - t0 < seconds:
@@ -722,10 +723,7 @@ def paced_pipeline_cpu(bundle, model, rate, seconds, emg):
         wait = due - time.monotonic()
         if wait > 0:
             time.sleep(wait)
-        if i + step > emg.shape[1]:
-            i = 0
-        made += pipe.push(emg[:, i : i + step])
-        i += step
+        made += pipe.push(next(chunks))
     cpu = time.process_time() - c0
     return {"rate_hz": rate, "cpu_percent": 100.0 * cpu / (time.monotonic() - t0),
             "predictions": made, "ms_per_prediction": 1000.0 * cpu / max(made, 1)}

@@ -77,7 +77,7 @@ for tool in "$HOST_BIN/trr-export" "$HOST_BIN/trr-edge"; do
 done
 for tool in apt-get dpkg-deb tar wget perl timeout; do
     command -v "$tool" >/dev/null 2>&1 || die "'$tool' not found: this script needs a Debian" \
-        "machine (apt-get, dpkg-deb, tar, wget, perl)"
+        "machine (apt-get, dpkg-deb, tar, wget, perl, timeout)"
 done
 
 mkdir -p "$WORK"
@@ -152,9 +152,8 @@ step() {
 
 # The emulated Python: the root's interpreter, this run's project wheel, the cached wheels.
 guest() {
-    env -u PYTHONDONTWRITEBYTECODE -u PYTHONHOME PYTHONNOUSERSITE=1 \
+    bounded env -u PYTHONDONTWRITEBYTECODE -u PYTHONHOME PYTHONNOUSERSITE=1 \
         PYTHONPATH="$PROJECT:$DEPS" \
-        timeout --kill-after=10 "$LIMIT_S" \
         "$QEMU" -cpu cortex-a76 -L "$ROOT" "$ROOT/usr/bin/python3" "$@"
 }
 
