@@ -1,5 +1,5 @@
 """``trr-export``: the workstation commands (synth, train, bundle, predict, evaluate, demo,
-label-video, sync, record, session).
+label-video, sync, record, session, recover).
 
 Every command that writes checks its outputs before the work starts and replaces nothing
 without ``--force`` (see :mod:`edge.cliutil` for the shared rules).
@@ -287,6 +287,13 @@ def cmd_record(args):
     return result.exit_code
 
 
+def cmd_recover(args):
+    from export.labels.recover import recover
+
+    recover(args.partial, args.out, force=args.force, progress=print)
+    return 0
+
+
 def cmd_session(args):
     from export.session import run_session
 
@@ -541,6 +548,21 @@ def build_parser():
                     "deploy the new bundle there")
     add_force(se, "an existing session, run or bundle in --out")
     se.set_defaults(func=cmd_session)
+
+    rv = add_command(sub, "recover", help="write the session of a recording that did not end",
+                     description="A recording streams what it records to SESSION/partial/ "
+                     "every second; after a crash, a power cut or a full disk, write the "
+                     "session from it: the same files a normal end writes (recording.fif, "
+                     "landmarks.npz, emg_clock.npz, session.json), with status 'interrupted' "
+                     "and what was recovered in session.json. PARTIAL_DIR is only read. See "
+                     "docs/record.md.")
+    rv.add_argument("partial", metavar="PARTIAL_DIR",
+                    help="the partial/ directory of the session (or the session directory "
+                    "holding it)")
+    rv.add_argument("--out", required=True, help="session directory to write (it may be "
+                    "the one holding PARTIAL_DIR)")
+    add_force(rv, "existing session files in --out")
+    rv.set_defaults(func=cmd_recover)
     return p
 
 

@@ -78,6 +78,15 @@ from edge.errors import UserError
 from edge.synthetic import JOINT_NAMES
 
 from .hands import N_LANDMARKS, landmarks_to_angles
+from .stream import FORMAT as STREAM_FORMAT
+from .stream import (
+    PARTIAL_DIR,
+    SessionStream,
+    disk_full_message,
+    final_bytes,
+    fsync_dir,
+    is_disk_full,
+)
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +100,7 @@ DROP_LIMIT_S = 10.0
 SAFE_POSE_DEG = 180.0
 LIMITS_DEG = (0.0, 180.0)
 SESSION_FILES = ("recording.fif", "landmarks.npz", "emg_clock.npz", "session.json")
+STAGING_PREFIX = ".writing-"
 EXIT_CODES = {"complete": 0, "interrupted": 130, "terminated": 143, "fault": 1}
 N_JOINTS = len(JOINT_NAMES)
 
@@ -529,16 +539,22 @@ class _Signals:
 
 def check_session_dir(out, force):
     """The session directory, checked before anything starts (no file replaced without
-    ``force``)."""
+    ``force``; the streamed data of an interrupted session neither)."""
     from edge.cliutil import output_dir
 
-    return output_dir(out, force, SESSION_FILES)
+    out = output_dir(out, force, SESSION_FILES)
+    partial = out / PARTIAL_DIR
+    if not force and partial.exists():
+        raise UserError(f"--out {out} holds {PARTIAL_DIR}/, the data of a session that did not "
+                        f"end: recover it first ('trr-export recover {partial} --out DIR'), or "
+                        "pass --force to replace it, or choose another --out")
+    return out
 
 
 def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview=False,
            force=False, config=None, labels=None, tracker=None, capture=None,
            progress=print, drop_limit_s=DROP_LIMIT_S, progress_every_s=PROGRESS_EVERY_S,
-           camera_timeout_s=2.0, install_signals=True, view=None):
+           camera_timeout_s=2.0, install_signals=True, view=None, stream_every_s=1.0):
     """Record a session into the directory ``out`` (see the module docstring).
 
     Parameters
@@ -557,6 +573,10 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     view : str, int or None
         ``"[HOST:]PORT"``: serve the live view (:mod:`edge.view`) of the session: the camera's
         hand and the EMG counters (this session runs no model, so there is one hand).
+    stream_every_s : float
+        How often what was recorded is written to ``out/partial/`` (see
+        :mod:`export.labels.stream`): at most this much (and the chunk being written) is lost
+        to a crash.
 
     Returns
     -------
@@ -604,6 +624,7 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     store = EmgStore(src.n_channels, src.fs, getattr(src, "package_modulo", 256),
                      capacity=int((seconds + 30) * src.fs))
     lstore = LabelStore()
+    info = session_info(src, source_text, labels, camera, hand, cfg)
     # --- live view: built in the view's threads from the stores; the EMG loop does nothing
     server = None
     if view is not None:
@@ -616,8 +637,19 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
             _close(src, None, None, pv, _Signals(False))
             raise
     # --- end live view
-    signals = _Signals(install_signals)
+    if force:
+        _remove_old_session(out)  # before anything new is written: never two sessions mixed
     start_mono, start_unix = time.monotonic(), time.time()
+    info.update(start_monotonic=start_mono, start_unix=start_unix, seconds=seconds)
+    try:
+        stream = SessionStream(Path(out) / PARTIAL_DIR, {"format": STREAM_FORMAT, **info},
+                               store, lstore, teleop, stream_every_s, src).open()
+    except UserError:
+        _close(src, None, None, pv, _Signals(False))
+        if server is not None:  # live view
+            server.close()
+        raise
+    signals = _Signals(install_signals)
     status, message = "complete", ""
     lt = None
     try:
@@ -631,7 +663,7 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
         lt = LabelThread(labels, lstore, start_mono, teleop, pv)
         lt.start()
         status, message = _emg_loop(src, store, lstore, lt, signals, cfg, start_mono, seconds,
-                                    drop_limit_s, progress, progress_every_s)
+                                    drop_limit_s, progress, progress_every_s, stream)
     except Exception as exc:
         # a bug or a user error mid-session: keep what was recorded, then report it
         status, message = "fault", f"{exc}"
@@ -639,15 +671,63 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
             log.error("recording failed", exc_info=True)
         if store.n == 0 and lt is None:
             _close(src, lt, sink, pv, signals)
+            stream.close()
+            stream.remove()  # nothing was recorded
             if server is not None:  # live view
                 server.close()
             raise
     _close(src, lt, sink, pv, signals)
     if server is not None:  # live view
         server.close()
-    summary = _write_session(out, store, lstore, labels, src, source_text, camera, hand, cfg,
-                             start_mono, start_unix, status, message, teleop, progress)
+    stream.close()
+    if status == "complete" and store.n == 0:
+        # a session without EMG is no session: it must not look like one that worked
+        status, message = "fault", (f"no EMG arrived from {source_text} "
+                                    f"({message or 'the session ended'}); {src.no_data_hint}")
+    info["source_dropped"] = int(getattr(src, "dropped", 0))
+    info["targets"] = teleop.targets if teleop is not None else None
+    partial = Path(out) / PARTIAL_DIR
+    then = (f"run 'trr-export recover {partial} --out DIR' to write the session "
+            "recorded so far")
+    summary = write_session(out, store, lstore, info, status, message, progress,
+                            disk_full_then=then)
+    stream.remove()  # the session's files hold everything it streamed
     return SessionResult(status, message, out, summary)
+
+
+def session_info(src, source_text, labels, camera, hand, cfg):
+    """What a session's files say of it besides the data: rate, channels, devices, hand."""
+    doc = {"fs": float(src.fs), "n_channels": int(src.n_channels),
+           "package_modulo": int(getattr(src, "package_modulo", 256)),
+           "source": source_text,
+           "devices": _devices(src, source_text, labels, camera, hand),
+           "hand": None}
+    if hand and hand != "none":
+        doc["hand"] = {"limits_deg": list(LIMITS_DEG), "max_speed_dps": cfg.guard.max_speed_dps,
+                       "safe_pose_deg": SAFE_POSE_DEG}
+    return doc
+
+
+def _remove_old_session(out):
+    """``--force``: the old session's files, its streamed data and any stale temporary
+    directory go before the new session writes anything."""
+    out = Path(out)
+    if not out.is_dir():
+        return
+    olds = [out / n for n in SESSION_FILES] + [out / PARTIAL_DIR]
+    olds += [p for p in out.iterdir() if p.name.startswith(STAGING_PREFIX)]
+    for p in olds:
+        try:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            elif p.exists() or p.is_symlink():
+                p.unlink()
+        except OSError as exc:
+            raise UserError(f"--force: cannot remove the old {p}: {exc.strerror or exc}; "
+                            "remove it yourself or choose another --out") from exc
+    if any((out / n).exists() for n in SESSION_FILES):
+        raise UserError(f"--force: the old session in {out} could not be removed; remove it "
+                        "yourself or choose another --out")
 
 
 class RecordView:
@@ -696,7 +776,7 @@ def _close(src, lt, sink, pv, signals):
 
 
 def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s, progress,
-              every):
+              every, stream):
     stall_s = cfg.stream.stall_ms / 1000.0
     delay = cfg.stream.reconnect_min_s
     last_data = time.monotonic()
@@ -707,6 +787,8 @@ def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s
         if signals.received is not None:
             name = "SIGINT" if signals.received == signal.SIGINT else "SIGTERM"
             return ("interrupted" if name == "SIGINT" else "terminated"), f"stopped by {name}"
+        if stream.error is not None:
+            return "fault", _stream_failed(stream, store, lstore, seconds, start)
         if lt.done.is_set():
             if lt.error is not None:
                 return "fault", f"{lt.error}"
@@ -753,6 +835,23 @@ def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s
             progress(_progress_line(t_arr - start, seconds, store, lstore))
 
 
+def _stream_failed(stream, store, lstore, seconds, start):
+    exc = stream.error
+    partial = stream.directory
+    if not is_disk_full(exc):
+        return (f"cannot stream the session to {partial}: {exc.strerror or exc}; what was "
+                "written there can be recovered with 'trr-export recover'")
+    # what the whole session would still need: the rest of its stream and its final files
+    left = max(0.0, seconds - (time.monotonic() - start))
+    fs, ch = store.fs, store.n_channels
+    frame_rate = lstore.n / max(1e-3, time.monotonic() - start)
+    need = (final_bytes(int(fs * seconds), ch, int(frame_rate * seconds))
+            + int(left * fs * (ch + 2) * 8 + left * frame_rate * 82 * 8))
+    return disk_full_message(partial.parent, need,
+                             f"run 'trr-export recover {partial} --out DIR' to write the "
+                             f"{stream.samples / fs:.1f} s streamed so far (or record again)")
+
+
 def _progress_line(elapsed, seconds, store, lstore):
     n = lstore.n
     share = f"{lstore.detected / n:.0%}" if n else "-"
@@ -761,29 +860,47 @@ def _progress_line(elapsed, seconds, store, lstore):
             f"camera {n / elapsed if elapsed > 0 else 0:.1f} fps")
 
 
-def _write_session(out, store, lstore, labels, src, source_text, camera, hand, cfg, start_mono,
-                   start_unix, status, message, teleop, progress):
+def write_session(out, store, lstore, info, status, message, progress, extra=None,
+                  disk_full_then="run the command again"):
+    """Write a session's files into ``out`` from its stores (the end of :func:`record`, and
+    :func:`export.labels.recover.recover`) -> the ``session.json`` document.
+
+    ``info`` is :func:`session_info` with ``start_monotonic``, ``start_unix`` and, known at
+    the end, ``source_dropped`` and ``targets``; ``extra`` is added to ``session.json``.  A
+    failed write leaves nothing under the final names and raises :class:`UserError` (a full
+    disk: how much space is needed, and ``disk_full_then``).
+    """
+    staging = Path(out) / f"{STAGING_PREFIX}{os.getpid()}"
+    try:
+        return _write_session(out, staging, store, lstore, info, status, message, progress,
+                              extra)
+    except OSError as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        if is_disk_full(exc):
+            need = final_bytes(store.n, store.n_channels, lstore.n)
+            raise UserError(disk_full_message(out, need, disk_full_then)) from exc
+        raise UserError(f"cannot write the session to {out}: {exc.strerror or exc}; choose "
+                        "another --out") from exc
+
+
+def _write_session(out, partial, store, lstore, info, status, message, progress, extra):
     from edge.recordings import Recording
 
     from .sync import MIN_SEGMENT_S, N_SEGMENTS, estimate_offset, sync_recording
 
     frame_t, lm, ang = lstore.snapshot()
     detected = np.isfinite(ang).all(axis=1)
+    start_mono, start_unix = info["start_monotonic"], info["start_unix"]
     doc = {"format": 1, "status": status, "exit_code": EXIT_CODES[status], "message": message,
-           "devices": _devices(src, source_text, labels, camera, hand)}
-    partial = Path(out) / f".partial-{os.getpid()}"
-    try:
-        partial.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"cannot write the session to {out}: {exc.strerror or exc}; choose "
-                        "another --out") from exc
+           "devices": info["devices"]}
+    partial.mkdir(parents=True, exist_ok=True)
     written = []
     if store.n:
         emg, times, fit, spans, sdk_t, pkg = assemble_emg(store)
         t0 = float(times[0])  # the recording start: the time of FIF sample 0
         angles, no_hand = resample_angles(frame_t, ang, detected, times)
         n = emg.shape[1]
-        fs = src.fs
+        fs = info["fs"]
         rec = Recording(emg=emg, angles=angles, fs=fs, name="recording")
         sync_doc = {"status": "skipped"}
         need = N_SEGMENTS * MIN_SEGMENT_S
@@ -837,7 +954,7 @@ def _write_session(out, store, lstore, labels, src, source_text, camera, hand, c
                       "samples_filled_reconnect": int(sum(e - s for s, e, d in spans
                                                           if d == BAD_EMG_GAP)),
                       "reconnects": len(fit.intercepts) - 1,
-                      "source_dropped": int(getattr(src, "dropped", 0))}
+                      "source_dropped": int(info.get("source_dropped") or 0)}
         doc["duration_s"] = dur
         doc["sync"] = sync_doc
         doc["annotations"] = {d: sum(1 for *_, x in rec.annotations if x == d)
@@ -849,7 +966,7 @@ def _write_session(out, store, lstore, labels, src, source_text, camera, hand, c
     else:
         t0 = start_mono
         rel_t = frame_t - t0
-        sample_pos = rel_t * src.fs
+        sample_pos = rel_t * info["fs"]
         doc["emg"] = {"samples": 0}
         doc["sync"] = {"status": "skipped", "reason": "no EMG was recorded"}
         doc["duration_s"] = 0.0
@@ -858,33 +975,28 @@ def _write_session(out, store, lstore, labels, src, source_text, camera, hand, c
     doc["camera"] = {"frames": n_frames, "detected": int(detected.sum()),
                      "detection_rate": float(detected.mean()) if n_frames else 0.0,
                      "fps": (n_frames - 1) / span if span > 0 else 0.0}
-    if teleop is not None:
-        doc["hand"] = {"targets": teleop.targets, "limits_deg": list(LIMITS_DEG),
-                       "max_speed_dps": cfg.guard.max_speed_dps,
-                       "safe_pose_deg": SAFE_POSE_DEG}
+    if info.get("hand") is not None:
+        doc["hand"] = {"targets": info.get("targets"), **info["hand"]}
+    doc.update(extra or {})
     _savez(partial / "landmarks.npz", t=rel_t, sample=sample_pos, landmarks=lm, angles=ang,
            detected=detected)
     written.append("landmarks.npz")
-    try:
-        (partial / "session.json").write_text(json.dumps(doc, indent=2) + "\n")
-    except OSError as exc:
-        raise UserError(f"cannot write {partial / 'session.json'}: {exc.strerror or exc}"
-                        ) from exc
+    (partial / "session.json").write_text(json.dumps(doc, indent=2) + "\n")
     written.append("session.json")
+    for name in written:
+        with open(partial / name, "rb") as f:
+            os.fsync(f.fileno())
     for name in written:  # session.json last: its presence means the session is complete
         os.replace(partial / name, Path(out) / name)
+    fsync_dir(out)
     shutil.rmtree(partial, ignore_errors=True)
     progress(_summary_line(doc, out))
     return doc
 
 
 def _savez(path, **arrays):
-    try:
-        with open(path, "wb") as f:
-            np.savez(f, **arrays)
-    except OSError as exc:
-        raise UserError(f"cannot write {path}: {exc.strerror or exc}; free some space or "
-                        "choose another --out") from exc
+    with open(path, "wb") as f:  # an OSError: write_session says what to do
+        np.savez(f, **arrays)
 
 
 def _summary_line(doc, out):

@@ -127,7 +127,7 @@ def test_a_session_from_the_gif_and_the_playback_board(tmp_path):
     clock = np.load(out / "emg_clock.npz")
     np.testing.assert_array_equal(clock["package"], np.arange(rec.n_times) % 256)
     assert np.isfinite(clock["sdk_timestamp"]).all()
-    assert not any(p.name.startswith(".partial") for p in out.iterdir())
+    assert not any(p.name.startswith((".writing", "partial")) for p in out.iterdir())
 
 
 def test_lost_packets_are_counted_filled_and_annotated(tmp_path):
@@ -415,5 +415,5 @@ def test_sigint_ends_a_running_session_with_everything_written(tmp_path):
     doc = json.loads((out / "session.json").read_text())
     assert doc["status"] == "interrupted" and doc["exit_code"] == 130
     assert doc["camera"]["frames"] >= 45
-    assert not any(p.name.startswith(".partial") for p in out.iterdir())
+    assert not any(p.name.startswith((".writing", "partial")) for p in out.iterdir())
 
