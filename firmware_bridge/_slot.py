@@ -14,6 +14,12 @@ pose by itself, whatever the process's main loop is doing (blocked in a read, hu
 Targets that waited longer than ``stale_s`` in the slot (behind a stuck or unplugged port) are
 never sent: the safe pose goes instead. The idle message (a heartbeat) only follows fresh
 targets, so a hand's own failsafe trips when the targets stop.
+
+A sink may hold requests back (a protocol v2 hand that has not answered the frames already
+sent): :meth:`SlotSink._ready` says whether a request can go now. A request that cannot waits
+in the slot (newest wins) and goes stale as any other; a safe pose should always be ready.
+:meth:`SlotSink._service` runs on the writer thread at every wake-up (reading the hand's
+answers, the sink's own timers) and :meth:`SlotSink._next_due` says when it must run next.
 """
 
 from __future__ import annotations
@@ -171,6 +177,20 @@ class SlotSink(SinkBase, ABC):
     def _shutdown(self) -> None:
         """Send the closing safe pose once the loop stopped (writer thread)."""
 
+    def _ready(self, kind: int | None) -> bool:
+        """Whether a TARGETS or SAFE request, or for None the idle message, may go now
+        (writer thread, under ``_cond``). A request that may not waits in the slot."""
+        return True
+
+    def _service(self) -> None:
+        """The sink's own work at every wake-up of the writer thread, link up (writer
+        thread, not under ``_cond``)."""
+
+    def _next_due(self, now: float, blocked: bool) -> float | None:
+        """Monotonic time by which :meth:`_service` must run again (None: no need); with
+        ``blocked`` a request is waiting for :meth:`_ready` (writer thread, under ``_cond``)."""
+        return None
+
     # ------------------------------------------------------------------ writer thread
 
     def _run(self) -> None:
@@ -179,6 +199,8 @@ class SlotSink(SinkBase, ABC):
             if not self._link_up() and now >= self._next_open:
                 if not self._try_open():
                     self._next_open = now + self.reopen_s
+            if self._link_up():
+                self._service()
             with self._cond:
                 if self._stopping:
                     break
@@ -186,25 +208,27 @@ class SlotSink(SinkBase, ABC):
                     # Pending requests stay in the slot until the port is back.
                     self._cond.wait(max(0.0, self._next_open - time.monotonic()))
                     continue
-                if self._kind is None and not self._stale(time.monotonic()):
-                    self._cond.wait(self._wait_s(time.monotonic()))
-                    if self._stopping:
-                        break
-                stale = self._stale(time.monotonic())
-                kind, self._kind = self._kind, None
+                now = time.monotonic()
+                stale = self._stale(now)
+                kind = self._kind
+                if (kind == TARGETS and stale) or (kind is None and stale):
+                    kind = SAFE  # targets that waited too long in the slot are never sent
+                if kind is None:
+                    due = (
+                        (self._fresh or self._idle_when_safe)
+                        and now - self._last_tx >= self._idle_s
+                        and self._ready(None)
+                    )
+                    if not due:
+                        self._cond.wait(self._wait_s(now))
+                        continue
+                elif not self._ready(kind):
+                    self._cond.wait(self._wait_s(now, blocked=True))
+                    continue
+                self._kind = None
                 if kind == TARGETS:
-                    if stale:
-                        kind = SAFE  # they waited too long in the slot: never send them
-                    else:
-                        self._take_targets(self._pending)
-                elif kind is None and stale:
-                    kind = SAFE
-            if kind is None:
-                if time.monotonic() - self._last_tx < self._idle_s:
-                    continue
-                if not (self._fresh or self._idle_when_safe):
-                    continue
-            elif stale and kind == SAFE:
+                    self._take_targets(self._pending)
+            if stale and kind == SAFE:
                 self._bump("stale_safe_poses")
             self._fresh = kind == TARGETS or (kind is None and self._fresh)
             try:
@@ -225,12 +249,15 @@ class SlotSink(SinkBase, ABC):
         holding = self._fresh or self._kind == TARGETS
         return holding and now - self._targets_at >= self.stale_s
 
-    def _wait_s(self, now: float) -> float | None:
-        """How long the idle writer may sleep: until the idle message or the staleness is
-        due, or (None) until a request or the stop wakes it."""
+    def _wait_s(self, now: float, blocked: bool = False) -> float | None:
+        """How long the writer may sleep: until the idle message, the staleness or the sink's
+        own business is due, or (None) until a request or the stop wakes it."""
         due = []
-        if self._fresh or self._idle_when_safe:
+        if (self._fresh or self._idle_when_safe) and not blocked and self._ready(None):
             due.append(self._last_tx + self._idle_s)
-        if self._fresh:
+        if self._fresh or self._kind == TARGETS:
             due.append(self._targets_at + self.stale_s)
+        sink_due = self._next_due(now, blocked)
+        if sink_due is not None:
+            due.append(sink_due)
         return max(0.0, min(due) - now) if due else None

@@ -12,13 +12,16 @@
  * Options: --joints N (servo joints, default 15).
  *
  * Output, one event a line:
- *   MSG type=<t> seq=<s> n=<n> joints=<c0,c1,...>   a valid frame (joints in centidegrees)
+ *   MSG type=<t> seq=<s> n=<n> joints=<c0,c1,...>   a valid v1 frame (joints in centidegrees)
+ *   MSG ... v=2 host=<ms>                           a valid v2 frame and its host clock
  *   ERR <kind>                                      a rejected frame (cobs, short, crc,
  *                                                   version, type, length, overflow)
  *   SAFE command | SAFE timeout t=<ms>              the hand went to its safe pose
  *   REJECT n=<n> expected=<m>                       joint targets with the wrong count
+ *   STALE seq=<s>                                   v2 targets or heartbeat refused as stale
  *   PULSES <p0,p1,...>                              servo pulses (us) after a change
- *   STATS ok=<> bad=<> gaps=<> failsafe=<> rejected=<>   at the end
+ *   ANSWER <hex>                                    the v2 answer sent back (wire bytes)
+ *   STATS ok=<> bad=<> gaps=<> failsafe=<> rejected=<> stale=<>   at the end
  *
  * The whole file is skipped when the Arduino toolchain compiles the sketch folder.
  */
@@ -51,6 +54,8 @@ static void on_byte(trr_parser_t *p, trr_servo_t *s, uint8_t byte, uint32_t now_
     trr_result_t r = trr_parser_feed(p, byte);
     trr_servo_event_t ev;
     uint8_t i;
+    uint8_t answer[TRR_MAX_ANSWER_FRAME];
+    size_t answer_len;
     if (r == TRR_NONE) {
         return;
     }
@@ -63,14 +68,28 @@ static void on_byte(trr_parser_t *p, trr_servo_t *s, uint8_t byte, uint32_t now_
     for (i = 0; i < p->msg.n; ++i) {
         printf(i ? ",%d" : "%d", (int)p->msg.joints[i]);
     }
+    if (p->msg.version == TRR_PROTOCOL_V2) {
+        printf(" v=2 host=%lu", (unsigned long)p->msg.host_ms);
+    }
     printf("\n");
     ev = trr_servo_on_message(s, &p->msg, now_ms);
     if (ev == TRR_SERVO_SAFE) {
         printf("SAFE command\n");
     } else if (ev == TRR_SERVO_REJECTED) {
         printf("REJECT n=%u expected=%u\n", (unsigned)p->msg.n, (unsigned)s->n_joints);
+    } else if (ev == TRR_SERVO_STALE) {
+        printf("STALE seq=%u\n", (unsigned)p->msg.seq);
     }
     print_pulses(s);
+    answer_len = trr_servo_answer(s, &p->msg, ev, answer, sizeof(answer));
+    if (answer_len > 0) {
+        size_t k;
+        printf("ANSWER ");
+        for (k = 0; k < answer_len; ++k) {
+            printf("%02x", (unsigned)answer[k]);
+        }
+        printf("\n");
+    }
 }
 
 static int cobs_encode_stdin(void)
@@ -196,10 +215,10 @@ int main(int argc, char **argv)
             }
         }
     }
-    printf("STATS ok=%lu bad=%lu gaps=%lu failsafe=%lu rejected=%lu\n",
+    printf("STATS ok=%lu bad=%lu gaps=%lu failsafe=%lu rejected=%lu stale=%lu\n",
            (unsigned long)parser.frames_ok, (unsigned long)parser.bad_frames,
            (unsigned long)parser.seq_gaps, (unsigned long)servo.failsafe_count,
-           (unsigned long)servo.rejected_count);
+           (unsigned long)servo.rejected_count, (unsigned long)servo.stale_count);
     return 0;
 }
 

@@ -1,9 +1,12 @@
 /*
- * trr_hand.ino - reference firmware: framed serial protocol v1 -> PCA9685 hobby servos.
+ * trr_hand.ino - reference firmware: framed serial protocol v1/v2 -> PCA9685 hobby servos.
  *
- * Receives protocol v1 frames on the USB serial port, clamps every joint to its own limits,
- * maps centidegrees to a 600-2400 us pulse (trr_servo.c) and drives one PCA9685 channel per
- * joint at 50 Hz. With no valid frame for 250 ms it moves every joint to the safe pose.
+ * Receives protocol v1 or v2 frames on the USB serial port, clamps every joint to its own
+ * limits, maps centidegrees to a 600-2400 us pulse (trr_servo.c) and drives one PCA9685 channel
+ * per joint at 50 Hz. With no valid frame for 250 ms it moves every joint to the safe pose.
+ * Every v2 frame is answered on the same port (sequence number, result, state); v2 targets
+ * that arrive too late (a backlog read after the loop stalled) are refused as stale. A servo
+ * driver that stops acknowledging on I2C is reported as the state "fault".
  *
  * The parser, mapping and failsafe are plain C (trr_proto.c, trr_servo.c) and are tested on
  * the host (host_test.c, tests/firmware_bridge/test_firmware.py). This file only glues them
@@ -35,13 +38,20 @@
 
 static trr_parser_t parser;
 static trr_servo_t servo;
+static uint8_t answer[TRR_MAX_ANSWER_FRAME];
+
+static void i2c_end(void)
+{
+    /* 0 = acknowledged; anything else (no PCA9685, bus stuck) is reported to the host */
+    servo.fault = Wire.endTransmission() != 0;
+}
 
 static void pca_write(uint8_t reg, uint8_t value)
 {
     Wire.beginTransmission(PCA9685_ADDR);
     Wire.write(reg);
     Wire.write(value);
-    Wire.endTransmission();
+    i2c_end();
 }
 
 static void pca_begin(void)
@@ -65,7 +75,7 @@ static void pca_set_pulse_us(uint8_t channel, uint16_t pulse_us)
     Wire.write(0);
     Wire.write((uint8_t)(off & 0xFF));    /* OFF after the pulse */
     Wire.write((uint8_t)(off >> 8));
-    Wire.endTransmission();
+    i2c_end();
 }
 
 static void output_pulses(void)
@@ -82,10 +92,10 @@ static void output_pulses(void)
 
 void setup(void)
 {
-    Wire.begin();
-    pca_begin();
     trr_parser_init(&parser);
     trr_servo_init(&servo, trr_default_joints, TRR_N_JOINTS, millis());
+    Wire.begin();
+    pca_begin();
     output_pulses(); /* start in the safe pose */
     Serial.begin(TRR_BAUD);
 }
@@ -98,7 +108,11 @@ void loop(void)
             break;
         }
         if (trr_parser_feed(&parser, (uint8_t)c) == TRR_OK) {
-            trr_servo_on_message(&servo, &parser.msg, millis());
+            trr_servo_event_t ev = trr_servo_on_message(&servo, &parser.msg, millis());
+            size_t n = trr_servo_answer(&servo, &parser.msg, ev, answer, sizeof(answer));
+            if (n > 0) {
+                Serial.write(answer, n);
+            }
         }
     }
     trr_servo_tick(&servo, millis());

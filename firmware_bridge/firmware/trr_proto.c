@@ -1,5 +1,6 @@
 /*
- * trr_proto.c - hand wire protocol v1: CRC-16/CCITT-FALSE, COBS, payload checks, stream parser.
+ * trr_proto.c - hand wire protocol v1 and v2: CRC-16/CCITT-FALSE, COBS, payload checks, stream
+ * parser, v2 answers.
  */
 #include "trr_proto.h"
 
@@ -107,26 +108,40 @@ static uint16_t get_u16le(const uint8_t *p)
     return (uint16_t)((uint16_t)p[0] | (uint16_t)((uint16_t)p[1] << 8));
 }
 
+static uint32_t get_u32le(const uint8_t *p)
+{
+    return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) |
+           ((uint32_t)p[3] << 24);
+}
+
 trr_result_t trr_decode_payload(const uint8_t *payload, size_t len, trr_msg_t *msg)
 {
+    uint8_t version;
     uint8_t type;
     uint8_t n;
     uint8_t i;
+    size_t header;
     if (len < TRR_MIN_PAYLOAD) {
         return TRR_ERR_SHORT;
     }
     if (get_u16le(payload + len - TRR_CRC_SIZE) != trr_crc16(payload, len - TRR_CRC_SIZE)) {
         return TRR_ERR_CRC;
     }
-    if (payload[0] != TRR_PROTOCOL_VERSION) {
+    version = payload[0];
+    if (version != TRR_PROTOCOL_VERSION && version != TRR_PROTOCOL_V2) {
         return TRR_ERR_VERSION;
     }
     type = payload[1];
-    if (type != TRR_MSG_JOINT_TARGETS && type != TRR_MSG_HEARTBEAT && type != TRR_MSG_SAFE_POSE) {
+    if (type != TRR_MSG_JOINT_TARGETS && type != TRR_MSG_HEARTBEAT && type != TRR_MSG_SAFE_POSE &&
+        !(version == TRR_PROTOCOL_V2 && (type == TRR_MSG_HELLO || type == TRR_MSG_RESYNC))) {
         return TRR_ERR_TYPE;
     }
-    n = payload[4];
-    if (len != TRR_HEADER_SIZE + 2u * (size_t)n + TRR_CRC_SIZE) {
+    header = version == TRR_PROTOCOL_V2 ? TRR_HEADER_SIZE_V2 : TRR_HEADER_SIZE;
+    if (len < header + TRR_CRC_SIZE) {
+        return TRR_ERR_LENGTH;
+    }
+    n = payload[header - 1u];
+    if (len != header + 2u * (size_t)n + TRR_CRC_SIZE) {
         return TRR_ERR_LENGTH;
     }
     if (type != TRR_MSG_JOINT_TARGETS && n != 0) {
@@ -137,13 +152,54 @@ trr_result_t trr_decode_payload(const uint8_t *payload, size_t len, trr_msg_t *m
         return TRR_ERR_LENGTH; /* cannot pass the length check above; kept as a guard */
     }
 #endif
+    msg->version = version;
     msg->type = type;
     msg->seq = get_u16le(payload + 2);
+    msg->host_ms = version == TRR_PROTOCOL_V2 ? get_u32le(payload + 4) : 0u;
     msg->n = n;
     for (i = 0; i < n; ++i) {
-        msg->joints[i] = (int16_t)get_u16le(payload + TRR_HEADER_SIZE + 2u * i);
+        msg->joints[i] = (int16_t)get_u16le(payload + header + 2u * i);
     }
     return TRR_OK;
+}
+
+size_t trr_encode_answer(uint16_t seq, uint8_t result, uint8_t state, const int16_t *present,
+                         uint8_t n, uint8_t *dst, size_t cap)
+{
+    uint8_t body[TRR_MAX_ANSWER];
+    size_t len = TRR_ANSWER_HEADER_SIZE + 2u * (size_t)n;
+    size_t out;
+    uint16_t crc;
+    uint8_t i;
+#if TRR_MAX_JOINTS < 255
+    if (n > TRR_MAX_JOINTS) {
+        return 0;
+    }
+#endif
+    body[0] = TRR_PROTOCOL_V2;
+    body[1] = TRR_MSG_ANSWER;
+    body[2] = (uint8_t)(seq & 0xFFu);
+    body[3] = (uint8_t)(seq >> 8);
+    body[4] = result;
+    body[5] = state;
+    body[6] = n;
+    for (i = 0; i < n; ++i) {
+        uint16_t v = (uint16_t)present[i];
+        body[TRR_ANSWER_HEADER_SIZE + 2u * i] = (uint8_t)(v & 0xFFu);
+        body[TRR_ANSWER_HEADER_SIZE + 2u * i + 1u] = (uint8_t)(v >> 8);
+    }
+    crc = trr_crc16(body, len);
+    body[len++] = (uint8_t)(crc & 0xFFu);
+    body[len++] = (uint8_t)(crc >> 8);
+    if (cap < 1u) {
+        return 0;
+    }
+    out = trr_cobs_encode(body, len, dst, cap - 1u);
+    if (out == 0) {
+        return 0;
+    }
+    dst[out++] = 0;
+    return out;
 }
 
 void trr_parser_init(trr_parser_t *p)

@@ -84,6 +84,7 @@ static void go_safe(trr_servo_t *s)
         set_joint(s, i, s->cfg[i].safe_cdeg);
     }
     s->in_safe_pose = 1;
+    s->tripped = 0;
 }
 
 void trr_servo_init(trr_servo_t *s, const trr_joint_cfg_t *cfg, uint8_t n_joints,
@@ -105,13 +106,85 @@ void trr_servo_init(trr_servo_t *s, const trr_joint_cfg_t *cfg, uint8_t n_joints
     s->failsafe_count = 0;
     s->rejected_count = 0;
     s->changed = 0;
+    s->fault = 0;
+    s->have_base = 0;
+    s->base_ms = 0;
+    s->base_at_ms = now_ms;
+    s->stale_count = 0;
     go_safe(s);
     s->changed = 1;
+}
+
+int trr_servo_fresh(trr_servo_t *s, uint32_t host_ms, uint32_t now_ms, int resync)
+{
+    uint32_t d = now_ms - host_ms; /* modular: both clocks may wrap */
+    int32_t excess;
+    uint32_t steps;
+    if (!s->have_base || resync) {
+        s->have_base = 1;
+        s->base_ms = d;
+        s->base_at_ms = now_ms;
+        return 1;
+    }
+    excess = (int32_t)(d - s->base_ms);
+    if (excess <= 0) { /* the quickest message so far: the new baseline */
+        s->base_ms = d;
+        s->base_at_ms = now_ms;
+        return 1;
+    }
+    /* follow a hand clock that runs faster than the host's, slowly */
+    steps = (uint32_t)(now_ms - s->base_at_ms) / TRR_DRIFT_PERIOD_MS;
+    if (steps > 0) {
+        uint32_t rise = steps < TRR_DRIFT_MAX_MS ? steps : TRR_DRIFT_MAX_MS;
+        if (rise > (uint32_t)excess) {
+            rise = (uint32_t)excess;
+        }
+        s->base_ms += rise;
+        s->base_at_ms += steps * TRR_DRIFT_PERIOD_MS;
+        excess -= (int32_t)rise;
+    }
+    return excess <= (int32_t)TRR_STALE_MS;
+}
+
+uint8_t trr_servo_state(const trr_servo_t *s)
+{
+    if (s->fault) {
+        return TRR_STATE_FAULT;
+    }
+    if (!s->in_safe_pose) {
+        return TRR_STATE_TRACKING;
+    }
+    return s->tripped ? TRR_STATE_FAILSAFE : TRR_STATE_SAFE_POSE;
+}
+
+size_t trr_servo_answer(const trr_servo_t *s, const trr_msg_t *msg, trr_servo_event_t ev,
+                        uint8_t *dst, size_t cap)
+{
+    uint8_t result = TRR_RESULT_ACCEPTED;
+    if (msg->version != TRR_PROTOCOL_V2) {
+        return 0;
+    }
+    if (ev == TRR_SERVO_STALE) {
+        result = TRR_RESULT_STALE;
+    } else if (ev == TRR_SERVO_REJECTED) {
+        result = TRR_RESULT_REJECTED;
+    }
+    return trr_encode_answer(msg->seq, result, trr_servo_state(s), NULL, 0, dst, cap);
 }
 
 trr_servo_event_t trr_servo_on_message(trr_servo_t *s, const trr_msg_t *msg, uint32_t now_ms)
 {
     uint8_t i;
+    if (msg->version == TRR_PROTOCOL_V2) {
+        int fresh = trr_servo_fresh(s, msg->host_ms, now_ms, msg->type == TRR_MSG_RESYNC);
+        if (msg->type == TRR_MSG_HELLO || msg->type == TRR_MSG_RESYNC) {
+            return TRR_SERVO_CLOCK;
+        }
+        if (!fresh && msg->type != TRR_MSG_SAFE_POSE) {
+            ++s->stale_count;
+            return TRR_SERVO_STALE;
+        }
+    }
     switch (msg->type) {
     case TRR_MSG_JOINT_TARGETS:
         if (msg->n != s->n_joints) {
@@ -141,6 +214,7 @@ int trr_servo_tick(trr_servo_t *s, uint32_t now_ms)
     }
     if ((uint32_t)(now_ms - s->last_valid_ms) >= TRR_FAILSAFE_MS) {
         go_safe(s);
+        s->tripped = 1;
         ++s->failsafe_count;
         return 1;
     }

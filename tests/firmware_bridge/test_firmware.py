@@ -103,7 +103,10 @@ def pulses_line(cdeg) -> str:
 
 def msg_line(m: P.Message) -> str:
     joints = ",".join(str(v) for v in m.joints_centideg)
-    return f"MSG type={m.msg_type} seq={m.seq} n={len(m.joints_centideg)} joints={joints}"
+    line = f"MSG type={m.msg_type} seq={m.seq} n={len(m.joints_centideg)} joints={joints}"
+    if m.version == 2:
+        line += f" v=2 host={m.host_ms}"
+    return line
 
 
 # ----------------------------------------------------------------------------- frames
@@ -128,7 +131,7 @@ def test_valid_frames_decode_and_drive_the_servos(harness):
         "MSG type=3 seq=2 n=0 joints=",
         "SAFE command",
         "PULSES " + ",".join(map(str, SAFE_PULSES)),
-        "STATS ok=3 bad=0 gaps=0 failsafe=0 rejected=0",
+        "STATS ok=3 bad=0 gaps=0 failsafe=0 rejected=0 stale=0",
     ]
 
 
@@ -155,7 +158,7 @@ def test_corrupted_truncated_and_bad_crc_frames_are_rejected(harness):
     def resealed(body: bytes) -> bytes:
         return P.cobs_encode(body + P.crc16_ccitt_false(body).to_bytes(2, "little")) + b"\x00"
 
-    version2 = resealed(bytes([2, 1, 3, 0, 0]))
+    version3 = resealed(bytes([3, 1, 3, 0, 0]))
     unknown_type = resealed(bytes([1, 9, 3, 0, 0]))
     bad_length = resealed(bytes([1, 1, 3, 0, 2, 0x10, 0x27]))
     heartbeat_with_joints = resealed(bytes([1, 2, 3, 0, 1, 0x10, 0x27]))
@@ -168,7 +171,7 @@ def test_corrupted_truncated_and_bad_crc_frames_are_rejected(harness):
             bytes(flipped),
             truncated,
             wrong_crc,
-            version2,
+            version3,
             unknown_type,
             bad_length,
             heartbeat_with_joints,
@@ -193,9 +196,9 @@ def test_corrupted_truncated_and_bad_crc_frames_are_rejected(harness):
         "ERR overflow",
     ]
     assert msg_line(P.decode_frame(good)) in out
-    assert out[-1] == "STATS ok=1 bad=10 gaps=0 failsafe=0 rejected=0"
+    assert out[-1] == "STATS ok=1 bad=10 gaps=0 failsafe=0 rejected=0 stale=0"
     # the Python reader agrees frame by frame
-    reader = P.FrameReader(max_joints=FW_MAX_JOINTS)
+    reader = P.FrameReader(max_joints=FW_MAX_JOINTS, versions=(1, 2))
     stream = b"".join(bytes.fromhex(line[2:]) for line in script.splitlines())
     kinds = [e.kind for e in reader.feed_events(stream) if isinstance(e, P.FrameError)]
     assert ["ERR " + k for k in kinds] == errors
@@ -238,7 +241,7 @@ def test_timeout_goes_to_safe_pose_and_heartbeats_keep_it_alive(harness):
         flexed_pulses,
         "SAFE timeout t=1850",
         safe,
-        "STATS ok=4 bad=0 gaps=0 failsafe=2 rejected=0",
+        "STATS ok=4 bad=0 gaps=0 failsafe=2 rejected=0 stale=0",
     ]
 
 
@@ -253,7 +256,7 @@ def test_invalid_frames_do_not_keep_the_hand_alive(harness):
     out = run(harness, script)
     assert "ERR crc" in out and "REJECT n=14 expected=15" in out
     assert "SAFE timeout t=250" in out
-    assert out[-1] == "STATS ok=2 bad=1 gaps=1 failsafe=1 rejected=1"
+    assert out[-1] == "STATS ok=2 bad=1 gaps=1 failsafe=1 rejected=1 stale=0"
 
 
 def test_millis_wraparound_does_not_break_the_timer(harness):
@@ -293,12 +296,27 @@ frame_st = st.one_of(
     st.tuples(
         st.sampled_from([P.MSG_HEARTBEAT, P.MSG_SAFE_POSE]), st.integers(0, 0xFFFF), st.none()
     ),
-)
+).map(lambda f: P.encode_frame(*f))
+frame_v2_st = st.one_of(
+    st.tuples(
+        st.just(P.MSG_JOINT_TARGETS),
+        st.integers(0, 0xFFFF),
+        st.integers(0, 0xFFFFFFFF),
+        st.lists(st.integers(-32768, 32767), max_size=FW_MAX_JOINTS),
+    ),
+    st.tuples(
+        st.sampled_from([P.MSG_HEARTBEAT, P.MSG_SAFE_POSE, P.MSG_HELLO, P.MSG_RESYNC]),
+        st.integers(0, 0xFFFF),
+        st.integers(0, 0xFFFFFFFF),
+        st.none(),
+    ),
+).map(lambda f: P.encode_frame_v2(*f))
+any_frame_st = st.one_of(frame_st, frame_v2_st)
 chunk_st = st.one_of(
-    frame_st.map(lambda f: P.encode_frame(*f)),
+    any_frame_st,
     st.binary(min_size=1, max_size=60),  # line noise, may contain delimiters
-    st.tuples(frame_st, st.integers(0, 50), st.integers(1, 255)).map(
-        lambda t: _corrupt(P.encode_frame(*t[0]), t[1], t[2])
+    st.tuples(any_frame_st, st.integers(0, 50), st.integers(1, 255)).map(
+        lambda t: _corrupt(t[0], t[1], t[2])
     ),
 )
 
@@ -315,7 +333,7 @@ def test_c_parser_agrees_with_python_on_random_streams(harness, chunks):
     stream = b"".join(chunks) + b"\x00"
     out = run(harness, stream, "--raw")
     got = [line for line in out if line.startswith(("MSG", "ERR"))]
-    reader = P.FrameReader(max_joints=FW_MAX_JOINTS)
+    reader = P.FrameReader(max_joints=FW_MAX_JOINTS, versions=(1, 2))
     expected = [
         msg_line(e) if isinstance(e, P.Message) else f"ERR {e.kind}"
         for e in reader.feed_events(stream)
@@ -338,7 +356,7 @@ def test_long_frames_with_full_cobs_blocks(wide_harness, n_joints):
     assert (longest_run >= 254) == (n_joints >= 126)  # a full block, code 0xFF
     stream = b"".join(frames) + b"\x7f" * 600 + b"\x00"
     out = run(wide_harness, stream, "--raw")
-    reader = P.FrameReader()
+    reader = P.FrameReader(versions=(1, 2))
     expected = [
         msg_line(e) if isinstance(e, P.Message) else f"ERR {e.kind}"
         for e in reader.feed_events(stream)
@@ -371,6 +389,7 @@ public:
     void begin(unsigned long baud);
     int available();
     int read();
+    size_t write(const uint8_t *buf, size_t n);
 };
 extern HardwareSerial Serial;
 """
@@ -415,6 +434,11 @@ HardwareSerial Serial;
 void HardwareSerial::begin(unsigned long baud) { baud_set = baud; }
 int HardwareSerial::available() { return (int)(rx.size() - rx_pos); }
 int HardwareSerial::read() { return rx_pos < rx.size() ? (uint8_t)rx[rx_pos++] : -1; }
+static std::string tx;
+size_t HardwareSerial::write(const uint8_t *buf, size_t n) {
+    tx.append((const char *)buf, n);
+    return n;
+}
 TwoWire Wire;
 void TwoWire::begin() {}
 void TwoWire::beginTransmission(uint8_t address) { addressed = address == 0x40; first_byte = true; }
@@ -441,6 +465,11 @@ int main() {
                 if (hi < 0) hi = v; else { rx.push_back((char)(hi * 16 + v)); hi = -1; }
             }
             loop();
+        } else if (line[0] == 'R') {  // what the sketch sent back, then forget it
+            std::printf("TX ");
+            for (unsigned char c : tx) std::printf("%02x", c);
+            std::printf("\n");
+            tx.clear();
         } else if (line[0] == 'P') {
             std::printf("OFF");
             for (int ch = 0; ch < 15; ++ch) {
@@ -489,7 +518,9 @@ def test_sketch_builds_and_drives_the_pca9685(tmp_path):
         check=True, timeout=60,
     )  # fmt: skip
     cdeg = [9000 + 600 * j for j in range(15)]
-    script = "\n".join(["P", "T 10", hexline(targets(0, cdeg)), "P", "T 300", "P"]) + "\n"
+    v2 = P.encode_frame_v2(P.MSG_JOINT_TARGETS, 7, 123456, cdeg)
+    script = "\n".join(["P", "T 10", hexline(targets(0, cdeg)), "P", "T 300", "P", "R",
+                        "T 400", hexline(v2), "R"]) + "\n"
     out = run(sim, script)
 
     def ticks(pulses):
@@ -499,3 +530,121 @@ def test_sketch_builds_and_drives_the_pca9685(tmp_path):
     assert out[1] == ticks(SAFE_PULSES)
     assert out[2] == ticks([ref_pulse(j, c) for j, c in enumerate(cdeg)])
     assert out[3] == ticks(SAFE_PULSES)  # 250 ms without a frame
+    assert out[4] == "TX "  # v1 frames are not answered
+    (answer,) = P.AnswerReader().feed(bytes.fromhex(out[5][3:]))  # a v2 frame is
+    assert (answer.seq, answer.result_name, answer.state_name) == (7, "accepted", "tracking")
+
+
+# ----------------------------------------------------------------------------- protocol v2
+
+
+def v2(msg_type: int, seq: int, host_ms: int, cdeg=None) -> str:
+    return hexline(P.encode_frame_v2(msg_type, seq, host_ms, cdeg))
+
+
+def answers(out: list[str]) -> list[P.Answer]:
+    return [P.decode_answer(P.cobs_decode(bytes.fromhex(line[7:])[:-1]))
+            for line in out if line.startswith("ANSWER ")]
+
+
+def test_v2_frames_are_answered_with_result_and_state(harness):
+    flexed = [12000] * 15
+    script = "\n".join([
+        "T 1000", v2(P.MSG_HELLO, 0, 50_000),
+        v2(P.MSG_JOINT_TARGETS, 1, 50_001, flexed),
+        v2(P.MSG_HEARTBEAT, 2, 50_002),
+        v2(P.MSG_JOINT_TARGETS, 3, 50_003, flexed[:14]),  # a joint count it does not drive
+        "T 1400",  # failsafe
+        v2(P.MSG_HELLO, 4, 50_400),  # a hello does not restart the timer or move the hand
+        v2(P.MSG_SAFE_POSE, 5, 50_401),
+        hexline(targets(6, flexed)),  # v1 still works, unanswered
+    ])
+    out = run(harness, script)
+    got = [(a.seq, a.result_name, a.state_name, a.present_centideg) for a in answers(out)]
+    assert got == [
+        (0, "accepted", "safe_pose", ()),
+        (1, "accepted", "tracking", ()),
+        (2, "accepted", "tracking", ()),
+        (3, "rejected", "tracking", ()),
+        (4, "accepted", "failsafe", ()),
+        (5, "accepted", "safe_pose", ()),
+    ]
+    assert "SAFE timeout t=1400" in out
+    assert out.count(pulses_line(flexed)) == 2  # the v2 targets and the v1 targets
+    assert out[-1] == "STATS ok=7 bad=0 gaps=0 failsafe=1 rejected=1 stale=0"
+
+
+def test_v2_refuses_stale_frames_after_a_stall_and_tracks_fresh_ones(harness):
+    """The hand stops reading at 1040 ms and reads its backlog at 5000 ms: the backlog's
+    targets and heartbeat are refused (answered "stale"), they do not move the hand nor feed
+    the failsafe; a safe pose in it is obeyed; the fresh frames after it are tracked."""
+    old, new = [11000] * 15, [15000] * 15
+    lines = ["T 1000", v2(P.MSG_HELLO, 0, 7000)]  # host clock 6000 ms behind the hand's
+    for k in range(1, 3):
+        lines += [f"T {1000 + 20 * k}", v2(P.MSG_JOINT_TARGETS, k, 7000 + 20 * k, old)]
+    lines += ["T 1300", "T 5000"]  # the failsafe trips meanwhile
+    backlog = [v2(P.MSG_JOINT_TARGETS, 3, 7060, [13000] * 15), v2(P.MSG_HEARTBEAT, 4, 7080),
+               v2(P.MSG_JOINT_TARGETS, 5, 7500, [13000] * 15), v2(P.MSG_SAFE_POSE, 6, 8000),
+               v2(P.MSG_JOINT_TARGETS, 7, 10_700, [13000] * 15)]  # 300 ms old
+    lines += backlog + [v2(P.MSG_JOINT_TARGETS, 8, 10_990, new), "T 5020",
+                        v2(P.MSG_JOINT_TARGETS, 9, 11_019, new)]
+    out = run(harness, "\n".join(lines))
+    got = [(a.seq, a.result_name, a.state_name) for a in answers(out)]
+    assert got == [
+        (0, "accepted", "safe_pose"),
+        (1, "accepted", "tracking"),
+        (2, "accepted", "tracking"),
+        (3, "stale", "failsafe"),
+        (4, "stale", "failsafe"),
+        (5, "stale", "failsafe"),
+        (6, "accepted", "safe_pose"),  # a safe pose is obeyed however old
+        (7, "stale", "safe_pose"),
+        (8, "accepted", "tracking"),
+        (9, "accepted", "tracking"),
+    ]
+    assert [line for line in out if line.startswith("STALE")] == [
+        "STALE seq=3", "STALE seq=4", "STALE seq=5", "STALE seq=7"]
+    assert pulses_line([13000] * 15) not in out  # the refused targets never moved a joint
+    assert out[-1] == "STATS ok=10 bad=0 gaps=0 failsafe=1 rejected=0 stale=4"
+
+
+def test_v2_baseline_follows_drift_and_resync(harness):
+    """A hand clock 0.5 % fast: the excess grows 5 ms a second and the baseline follows (it
+    may rise 10 ms a second). A host whose clock jumped back 1 s looks stale until its resync."""
+    pose = [15000] * 15
+    lines = ["T 0", v2(P.MSG_HELLO, 0, 0)]
+    seq = 1
+    for k in range(1, 121):  # 60 s, a frame every 500 ms
+        rx = 500 * k
+        lines += [f"T {rx}", v2(P.MSG_HEARTBEAT if k % 2 else P.MSG_JOINT_TARGETS, seq,
+                                int(rx / 1.005), None if k % 2 else pose)]
+        seq += 1
+    lines += ["T 60100", v2(P.MSG_JOINT_TARGETS, seq, 58_700, pose),  # clock 1 s back
+              v2(P.MSG_RESYNC, seq + 1, 58_700), v2(P.MSG_JOINT_TARGETS, seq + 2, 58_701, pose)]
+    out = run(harness, "\n".join(lines))
+    res = [a.result_name for a in answers(out)]
+    assert res[:121] == ["accepted"] * 121  # 300 ms of drift over a minute, never stale
+    assert res[121:] == ["stale", "accepted", "accepted"]
+
+
+def test_the_pty_hand_refuses_exactly_what_the_firmware_refuses(harness, pty_hand_cls):
+    """The emulator's StaleGate and trr_servo_fresh agree on random clocks."""
+    import importlib
+
+    gate_cls = importlib.import_module(pty_hand_cls.__module__).StaleGate
+    rng = np.random.default_rng(5)
+    gate = gate_cls()
+    rx, host = 2**32 - 3000, 10_000  # both clocks wrap during the run
+    lines, expected = [], []
+    for seq in range(400):
+        rx = (rx + int(rng.integers(0, 400))) & 0xFFFFFFFF
+        host = (host + int(rng.integers(0, 400))) & 0xFFFFFFFF
+        resync = rng.random() < 0.03
+        kind = P.MSG_RESYNC if resync else P.MSG_HEARTBEAT
+        lines += [f"T {rx}", v2(kind, seq, host)]
+        fresh = gate.fresh(host, rx, resync=resync)
+        expected.append("accepted" if fresh or resync else "stale")
+    out = run(harness, "\n".join(lines))
+    got = [a.result_name for a in answers(out)]
+    assert got == expected
+    assert 20 < expected.count("stale") < 380  # both outcomes were exercised

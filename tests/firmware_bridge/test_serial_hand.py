@@ -42,6 +42,11 @@ def hand(pty_hand_cls):
     h.close()
 
 
+def only_probes_rejected(reader) -> bool:
+    """A v1 hand rejects the sink's v2 hellos (version 2), and nothing else."""
+    return reader.bad_frames == reader.errors.get("version", 0) <= 1 + 5  # open + reprobes
+
+
 def test_targets_arrive_newest_wins_and_seq_is_contiguous(hand):
     sink = SerialHandSink(hand.slave_path, heartbeat_s=0.5)
     sink.open()
@@ -64,7 +69,7 @@ def test_targets_arrive_newest_wins_and_seq_is_contiguous(hand):
     assert stats["targets_sent"] == len(targets)
     assert stats["targets_sent"] + stats["dropped"] == len(sent)
     assert stats["write_errors"] == 0
-    assert hand.reader.seq_gaps == 0 and hand.reader.bad_frames == 0
+    assert hand.reader.seq_gaps == 0 and only_probes_rejected(hand.reader)
 
 
 def test_heartbeats_only_while_targets_are_fresh(hand):
@@ -181,7 +186,7 @@ def test_unplug_and_replug_through_a_symlink(tmp_path, pty_hand_cls, wait_until)
         sink.close()
         hand1.close()
     assert hand2.wait_for(lambda m: m[-1].msg_type == P.MSG_SAFE_POSE, TIMEOUT)
-    assert hand2.reader.bad_frames == 0  # the 0x00 sent on reopen is an empty frame
+    assert only_probes_rejected(hand2.reader)  # the 0x00 sent on reopen is an empty frame
     hand2.close()
 
 
@@ -212,7 +217,7 @@ def test_write_does_not_block_while_the_port_is_stuck(pty_hand_cls, wait_until):
         targets = of_type(stuck.snapshot(), P.MSG_JOINT_TARGETS)
         assert len(targets) == 100 - stats["dropped"]
         assert targets[-1].joints_centideg == newest
-        assert stuck.reader.errors == {} and stuck.reader.bad_frames == 0
+        assert only_probes_rejected(stuck.reader)
     finally:
         stuck.start_reading()
         sink.close()
