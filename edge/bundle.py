@@ -27,6 +27,12 @@ bundle only if both its bytes and its meaning are sound, and raises :class:`Bund
   square roots; z-score deviations are positive; joint limits are ordered; and the shapes
   agree with each other and with the models' declared input and output.
 
+The manifest's ``int8`` entry (present with a quantised model) records how much the int8
+model differs from the float one, per platform (:func:`int8_deltas`, :class:`Int8Delta`):
+the integer kernels differ between instruction sets.  A manifest of an older writer, with
+one difference measured on the workstation, still loads (as one delta of an unknown
+platform).
+
 No pickle is ever loaded.  See ``docs/bundle.md``.
 """
 
@@ -82,6 +88,7 @@ _HASHED_IN_MEMORY = (PIPELINE, MODEL, MODEL_INT8)
 _MAX_ONNX_DEPTH = 64
 _HEX = frozenset("0123456789abcdef")
 _REBUILD = "re-export it with 'trr-export bundle RUN --out DIR'"
+_REBUILD_INT8 = "re-export it with 'trr-export bundle RUN --out DIR --quantize int8'"
 
 
 class BundleError(UserError):
@@ -120,6 +127,101 @@ class Joints:
                    d.get("convention"))
 
 
+@dataclass(frozen=True)
+class Int8Delta:
+    """The int8 model's difference from the float model, measured on one platform.
+
+    Attributes
+    ----------
+    machine : str or None
+        ``platform.machine()`` where it was measured; None for a bundle written before the
+        platform was recorded (the workstation that wrote it).
+    onnxruntime : str or None
+        The ONNX Runtime version that ran both models.
+    isa : tuple of str
+        The CPU features that pick ONNX Runtime's integer kernels
+        (:data:`edge.model.INT8_ISA`).
+    n_sequences : int or None
+    mean_abs_diff_deg, max_abs_diff_deg : float
+        Mean and max |int8 - float| over every angle, degrees.
+    """
+
+    machine: str
+    onnxruntime: str
+    isa: tuple
+    n_sequences: int
+    mean_abs_diff_deg: float
+    max_abs_diff_deg: float
+
+    def describe(self):
+        where = self.machine or "the workstation"
+        if self.isa:
+            where += f" ({' '.join(self.isa)})"
+        return (f"|int8 - float| mean {self.mean_abs_diff_deg:.3f} max "
+                f"{self.max_abs_diff_deg:.3f} deg on {where}")
+
+
+def _int8_number(entry, key, where):
+    v = entry.get(key)
+    if type(v) not in (int, float) or not math.isfinite(v) or v < 0:
+        raise BundleError(f"{where}.{key} must be a non-negative number of degrees, got "
+                          f"{_kind(v)}; {_REBUILD_INT8}")
+    return float(v)
+
+
+def _int8_delta(entry, where, old=False):
+    if not isinstance(entry, dict):
+        raise BundleError(f"{where} must be an object, got {_kind(entry)}; {_REBUILD_INT8}")
+    texts = {}
+    for key in ("machine", "onnxruntime"):
+        v = entry.get(key)
+        if not old and (not isinstance(v, str) or not v):
+            raise BundleError(f"{where}.{key} must be a non-empty string, got {_kind(v)}; "
+                              f"{_REBUILD_INT8}")
+        texts[key] = v if isinstance(v, str) and v else None
+    isa = entry.get("isa", [])
+    if type(isa) is not list or not all(isinstance(f, str) for f in isa):
+        raise BundleError(f"{where}.isa must be a list of CPU feature names, got {_kind(isa)}; "
+                          f"{_REBUILD_INT8}")
+    n = entry.get("n_sequences")
+    if n is not None and (type(n) is not int or n < 0):
+        raise BundleError(f"{where}.n_sequences must be a non-negative integer, got {_kind(n)}; "
+                          f"{_REBUILD_INT8}")
+    return Int8Delta(texts["machine"], texts["onnxruntime"], tuple(isa), n,
+                     _int8_number(entry, "mean_abs_diff_deg", where),
+                     _int8_number(entry, "max_abs_diff_deg", where))
+
+
+def int8_deltas(manifest, where=MANIFEST):
+    """The int8 model's differences from the float model recorded in a manifest, per platform.
+
+    ``int8.platforms`` lists one entry per platform it was measured on (the bundle writer's
+    first).  A manifest written before platforms were recorded has only the writer's
+    ``int8.mean_abs_diff_deg`` and ``max_abs_diff_deg``: they become one delta whose
+    ``machine`` is None.  No ``int8`` entry: an empty tuple.
+
+    Raises
+    ------
+    BundleError
+        An ``int8`` entry that is not of that form (the message names the key).
+    """
+    if not isinstance(manifest, dict) or manifest.get("int8") is None:
+        return ()
+    q = manifest["int8"]
+    if not isinstance(q, dict):
+        raise BundleError(f"{where}: int8 must be an object, got {_kind(q)}; {_REBUILD_INT8}")
+    if "platforms" in q:
+        entries = q["platforms"]
+        if type(entries) is not list:
+            raise BundleError(f"{where}: int8.platforms must be a list, got {_kind(entries)}; "
+                              f"{_REBUILD_INT8}")
+        return tuple(_int8_delta(e, f"{where}: int8.platforms[{i}]")
+                     for i, e in enumerate(entries))
+    if "mean_abs_diff_deg" not in q and "max_abs_diff_deg" not in q:
+        return ()
+    return (_int8_delta(q, f"{where}: int8", old=True),)
+
+
 @dataclass
 class Bundle:
     """A verified bundle, ready for the device."""
@@ -132,10 +234,19 @@ class Bundle:
     pipeline: dict
     manifest: dict
     int8_path: Path = field(default=None)
+    #: The int8 model's differences from the float one, per platform (:func:`int8_deltas`).
+    int8_deltas: tuple = ()
 
     @property
     def n_joints(self):
         return len(self.joints.names)
+
+    def int8_delta(self, machine):
+        """The recorded :class:`Int8Delta` of ``machine`` (``platform.machine()``), or None."""
+        for d in self.int8_deltas:
+            if d.machine == machine:
+                return d
+        return None
 
     def model_file(self, quantized=False):
         if quantized:
@@ -163,6 +274,8 @@ class Bundle:
     def summary(self):
         tr = self.pipeline.get("training", {})
         q = " + int8" if self.int8_path else ""
+        if self.int8_path and self.int8_deltas:
+            q += f" ({'; '.join(d.describe() for d in self.int8_deltas)})"
         return (
             f"bundle {self.path}: schema {self.pipeline['schema_version']}, model "
             f"{self.pipeline.get('model', {}).get('kind', '?')}{q}, "
@@ -946,8 +1059,9 @@ def load_bundle(path):
     models = _model_infos(path, manifest, blobs)
     spec, state, joints = validate_pipeline(pipeline, where, models)
     int8 = root / MODEL_INT8 if MODEL_INT8 in manifest["files"] else None
+    deltas = int8_deltas(manifest, path / MANIFEST)
     return Bundle(path=path, spec=spec, state=state, joints=joints, model_path=root / MODEL,
-                  pipeline=pipeline, manifest=manifest, int8_path=int8)
+                  pipeline=pipeline, manifest=manifest, int8_path=int8, int8_deltas=deltas)
 
 
 def write_manifest(path, versions, extra=None):

@@ -11,7 +11,14 @@ threads, which keep a second core busy.
 One sequence at a time (the device's case) runs through an I/O binding to buffers
 allocated once: the input is copied into memory ONNX Runtime reads in place and the angles
 land in a preallocated array, so a prediction allocates nothing but its returned copy.
+
+The int8 model's angles depend on the CPU's integer kernels (ONNX Runtime picks them by
+instruction set), so its difference from the float model is a property of a platform:
+:func:`runtime_platform` names the one this process runs on, as the bundle's ``int8``
+metadata records it (``docs/bundle.md``).
 """
+
+import platform
 
 import numpy as np
 
@@ -30,6 +37,62 @@ def session_options(threads=1):
     opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
     opts.log_severity_level = 3
     return opts
+
+
+#: CPU features that decide which integer kernels ONNX Runtime runs (x86: VPMADDUBSW on
+#: AVX2/AVX-512, VPDPBUSD with VNNI, AMX; Arm: SDOT/UDOT with asimddp, SMMLA with i8mm).
+INT8_ISA = ("avx2", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "amx_int8",
+            "asimd", "asimddp", "i8mm", "sve", "sve2")
+
+
+def cpu_isa(cpuinfo="/proc/cpuinfo"):
+    """The :data:`INT8_ISA` features listed in ``cpuinfo`` (x86 ``flags``, Arm ``Features``),
+    in that order; empty where the file cannot be read."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, sep, value = line.partition(":")
+                if sep and key.strip().lower() in ("flags", "features"):
+                    have = set(value.split())
+                    return [name for name in INT8_ISA if name in have]
+    except OSError:
+        pass  # no /proc (another OS): the machine name and the versions still say much
+    return []
+
+
+def runtime_platform(cpuinfo="/proc/cpuinfo"):
+    """Where an int8 difference is measured: ``{"machine", "onnxruntime", "isa"}``.
+
+    ``machine`` is :func:`platform.machine` (``x86_64``, ``aarch64``), ``onnxruntime`` the
+    version of the ONNX Runtime in use, ``isa`` the list of :func:`cpu_isa`.
+    """
+    import onnxruntime as ort
+
+    return {"machine": platform.machine(), "onnxruntime": ort.__version__,
+            "isa": cpu_isa(cpuinfo)}
+
+
+def int8_difference(bundle, sequences, threads=1):
+    """The int8 model's difference from the float model on ``sequences``, on this machine.
+
+    Parameters
+    ----------
+    bundle : edge.bundle.Bundle
+        A bundle with a quantised model.
+    sequences : ndarray, shape (n, seq_len, n_features)
+
+    Returns
+    -------
+    record : dict
+        :func:`runtime_platform` and ``n_sequences``, ``mean_abs_diff_deg``,
+        ``max_abs_diff_deg`` (mean and max |int8 - float| over every angle), the entry of
+        the bundle's ``int8.platforms``.
+    """
+    f = Model(bundle, threads=threads).predict_batched(sequences)
+    q = Model(bundle, quantized=True, threads=threads).predict_batched(sequences)
+    diff = np.abs(q.astype(np.float64) - f)
+    return {**runtime_platform(), "n_sequences": len(sequences),
+            "mean_abs_diff_deg": float(diff.mean()), "max_abs_diff_deg": float(diff.max())}
 
 
 class Model:

@@ -4,6 +4,12 @@ The export is checked, not trusted: every GRU node must carry
 ``linear_before_reset=1`` (PyTorch's GRU; the other variant silently computes
 something else), and ONNX Runtime must reproduce PyTorch on the run's real
 validation sequences to 1e-4 degrees.  Either failure aborts the export.
+
+The int8 model (``--quantize int8``) is quantised as :data:`INT8_SCHEME` says, chosen so
+that the integer kernels of every CPU the device may have compute the same products (no
+saturating 16-bit sums on x86 without VNNI, see ``docs/bundle.md``); the manifest records
+its difference from the float model on the validation sequences, with the platform it was
+measured on (:func:`edge.model.int8_difference`).
 """
 
 import json
@@ -31,7 +37,7 @@ from edge.bundle import (
 )
 from edge.errors import UserError
 from edge.features import FeatureState
-from edge.model import Model
+from edge.model import Model, int8_difference
 from edge.rawemg import INPUTS as RAW_INPUTS
 from export import nets
 from export.train import COVARIANCE_KINDS, FEATURE_NAMES, MODEL_KINDS, load_run
@@ -107,15 +113,40 @@ def package_versions():
             "onnxruntime": onnxruntime.__version__}
 
 
-def quantize_int8(src, dst):
+#: How ``model.int8.onnx`` is made: ONNX Runtime's dynamic quantisation of the MatMuls
+#: (the dense layers: the quantiser turns each Gemm into MatMul + Add; the GRUs stay float)
+#: with symmetric int8 weights of 7 bits (``reduce_range``: |w| <= 64), so that the u8 x s8
+#: pair sums of x86's VPMADDUBSW (AVX2, AVX-512 without VNNI) stay within int16
+#: (2 x 255 x 64 = 32640) and every platform's kernels compute the same integers.
+#: docs/bundle.md gives the measurements behind the choice.  Recorded in the manifest
+#: (``int8.scheme``).
+INT8_SCHEME = {"weight_type": "QInt8", "reduce_range": True, "per_channel": False,
+               "op_types": ["MatMul"]}
+
+
+def quantize_int8(src, dst, scheme=None):
+    """Write the dynamically quantised copy of the ONNX model ``src`` to ``dst``.
+
+    Parameters
+    ----------
+    src, dst : path
+    scheme : dict, optional
+        :data:`INT8_SCHEME` unless given (``weight_type`` ``QInt8`` or ``QUInt8``,
+        ``reduce_range``, ``per_channel``, ``op_types``).
+    """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    scheme = INT8_SCHEME if scheme is None else scheme
     # the quantiser logs every tensor at INFO on the root logger
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)
     try:
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType[scheme["weight_type"]],
+                         per_channel=scheme["per_channel"],
+                         reduce_range=scheme["reduce_range"],
+                         op_types_to_quantize=list(scheme["op_types"]),
+                         extra_options={"MatMulConstBOnly": True})
     finally:
         root.setLevel(level)
 
@@ -237,18 +268,25 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False
         if quantize == "int8":
             quantize_int8(tmp / MODEL, tmp / MODEL_INT8)
             write_manifest(tmp, package_versions())
-            q_out = Model(load_bundle(tmp), quantized=True).predict_batched(x_val)
-            f_out = Model(bundle).predict_batched(x_val)
+            qbundle = load_bundle(tmp)
+            here = int8_difference(qbundle, x_val)
+            q_out = Model(qbundle, quantized=True).predict_batched(x_val)
+            f_out = Model(qbundle).predict_batched(x_val)
             extra["int8"] = {
                 "file": MODEL_INT8,
+                "scheme": dict(INT8_SCHEME),
                 "n_sequences": len(x_val),
-                "max_abs_diff_deg": float(np.max(np.abs(q_out - f_out))),
-                "mean_abs_diff_deg": float(np.mean(np.abs(q_out - f_out))),
+                # the writer's platform, as platforms[0]; the keys older readers know
+                "max_abs_diff_deg": here["max_abs_diff_deg"],
+                "mean_abs_diff_deg": here["mean_abs_diff_deg"],
                 "float_mae_deg": float(np.mean(np.abs(f_out - y_val))),
                 "int8_mae_deg": float(np.mean(np.abs(q_out - y_val))),
+                "platforms": [here],
             }
-            say("int8: mean |int8 - float| {mean_abs_diff_deg:.3f} deg, validation MAE "
-                "{float_mae_deg:.2f} -> {int8_mae_deg:.2f} deg".format(**extra["int8"]))
+            say("int8: |int8 - float| mean {mean_abs_diff_deg:.3f}, max {max_abs_diff_deg:.3f} "
+                "deg on {machine} ({isa}), validation MAE {float_mae_deg:.2f} -> "
+                "{int8_mae_deg:.2f} deg".format(**extra["int8"], machine=here["machine"],
+                                                isa=" ".join(here["isa"]) or "no ISA flags"))
         write_manifest(tmp, package_versions(), extra)
         load_bundle(tmp)  # the final manifest verifies
         if out_dir.exists():

@@ -74,6 +74,11 @@ def test_int8_model_recorded_in_manifest(workdir):
     q = bundle.manifest["int8"]
     assert q["file"] == "model.int8.onnx" and q["n_sequences"] > 0
     assert 0 <= q["mean_abs_diff_deg"] <= q["max_abs_diff_deg"] < 5.0
+    # measured where it was written, and read back per platform (tests/export/test_int8.py)
+    (here,) = bundle.int8_deltas
+    assert here.machine == q["platforms"][0]["machine"] and here.onnxruntime
+    assert here.max_abs_diff_deg == q["max_abs_diff_deg"]
+    assert q["scheme"]["reduce_range"] is True
     x = np.load(workdir / "run" / "validation.npz")["x"][:16]
     a = Model(bundle, quantized=True).predict(x)
     b = Model(bundle).predict(x)
