@@ -38,9 +38,20 @@ more; when its estimate is confident the angles in ``recording.fif`` are the shi
 unshifted labels stay in ``landmarks.npz`` (per frame, on the host clock) and the report in
 ``session.json``; a shorter recording is written unsynchronised and the report says why.
 
+Streamed as it arrives: the EMG loop only appends to its in-memory stores; a thread of
+:class:`~export.labels.stream.SessionStream` copies what is new into ``partial/`` of the
+session directory every ``stream_every_s`` (1 s), in fsync'd chunks (samples, arrival points,
+SDK stamps, filled spans, labelled frames), so a crash (SIGKILL, power cut) loses at most
+about a second: ``trr-export recover`` (:mod:`export.labels.recover`) writes the session from
+it.  The disk never holds up the EMG: a slow one makes chunks late (the stores keep
+everything), a full one ends the session (``fault``) with what was streamed kept.
+
 Outputs in the session directory, each written under a temporary name in
-``.partial-<pid>/`` and renamed into place (``session.json`` last), so a half-written file is
-never left under its final name: ``recording.fif`` (EMG-FK layout, read back by
+``.writing-<pid>/``, fsync'd and renamed into place (``session.json`` last), so a half-written
+file is never left under its final name; then ``partial/`` is removed.  A write that fails
+(a full disk: the line says how much space is needed there) leaves ``partial/`` for
+``trr-export recover``.  ``force`` removes the old session's files and ``partial/`` before
+anything new is written.  The outputs: ``recording.fif`` (EMG-FK layout, read back by
 :func:`edge.recordings.read_recording`), ``landmarks.npz`` (``t`` host seconds from the
 recording start = the time of FIF sample 0, ``sample`` the FIF sample position of each
 frame, ``landmarks`` (n, 21, 3) world metres NaN without a hand, ``angles`` (n, 15) NaN
@@ -56,8 +67,9 @@ once no target came for ``guard.safe_after_ms`` (250 ms).
 
 Endings (:class:`SessionResult`): ``complete`` (duration reached, the video or a finite
 source ended; exit 0), ``interrupted`` (SIGINT, 130), ``terminated`` (SIGTERM, 143),
-``fault`` (the camera stalled or failed, or no EMG for ``drop_limit_s``; 1).  Each one
-writes everything recorded so far first.  A shorter EMG silence is handled as the daemon
+``fault`` (the camera stalled or failed, no EMG for ``drop_limit_s``, the stream could not
+be written, or the session ended without one EMG sample; 1).  Each one writes everything
+recorded so far first.  A shorter EMG silence is handled as the daemon
 does: after ``stream.stall_ms`` the source reconnects with back-off and recording goes on.
 """
 
@@ -847,9 +859,8 @@ def _stream_failed(stream, store, lstore, seconds, start):
     frame_rate = lstore.n / max(1e-3, time.monotonic() - start)
     need = (final_bytes(int(fs * seconds), ch, int(frame_rate * seconds))
             + int(left * fs * (ch + 2) * 8 + left * frame_rate * 82 * 8))
-    return disk_full_message(partial.parent, need,
-                             f"run 'trr-export recover {partial} --out DIR' to write the "
-                             f"{stream.samples / fs:.1f} s streamed so far (or record again)")
+    # the session's files are written next; if they do not fit either, that line says so
+    return disk_full_message(partial.parent, need, "record again")
 
 
 def _progress_line(elapsed, seconds, store, lstore):

@@ -37,6 +37,7 @@ import os
 import shutil
 import threading
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,9 @@ FORMAT = 1
 META = "meta.json"
 CHUNK_GLOB = "chunk-*.npz"
 PARTIAL_DIR = "partial"
+CHUNK_KEYS = frozenset({"sample0", "emg", "sdk_t", "package", "arrival_n", "arrival_t",
+                        "arrival_segment", "lost", "segment_start", "frame0", "frame_t",
+                        "landmarks", "angles"})
 SLOW_WRITE_S = 2.0
 #: bytes per EMG sample of a session's final files beyond the EMG channels' float32:
 #: 15 angles (float32) in the FIF, the SDK stamp and package number (float64) in the clock
@@ -123,8 +127,8 @@ def final_bytes(n_samples, n_channels, n_frames):
 
 def disk_full_message(where, need, then):
     """One line: the disk holding ``where`` is full, how much it needs, what to do ``then``."""
-    return (f"the disk holding {where} is full ({megabytes(free_bytes(where))} free): about "
-            f"{megabytes(need)} more is needed there; free that space, then {then}")
+    return (f"the disk holding {where} is full ({megabytes(free_bytes(where))} free, about "
+            f"{megabytes(need)} needed there); free that space, then {then}")
 
 
 class SessionStream(threading.Thread):
@@ -196,7 +200,8 @@ class SessionStream(threading.Thread):
                                 self.every_s, took)
             except OSError as exc:
                 self.error = exc
-                log.warning("cannot stream the session to %s: %s", self.directory, exc)
+                # the session ends on it and says so in one line
+                log.debug("cannot stream the session to %s: %s", self.directory, exc)
                 return False
             return True
 
@@ -270,13 +275,16 @@ def read_chunks(directory):
                         chunk_name(i))
             break
         try:
-            with np.load(directory / name) as z:
+            with np.load(directory / name) as z:  # no pickles: allow_pickle stays False
                 c = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError) as exc:
+            if CHUNK_KEYS - set(c):
+                raise KeyError(", ".join(sorted(CHUNK_KEYS - set(c))))
+            follows = int(c["sample0"]) == samples and int(c["frame0"]) == frames
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
             log.warning("%s cannot be read (%s); it and the chunks after it are left out",
                         directory / name, exc)
             break
-        if int(c["sample0"]) != samples or int(c["frame0"]) != frames:
+        if not follows:
             log.warning("%s does not follow the chunk before it; it and the chunks after it "
                         "are left out", directory / name)
             break

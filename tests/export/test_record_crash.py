@@ -272,7 +272,7 @@ def test_a_full_disk_ends_the_session_with_one_line_and_the_stream_kept(tmp_path
                progress=quiet, install_signals=False)
     text = str(exc.value)
     assert "\n" not in text
-    assert f"the disk holding {out} is full" in text and "more is needed there" in text
+    assert f"the disk holding {out} is full" in text and "needed there" in text
     assert f"trr-export recover {out / 'partial'}" in text
     assert not (out / "session.json").exists()
     assert not any(p.name.startswith(".writing") for p in out.iterdir())
@@ -398,3 +398,25 @@ def test_recover_needs_force_over_a_session_and_may_write_beside_its_input(tmp_p
     assert "recovered" in capsys.readouterr().out
     assert json.loads((s / "session.json").read_text())["status"] == "interrupted"
     assert (s / "partial" / "meta.json").exists()
+
+
+def test_recover_stops_at_a_damaged_or_missing_chunk(tmp_path, monkeypatch):
+    monkeypatch.setattr(SessionStream, "remove", lambda self: None)
+    s = tmp_path / "s"
+    record(s, minutes=2 / 60, source="synthetic", labels=flat_labels(60), progress=quiet,
+           install_signals=False, stream_every_s=0.25)
+    chunks = sorted((s / "partial").glob(CHUNK_GLOB))
+    assert len(chunks) >= 5
+    full = read_recording(s / "recording.fif")
+    with np.load(chunks[3]) as z:
+        keep = int(z["sample0"])  # the samples of chunks 0-2
+    chunks[3].write_bytes(chunks[3].read_bytes()[:100])  # a torn chunk
+    recover(s / "partial", tmp_path / "a", progress=quiet)
+    rec = read_recording(tmp_path / "a" / "recording.fif")
+    assert rec.n_times == keep
+    np.testing.assert_array_equal(rec.emg, full.emg[:, :keep])
+    chunks[2].unlink()  # a missing chunk: what follows it is not glued on
+    recover(s / "partial", tmp_path / "b", progress=quiet)
+    with np.load(chunks[2].with_name(chunks[1].name)) as z:
+        keep = int(z["sample0"]) + len(z["emg"])
+    assert read_recording(tmp_path / "b" / "recording.fif").n_times == keep
