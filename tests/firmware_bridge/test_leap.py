@@ -25,6 +25,7 @@ from firmware_bridge.leap import (  # noqa: E402 - after the importorskip
 from firmware_bridge.mapping import LeapMapping  # noqa: E402
 
 TIMEOUT = 5.0
+SLOW = 60.0  # deadline for what takes many emulated round trips (a reconnect) on a busy machine
 
 
 def hand_pose(value: float) -> np.ndarray:
@@ -181,25 +182,33 @@ def test_missing_port_is_a_clear_error(tmp_path):
 
 
 def test_reconnects_without_going_limp(tmp_path, dxl, wait_until):
+    """After the U2D2 comes back the sink reconfigures the motors (torque kept on) and sends
+    the newest targets first. Every wait is for an event the test can see (a write error, the
+    reopen, the second bus's first goal), not for a time: the reconnect pings and configures
+    16 motors, about 90 round trips through the emulator, which a busy machine makes slow."""
     link = tmp_path / "ttyLEAP"
     bus1 = dxl.DxlBusEmulator()
     os.symlink(bus1.port, link)
-    sink = make_sink(str(link), reopen_s=0.02)
+    # stale_s: the targets written while the bus is gone must still be fresh when the (slow)
+    # reconnect is done; going safe behind a missing port is tested in test_serial_faults
+    sink = make_sink(str(link), reopen_s=0.02, stale_s=120.0)
     bus2 = None
     try:
         sink.open()
         sink.write(0, hand_pose(150.0))
-        assert bus1.wait_for(lambda: len(bus1.goal_history) >= 1, TIMEOUT)
+        assert bus1.wait_for(lambda: len(bus1.goal_history) >= 1, SLOW)
         tables = bus1.tables
         bus1.unplug()
         os.remove(link)
-        assert wait_until(lambda: sink.stats["write_errors"] >= 1 and not sink.connected)
+        assert wait_until(lambda: sink.stats["write_errors"] >= 1 and not sink.connected, SLOW)
         for i in range(50):
             sink.write(i, hand_pose(120.0 + i * 0.1))  # never blocks while the bus is gone
         bus2 = dxl.DxlBusEmulator(tables=tables)  # the motors stayed powered
         os.symlink(bus2.port, link)
         expected = LeapMapping().to_counts(hand_pose(120.0 + 49 * 0.1))
-        assert bus2.wait_for(lambda: np.array_equal(bus2.goals(), expected), TIMEOUT)
+        assert wait_until(lambda: sink.stats["reopens"] >= 1, SLOW), sink.stats
+        assert bus2.wait_for(lambda: len(bus2.goal_history) >= 1, SLOW)
+        np.testing.assert_array_equal(bus2.goal_history[0], expected)  # the newest, first
         assert sink.stats["reopens"] == 1 and sink.connected
         torque_writes = [d for _, d in bus2.writes_to(ADDR_TORQUE_ENABLE)]
         assert b"\x00" not in torque_writes  # mode 5 was kept: no torque off on reconnect
