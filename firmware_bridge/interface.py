@@ -6,6 +6,10 @@ rate-limited by the host (:class:`firmware_bridge.safety.JointGuard`). ``write``
 ``safe_pose`` never block: a sink keeps only the newest request and talks to the hardware from
 its own thread.
 
+A sink may also offer ``hand_state()``: a plain dict of what the hand last said about itself
+(protocol, whether it answers, its state, its present angles), for a live view; it never
+blocks. The hardware sinks fill it; :class:`SinkBase` (and so :class:`NullSink`) returns ``{}``.
+
 This module imports no driver; the drivers (:mod:`.serial_hand`, :mod:`.leap`) import it, and
 the factory that builds them from a configuration string is :mod:`.sink`, so imports flow one
 way: interface <- drivers <- factory. The joint order is the product's one definition,
@@ -15,7 +19,7 @@ way: interface <- drivers <- factory. The joint order is the product's one defin
 from __future__ import annotations
 
 import threading
-from typing import Protocol, TypeVar, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -115,6 +119,10 @@ class SinkBase:
         """A copy of the counters."""
         with self._stats_lock:
             return dict(self._stats)
+
+    def hand_state(self) -> dict[str, Any]:
+        """What the hand last said about itself; nothing here (a sink with no hardware)."""
+        return {}
 
     def _bump(self, key: str, n: int = 1) -> None:
         with self._stats_lock:

@@ -21,6 +21,10 @@ kept their operating mode). ``close`` sends the safe pose, waits ``close_settle_
 to open, then turns the torque off (``torque_off_on_exit``) or disarms the watchdog so the
 motors keep holding the safe pose.
 
+Every ``present_s`` the thread also reads the motors' present position (address 132, one
+Sync Read) and maps it back to the bundle's joint angles through the mapping, for
+:meth:`LeapHandSink.hand_state`; a read that fails is counted, never a reason to reconnect.
+
 Dynamixel facts used here (XC330 e-Manual): the EEPROM area (operating mode) is writable only
 with torque off; once the bus watchdog fires, its register reads -1 and goal values are
 read-only until 98 is written with 0. Some 330-series firmware versions were reported to keep
@@ -55,6 +59,7 @@ __all__ = [
     "ADDR_BUS_WATCHDOG",
     "ADDR_GOAL_CURRENT",
     "ADDR_GOAL_POSITION",
+    "ADDR_PRESENT_POSITION",
     "MODE_CURRENT_BASED_POSITION",
     "KNOWN_MODELS",
     "watchdog_units",
@@ -69,6 +74,7 @@ ADDR_POSITION_P_GAIN = 84
 ADDR_BUS_WATCHDOG = 98
 ADDR_GOAL_CURRENT = 102
 ADDR_GOAL_POSITION = 116
+ADDR_PRESENT_POSITION = 132
 MODE_CURRENT_BASED_POSITION = 5
 WATCHDOG_UNIT_MS = 20
 
@@ -175,11 +181,14 @@ class LeapHandSink(SlotSink):
     stale_s : float
         Make the safe pose the goal when no new targets came for this long (0.25 s; the
         daemon passes ``guard.safe_after_ms``).
+    present_s : float
+        Read the present position this often (one Sync Read of the 16 motors); 0 never.
 
     Notes
     -----
     ``stats`` counts frames_sent (sync writes), targets_sent, refreshes_sent, safe_poses_sent,
-    write_errors, reopens, dropped, stale_safe_poses, connected (0 or 1).
+    write_errors, reopens, dropped, stale_safe_poses, connected (0 or 1), present_reads and
+    present_read_errors (Sync Reads of the present position that failed).
     """
 
     _label = "LEAP hand"
@@ -201,6 +210,7 @@ class LeapHandSink(SlotSink):
         close_settle_s: float = 0.3,
         ids: Sequence[int] = tuple(range(N_LEAP_JOINTS)),
         stale_s: float = 0.25,
+        present_s: float = 0.2,
     ) -> None:
         sdk = _sdk()
         if not isinstance(port, str) or not port:
@@ -243,6 +253,9 @@ class LeapHandSink(SlotSink):
             )
         if not (math.isfinite(close_settle_s) and close_settle_s >= 0):
             raise ValueError(f"close_settle_s={close_settle_s!r} must be >= 0 seconds")
+        if not (isinstance(present_s, (int, float)) and math.isfinite(present_s)
+                and present_s >= 0):
+            raise ValueError(f"present_s={present_s!r} must be >= 0 seconds (0: never read)")
 
         self.port = port
         self.baud = baud
@@ -257,6 +270,7 @@ class LeapHandSink(SlotSink):
         self.reopen_s = float(reopen_s)
         self.close_settle_s = float(close_settle_s)
         self.ids = ids
+        self.present_s = float(present_s)
 
         self._sdk = sdk
         self._packet = sdk.PacketHandler(2.0)
@@ -274,9 +288,23 @@ class LeapHandSink(SlotSink):
                 "safe_poses_sent",
                 "write_errors",
                 "reopens",
+                "present_reads",
+                "present_read_errors",
             ),
             stale_s,
         )
+        self._reader: Any = None  # GroupSyncRead of the present position (writer thread)
+        self._next_read = 0.0
+        # the human joint each LEAP joint reports (the first LEAP joint driven by it)
+        self._present_src: list[tuple[int, int, float, float]] = []
+        for j, jm in enumerate(mapping.joints):
+            if jm.source is not None and jm.scale != 0 and all(
+                    jm.source != src for src, *_ in self._present_src):
+                self._present_src.append((jm.source, j, jm.scale, jm.offset_rad))
+        # what hand_state() reports, guarded by _stats_lock
+        self._hs_present: list[float | None] | None = None
+        self._hs_read_at: float | None = None
+        self._hs_read_ok: bool | None = None
 
     # ------------------------------------------------------------------ public API
 
@@ -321,6 +349,35 @@ class LeapHandSink(SlotSink):
                 self._sync_write_byte(ADDR_BUS_WATCHDOG, 0, "watchdog off")
         self._close_port()
 
+    def hand_state(self) -> dict[str, Any]:
+        """What the motors last said, as a plain dict (for a live view).
+
+        Returns
+        -------
+        state : dict
+            ``protocol`` (``"dynamixel"``), ``answering`` (whether the last read of the
+            present position succeeded; None before the first, or with ``present_s=0``),
+            ``state`` (``"tracking"`` while fresh targets are the goal, ``"safe_pose"``
+            otherwise, None while disconnected), ``present_deg`` (the present position in
+            the bundle's joint order and degrees through the mapping; an entry is None for a
+            joint the mapping drives no motor with, e.g. the pinky), ``unanswered`` (0),
+            ``answer_timeouts`` (failed reads), ``last_answer_age_s`` (since the last
+            successful read, None before it), ``connected`` (bool).
+        """
+        now = time.monotonic()
+        with self._stats_lock:
+            connected = bool(self._stats["connected"])
+            return {
+                "protocol": "dynamixel",
+                "answering": self._hs_read_ok,
+                "state": None if not connected else ("tracking" if self._fresh else "safe_pose"),
+                "present_deg": None if self._hs_present is None else list(self._hs_present),
+                "unanswered": 0,
+                "answer_timeouts": self._stats["present_read_errors"],
+                "last_answer_age_s": None if self._hs_read_at is None else now - self._hs_read_at,
+                "connected": connected,
+            }
+
     @property
     def goal_counts(self) -> np.ndarray:
         """A copy of the last goal positions sent, ndarray of int64, shape (16,)."""
@@ -349,6 +406,7 @@ class LeapHandSink(SlotSink):
     def _close_port(self) -> None:
         port, self._port = self._port, None
         self._sync = None
+        self._reader = None
         self._set_connected(False)
         if port is None or not port.is_open:
             return
@@ -422,6 +480,9 @@ class LeapHandSink(SlotSink):
         self._sync = sdk.GroupSyncWrite(self._port, self._packet, ADDR_GOAL_POSITION, 4)
         for j, dxl_id in enumerate(self.ids):
             self._sync.addParam(dxl_id, self._goal_bytes[j])
+        self._reader = sdk.GroupSyncRead(self._port, self._packet, ADDR_PRESENT_POSITION, 4)
+        for dxl_id in self.ids:
+            self._reader.addParam(dxl_id)
         if self._watchdog_units:
             for dxl_id in self.ids:
                 self._write_reg(dxl_id, ADDR_BUS_WATCHDOG, 1, self._watchdog_units)
@@ -492,6 +553,50 @@ class LeapHandSink(SlotSink):
         self._bump("reopens")
         logger.info("LEAP hand %s: reconnected and configured", self.port)
         return True
+
+    def _next_due(self, now: float, blocked: bool) -> float | None:
+        return self._next_read if self.present_s else None
+
+    def _service(self) -> None:
+        now = time.monotonic()
+        if not self.present_s or now < self._next_read or self._reader is None:
+            return
+        self._next_read = now + self.present_s
+        present = self._read_present()
+        with self._stats_lock:
+            self._hs_read_ok = present is not None
+            if present is None:
+                self._stats["present_read_errors"] += 1
+                return
+            self._stats["present_reads"] += 1
+            self._hs_present = present
+            self._hs_read_at = time.monotonic()
+
+    def _read_present(self) -> list[float | None] | None:
+        """One Sync Read of the present position, in the bundle's joint order and degrees;
+        None when it failed (logged at debug level: the writes tell whether the bus is up)."""
+        reader = self._reader
+        try:
+            result = reader.txRxPacket()
+        except _bus_errors() as exc:
+            self._port.is_using = False  # the SDK leaves its busy flag set when a read raised
+            logger.debug("LEAP hand %s: present position read failed: %s", self.port, exc)
+            return None
+        if result != self._sdk.COMM_SUCCESS:
+            logger.debug("LEAP hand %s: present position read failed: %s", self.port,
+                         self._packet.getTxRxResult(result))
+            return None
+        ids = self.ids
+        if not all(reader.isAvailable(i, ADDR_PRESENT_POSITION, 4) for i in ids):
+            return None
+        out: list[float | None] = [None] * N_JOINTS
+        for src, j, scale, offset in self._present_src:
+            counts = reader.getData(ids[j], ADDR_PRESENT_POSITION, 4)
+            if counts >= 1 << 31:  # a signed 32-bit register
+                counts -= 1 << 32
+            flexion = counts * (2.0 * math.pi / 4096.0) - math.pi
+            out[src] = math.degrees((flexion - offset) / scale)
+        return out
 
     def _take_targets(self, angles: np.ndarray) -> None:
         self.mapping.to_counts(angles, out=self._goal)

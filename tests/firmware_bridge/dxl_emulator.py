@@ -3,7 +3,8 @@
 A background thread reads instruction packets from the pty master, checks every packet's CRC
 with the Dynamixel SDK's own routine (``Protocol2PacketHandler.updateCRC``), removes byte
 stuffing and answers PING, READ and WRITE with status packets as XC330 motors do; SYNC WRITE
-(broadcast id 0xFE) updates the listed motors without a reply. Each motor has a control table
+(broadcast id 0xFE) updates the listed motors without a reply; SYNC READ (broadcast) is
+answered by each listed motor in turn. Each motor has a control table
 in memory with the XC330-M288 defaults that matter here (model number 1240).
 
 Modelled rules (XC330 e-Manual): the EEPROM area (address < 64) is writable only with torque
@@ -30,6 +31,7 @@ INST_READ = 0x02
 INST_WRITE = 0x03
 INST_STATUS = 0x55
 INST_SYNC_WRITE = 0x83
+INST_SYNC_READ = 0x82
 ERR_INSTRUCTION = 0x02
 ERR_CRC = 0x03
 ERR_DATA_RANGE = 0x04
@@ -284,6 +286,18 @@ class DxlBusEmulator:
                         )
                     )
                 self._changed.notify_all()
+                return
+            if inst == INST_SYNC_READ and dxl_id == BROADCAST_ID:
+                addr = int.from_bytes(params[0:2], "little")
+                size = int.from_bytes(params[2:4], "little")
+                replies = [
+                    (i, bytes(self.tables[i][addr : addr + size]))
+                    for i in params[4:]
+                    if i in self.tables and i not in self.missing and addr + size <= TABLE_SIZE
+                ]
+                self._changed.notify_all()
+                for i, data in replies:
+                    self._reply(i, 0, data)
                 return
             self._changed.notify_all()
             if dxl_id not in self.tables or dxl_id in self.missing:

@@ -267,3 +267,35 @@ def test_targets_that_stop_become_the_safe_goal_and_it_keeps_being_refreshed(bus
         np.testing.assert_array_equal(bus.goal_history[-1], safe)
         assert sink.stats["stale_safe_poses"] == 1
     assert 0.2 <= took <= 0.8
+
+
+def test_hand_state_reports_the_present_position(bus, wait_until):
+    """The present position the motors report (the emulator: the goal), mapped back to the
+    bundle's joints; the pinky drives no LEAP motor, so it has no present angle."""
+    sink = make_sink(bus.port, present_s=0.05)
+    pose = hand_pose(130.0)
+    with sink:
+        sink.write(0, pose)
+        assert bus.wait_for(lambda: len(bus.goal_history) >= 1, TIMEOUT)
+        n = sink.stats["present_reads"]
+        assert wait_until(lambda: sink.stats["present_reads"] >= n + 2, SLOW)
+        state = sink.hand_state()
+    assert state["protocol"] == "dynamixel" and state["answering"] is True
+    assert state["unanswered"] == 0 and state["answer_timeouts"] == 0
+    assert state["last_answer_age_s"] < SLOW and state["connected"] is True
+    present = state["present_deg"]
+    assert len(present) == 15
+    mapping = LeapMapping()
+    flex = mapping.flexion_rad(pose)  # what each motor was sent, clipped to its limits
+    expected: list[float | None] = [None] * 15
+    for i, jm in enumerate(mapping.joints):
+        if jm.source is not None and expected[jm.source] is None:
+            expected[jm.source] = float(np.degrees((flex[i] - jm.offset_rad) / jm.scale))
+    assert [p is None for p in present] == [e is None for e in expected]
+    assert present[12:] == [None, None, None]  # the pinky drives no motor
+    for got, want in zip(present, expected, strict=True):
+        if want is not None:
+            assert got == pytest.approx(want, abs=0.1)  # one motor count is 0.088 deg
+    index_pip = 4
+    assert present[index_pip] == pytest.approx(pose[index_pip], abs=0.1)  # within limits
+    assert sink.hand_state()["connected"] is False  # closed

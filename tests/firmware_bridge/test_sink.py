@@ -144,3 +144,9 @@ def test_factories_refuse_a_bundle_with_another_joint_order():
         serial_factory("/dev/ttyACM0", bundle={"joint_names": swapped})
     with pytest.raises(ValueError, match="joint order"):
         leap_factory("/dev/ttyUSB0", bundle={"joint_names": swapped[:14]})
+
+
+def test_a_sink_without_hardware_has_an_empty_hand_state():
+    from firmware_bridge.interface import NullSink
+
+    assert NullSink().hand_state() == {}
