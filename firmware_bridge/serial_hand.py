@@ -14,8 +14,10 @@ A hand never reads a queue of old targets: output still waiting in the operating
 discarded (``reset_output_buffer``) after a write timeout or error, on every (re)open, before
 the closing safe pose, and before a frame whenever more than two frames are still queued; each
 discard is followed by a lone 0x00 so the receiver drops the frame it may have been cut in.
-Bytes the hand's side has already received (its own receive buffer; 4 KiB on a
-pseudo-terminal) are beyond the sender's reach.
+Bytes the hand's side has already received are beyond the sender's reach: on a pseudo-terminal
+(and USB CDC) they leave the output queue at once, so ``out_waiting`` stays 0 and a v1 hand
+that stops reading gets everything sent meanwhile, up to the 20 KiB a pty holds (10 s of a
+50 Hz stream; measured in ``docs/protocol.md``). Protocol v2 bounds their age instead.
 
 Protocol v2 (a hand that answers, see ``docs/protocol.md``): at every (re)open the sink sends
 a v2 hello and waits up to ``probe_s`` for an answer, sending nothing else meanwhile. A hand

@@ -340,3 +340,82 @@ def test_docs_test_vectors_match_the_encoder():
     for call, hexstr in found:
         args = ast.literal_eval("(" + call[len("encode_frame(") : -1] + ",)")
         assert P.encode_frame(*args).hex(" ") == hexstr.strip(), call
+
+
+def test_docs_v2_test_vectors_match_the_encoders():
+    text = DOCS.read_text(encoding="utf-8")
+    pattern = re.compile(
+        r"`((encode_frame_v2|encode_answer)\([^`]*\))`\s*\n+```text\n([0-9a-f ]+)\n```")
+    found = pattern.findall(text)
+    assert len(found) >= 6, "docs/protocol.md lost its v2 test vectors"
+    for call, name, hexstr in found:
+        args = ast.literal_eval("(" + call[len(name) + 1 : -1] + ",)")
+        assert getattr(P, name)(*args).hex(" ") == hexstr.strip(), call
+
+
+# ----------------------------------------------------------------------------- v2
+
+
+@given(seq_st, st.integers(0, 0xFFFFFFFF), joints_st)
+def test_v2_joint_targets_round_trip(seq, host_ms, joints):
+    frame = P.encode_frame_v2(P.MSG_JOINT_TARGETS, seq, host_ms, joints)
+    m = P.decode_frame(frame, versions=(1, 2))
+    assert (m.version, m.msg_type, m.seq, m.host_ms) == (2, P.MSG_JOINT_TARGETS, seq, host_ms)
+    assert m.joints_centideg == tuple(joints)
+    assert len(P.build_payload_v2(P.MSG_JOINT_TARGETS, seq, host_ms, joints)) == 11 + 2 * len(
+        joints)
+
+
+def test_v2_is_refused_where_only_v1_is_accepted():
+    frame = P.encode_frame_v2(P.MSG_HELLO, 3, 1000)
+    with pytest.raises(P.VersionError, match="version 2"):
+        P.decode_frame(frame)  # the default: a v1 hand
+    assert P.decode_frame(frame, versions=(1, 2)).type_name == "hello"
+    reader = P.FrameReader()
+    assert reader.feed(frame + P.encode_frame(P.MSG_HEARTBEAT, 3)) == [P.Message(2, 3)]
+    assert reader.errors == {"version": 1}
+
+
+def test_v2_decode_errors():
+    good = P.build_payload_v2(P.MSG_JOINT_TARGETS, 5, 77, [100, 200])
+    with pytest.raises(P.UnknownTypeError, match="0x04 in version 1"):
+        P.decode_payload(with_crc(bytes([1, 4, 0, 0, 0])), versions=(1, 2))
+    with pytest.raises(P.UnknownTypeError, match="0x06"):
+        P.decode_payload(with_crc(bytes([2, 6]) + good[2:-2]), versions=(1, 2))
+    with pytest.raises(P.LengthError, match="shorter than a version 2 header"):
+        P.decode_payload(with_crc(bytes([2, 2, 0, 0, 0, 0, 0])), versions=(1, 2))
+    with pytest.raises(P.LengthError, match="n=3"):
+        P.decode_payload(with_crc(good[:8] + bytes([3]) + good[9:-2]), versions=(1, 2))
+    with pytest.raises(P.LengthError, match="must have n=0"):
+        P.decode_payload(with_crc(bytes([2, 4, 0, 0, 1, 0, 0, 0, 1, 5, 0])), versions=(1, 2))
+    with pytest.raises(ValueError, match="uint32"):
+        P.encode_frame_v2(P.MSG_HELLO, 0, 2**32)
+    with pytest.raises(ValueError, match="carries no joints"):
+        P.encode_frame_v2(P.MSG_RESYNC, 0, 0, [1])
+    with pytest.raises(ValueError, match="versions"):
+        P.FrameReader(versions=(3,))
+
+
+@given(seq_st, st.integers(0, 3), st.integers(0, 3),
+       st.lists(st.integers(-32768, 32767), max_size=20))
+def test_answers_round_trip_through_the_reader(seq, result, state, present):
+    frame = P.encode_answer(seq, result, state, present)
+    reader = P.AnswerReader(max_joints=20)
+    (a,) = reader.feed(b"\x00" + frame[:3]) + reader.feed(frame[3:])
+    assert (a.seq, a.result, a.state, a.present_centideg) == (seq, result, state, tuple(present))
+    assert a.present_deg == ([v / 100.0 for v in present] or None)
+    assert a.state_name == P.STATE_NAMES[state]
+
+
+def test_answer_checks():
+    good = P.build_answer(1, 0, 1, [5])
+    with pytest.raises(P.VersionError):
+        P.decode_answer(with_crc(bytes([1]) + good[1:-2]))
+    with pytest.raises(P.UnknownTypeError, match="not an answer"):
+        P.decode_answer(with_crc(bytes([2, 1]) + good[2:-2]))
+    with pytest.raises(P.LengthError):
+        P.decode_answer(with_crc(good[:6] + bytes([2]) + good[7:-2]))
+    reader = P.AnswerReader()
+    # a host-to-hand frame is not an answer
+    assert reader.feed(P.encode_frame_v2(P.MSG_HELLO, 0, 0)) == []
+    assert reader.errors == {"type": 1}
