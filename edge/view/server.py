@@ -13,14 +13,26 @@ Contract
   the view's rate). Anything else: 404.
 - Read-only: GET and HEAD only (405 otherwise, with ``Allow``); no endpoint changes anything.
 - Bounds: request line :data:`MAX_LINE` bytes (414), headers :data:`MAX_HEADER_BYTES` bytes /
-  :data:`MAX_HEADERS` lines (431), :data:`REQUEST_TIMEOUT_S` to send a request, a token bucket
+  :data:`MAX_HEADERS` lines (431), the whole request head within ``request_timeout_s``
+  (:data:`REQUEST_TIMEOUT_S`) however slowly it trickles (then 408, closed), a token bucket
   per client address (429 beyond ``requests_per_s`` with a burst of ``burst``), at most
-  ``max_streams`` concurrent ``/events`` clients (503), at most :data:`MAX_CONNECTIONS` open
-  connections (more are closed unanswered).
+  ``max_streams`` concurrent ``/events`` clients (503), at most ``max_per_address``
+  (:data:`MAX_PER_ADDRESS`) open connections per client address and ``max_connections``
+  (:data:`MAX_CONNECTIONS`) in all: a connection beyond either is answered 503 at once by the
+  accepting thread (a non-blocking send, then closed) and gets no thread. So one address
+  with many slow connections cannot keep another address out, and no connection is held
+  longer than its deadline before its request is complete.
 - A slow client costs the loop nothing: every socket write happens in that client's thread with
-  a send timeout (``send_timeout_s``); a client that does not keep up is sent the newest
-  snapshot when its socket accepts again (older ones are dropped, never queued), and one that
-  stops reading is disconnected once the send times out.
+  a send timeout (``send_timeout_s``) and a small kernel send buffer (:data:`SSE_SNDBUF`); a
+  client that does not keep up is sent the newest snapshot when its socket accepts again (older
+  ones are dropped, never queued), and one whose write stays blocked that long is dropped.
+- A client that stops reading cannot hold a stream slot: while all ``max_streams`` slots are
+  taken, a stream open for ``stream_s`` (:data:`STREAM_S`) or more is ended after its next
+  message, until a slot is free. A reader (the page's ``EventSource``) reconnects at once
+  (``retry:`` :data:`RETRY_MS`) and starts young; a client that does not read never comes
+  back. The send timeout alone cannot do this: a client's kernel acknowledges, and on recent
+  Linux keeps buffering (its receive buffer grows), what its program never reads, so a write
+  blocks only after hundreds of kilobytes, if ever.
 - Binding: a port in use, an address not on this machine or a port needing privileges is a
   :class:`~edge.errors.UserError` naming the address and the fix. A non-loopback host logs a
   warning that anyone on the network can read the angles.
@@ -49,9 +61,15 @@ STATIC_FILES = {"index.html": "text/html; charset=utf-8",
 MAX_LINE = 2048  # request line, bytes
 MAX_HEADER_BYTES = 8192  # all header lines together
 MAX_HEADERS = 40
-REQUEST_TIMEOUT_S = 5.0  # to send the whole request (a silent client is dropped)
-MAX_CONNECTIONS = 32
-SSE_SNDBUF = 32 * 1024  # small kernel buffer: a client that stops reading is found out soon
+REQUEST_TIMEOUT_S = 5.0  # to send the whole request head, however slowly it trickles
+MAX_CONNECTIONS = 32  # open connections in all
+MAX_PER_ADDRESS = 8  # open connections per client address (a page load takes four)
+SSE_SNDBUF = 16 * 1024  # small kernel buffer: less queued for a client that fell behind
+STREAM_S = 5.0  # a stream's age from which it yields its slot when all slots are taken
+RETRY_MS = 250  # the reconnect delay told to EventSource clients
+_REFUSED = (b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: text/plain\r\n"
+            b"Content-Length: 30\r\nRetry-After: 5\r\nConnection: close\r\n\r\n"
+            b"503 too many open connections\n")
 _HEADERS = {"Cache-Control": "no-store",
             "X-Content-Type-Options": "nosniff",
             "X-Frame-Options": "DENY",
@@ -123,25 +141,56 @@ class _Handler(BaseHTTPRequestHandler):
         if self.command != "HEAD":
             self.wfile.write(body)
 
+    def _read_head(self, deadline):
+        """``(status, request line, header bytes)`` read before ``deadline`` (monotonic).
+
+        ``status`` is None for a complete head, 414/431 for one too long; ``(None, None,
+        None)``: the client went away. Raises TimeoutError once the deadline has passed,
+        whatever trickled in meanwhile (the socket timeout bounds each read, the deadline
+        the whole head)."""
+        sock, buf = self.connection, b""
+        while True:
+            nl = buf.find(b"\n")
+            if nl + 1 > MAX_LINE or (nl < 0 and len(buf) > MAX_LINE):
+                return 414, None, None
+            if nl >= 0:
+                rest = buf[nl + 1:]
+                ends = [i + k for i, k in ((rest.find(b"\n\r\n"), 3), (rest.find(b"\n\n"), 2))
+                        if i >= 0]
+                if rest.startswith(b"\r\n"):
+                    ends.append(2)
+                elif rest.startswith(b"\n"):
+                    ends.append(1)
+                head = rest[:min(ends)] if ends else rest
+                if len(head) > MAX_HEADER_BYTES or head.count(b"\n") > MAX_HEADERS:
+                    return 431, None, None
+                if ends:
+                    return None, buf[:nl + 1], head
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError("the request was not complete within its deadline")
+            sock.settimeout(left)
+            chunk = sock.recv(4096)
+            if not chunk:
+                return None, None, None
+            buf += chunk
+
     def handle_one_request(self):
         self.command, self.requestline, self.request_version = "", "", "HTTP/1.0"
         view = self.server.view
         try:
-            line = self.rfile.readline(MAX_LINE + 1)
-            if not line:
+            try:
+                code, line, head = self._read_head(time.monotonic() + view.request_timeout_s)
+            except TimeoutError:
+                view.requests_timed_out += 1
+                self.connection.settimeout(view.send_timeout_s)
+                return self._fail(408)
+            self.connection.settimeout(view.send_timeout_s)  # for the answer
+            if code is not None:
+                return self._fail(code)
+            if line is None:
                 return
             self.raw_requestline = line
-            if len(line) > MAX_LINE:
-                return self._fail(414)
-            head, count = b"", 0
-            while True:
-                h = self.rfile.readline(MAX_HEADER_BYTES + 1)
-                head += h
-                count += 1
-                if len(head) > MAX_HEADER_BYTES or count > MAX_HEADERS:
-                    return self._fail(431)
-                if h in (b"\r\n", b"\n", b""):
-                    break
             original, self.rfile = self.rfile, io.BytesIO(head)
             try:
                 if not self.parse_request():
@@ -185,27 +234,38 @@ class _Handler(BaseHTTPRequestHandler):
     def _events(self, view):
         if not view.streams.acquire(blocking=False):
             return self._fail(503, extra={"Retry-After": "5"})
+        view.stream_joined()
+        yielded = False
         try:
-            view.stream_clients += 1
+            sock = self.connection
+            try:  # before anything is sent
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SSE_SNDBUF)
+            except OSError:
+                pass
+            sock.settimeout(view.send_timeout_s)
             self.send_response(200)
             self.send_header("Content-Type", "text/event-stream")
             self.end_headers()
             if self.command == "HEAD":
                 return
-            sock = self.connection
-            sock.settimeout(view.send_timeout_s)
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SSE_SNDBUF)
-            except OSError:
-                pass
             self.wfile.write(f"retry: {int(view.retry_ms)}\n\n".encode())
             period = 1.0 / view.rate_hz
-            due = time.monotonic()
+            started = due = time.monotonic()
+            last = None
             while not view.stopping.is_set():
-                # the newest snapshot; those produced while a write blocked are never queued
-                self.wfile.write(b"data: " + view.latest() + b"\n\n")
-                view.messages_sent += 1
+                # the newest snapshot; those produced while a write blocked are never queued,
+                # and a tick that comes early after a late one does not repeat the last one
+                data = view.latest()
+                if data is not last:
+                    self.wfile.write(b"data: " + data + b"\n\n")
+                    view.messages_sent += 1
+                    last = data
                 now = time.monotonic()
+                if now - started >= view.stream_s and view.yield_stream():
+                    yielded = True
+                    log.debug("view stream client %s: slot yielded after %.1f s",
+                              self.client_address[0], now - started)
+                    return  # a reader reconnects at once; one that does not read is gone
                 due += period
                 if due < now:  # this client fell behind: skip the missed ticks
                     view.snapshots_dropped += int((now - due) / period) + 1
@@ -216,26 +276,37 @@ class _Handler(BaseHTTPRequestHandler):
             view.clients_dropped += 1
             log.debug("view stream client %s dropped: %s", self.client_address[0], exc)
         finally:
-            view.stream_clients -= 1
+            if not yielded:
+                view.stream_left()
             view.streams.release()
 
 
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     block_on_close = False
-    request_queue_size = 16
+    request_queue_size = 64
 
     def process_request(self, request, client_address):
-        if not self.view.connections.acquire(blocking=False):
-            self.shutdown_request(request)  # too many open connections: refuse unanswered
+        # the accepting thread: refusing must not wait for the client
+        if not self.view.admit(client_address[0]):
+            try:
+                request.setblocking(False)
+                request.send(_REFUSED)
+            except OSError:
+                pass
+            self.shutdown_request(request)
             return
-        super().process_request(request, client_address)
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self.view.leave(client_address[0])
+            raise
 
     def process_request_thread(self, request, client_address):
         try:
             super().process_request_thread(request, client_address)
         finally:
-            self.view.connections.release()
+            self.view.leave(client_address[0])
 
     def handle_error(self, request, client_address):
         log.debug("view: error serving %s", client_address[0], exc_info=True)
@@ -259,15 +330,25 @@ class ViewServer:
     max_streams : int
         Concurrent ``/events`` clients; more get 503.
     send_timeout_s : float
-        A stream write blocked longer than this drops the client.
+        A stream write blocked longer than this drops the client; also the send timeout of
+        every answer.
+    stream_s : float
+        While every stream slot is taken, a stream this old yields its slot (see the module
+        docstring).
     requests_per_s, burst : float
         Per-client-address request rate bound (token bucket).
+    request_timeout_s : float
+        The whole request head (line and headers) must arrive within this; 408 otherwise.
+    max_connections, max_per_address : int
+        Open connections in all and per client address; beyond either, 503 at once.
     where : str
         Origin for messages.
     """
 
     def __init__(self, address, snapshot, rate_hz=10.0, max_streams=4, send_timeout_s=2.0,
-                 requests_per_s=10.0, burst=30, where=""):
+                 requests_per_s=10.0, burst=30, request_timeout_s=REQUEST_TIMEOUT_S,
+                 stream_s=STREAM_S,
+                 max_connections=MAX_CONNECTIONS, max_per_address=MAX_PER_ADDRESS, where=""):
         if isinstance(address, tuple):
             self.host, self.port = address
             explicit = True
@@ -277,9 +358,19 @@ class ViewServer:
         self.snapshot = snapshot
         self.rate_hz = float(rate_hz)
         self.send_timeout_s = float(send_timeout_s)
-        self.retry_ms = 1000
+        self.retry_ms = RETRY_MS
+        self.stream_s = float(stream_s)
+        self.max_streams = int(max_streams)
         self.streams = threading.BoundedSemaphore(max_streams)
-        self.connections = threading.BoundedSemaphore(MAX_CONNECTIONS)
+        self.streams_yielded = 0
+        self.request_timeout_s = float(request_timeout_s)
+        self.max_connections = int(max_connections)
+        self.max_per_address = int(max_per_address)
+        self.open_connections = 0
+        self._per_address = {}
+        self._admit_lock = threading.Lock()
+        self.connections_refused = 0
+        self.requests_timed_out = 0
         self.limiter = _RateLimit(requests_per_s, burst)
         self.stopping = threading.Event()
         self.files = {name: (STATIC_DIR / name).read_bytes() for name in STATIC_FILES}
@@ -292,6 +383,44 @@ class ViewServer:
         self._cached, self._cached_at = b"{}", -math.inf
         self._httpd = None
         self._thread = None
+
+    def admit(self, address):
+        """Count a new connection from ``address``; False when it is over a limit."""
+        with self._admit_lock:
+            n = self._per_address.get(address, 0)
+            if self.open_connections >= self.max_connections or n >= self.max_per_address:
+                self.connections_refused += 1
+                return False
+            self._per_address[address] = n + 1
+            self.open_connections += 1
+            return True
+
+    def leave(self, address):
+        """A connection admitted by :meth:`admit` is closed."""
+        with self._admit_lock:
+            n = self._per_address.get(address, 0) - 1
+            if n > 0:
+                self._per_address[address] = n
+            else:
+                self._per_address.pop(address, None)
+            self.open_connections -= 1
+
+    def stream_joined(self):
+        with self._admit_lock:
+            self.stream_clients += 1
+
+    def stream_left(self):
+        with self._admit_lock:
+            self.stream_clients -= 1
+
+    def yield_stream(self):
+        """True when every stream slot is taken: the caller's stream then gives its slot up."""
+        with self._admit_lock:
+            if self.stream_clients < self.max_streams:
+                return False
+            self.stream_clients -= 1
+            self.streams_yielded += 1
+            return True
 
     def latest(self):
         """The encoded snapshot, rebuilt at most ``rate_hz`` times a second."""
