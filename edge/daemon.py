@@ -171,10 +171,9 @@ class Daemon:
         self.monitor = Monitor(SystemProbe(cfg.monitor.sysfs_root),
                                cfg.monitor.sample_every_s, cfg.monitor.summary_every_s)
         self.telemetry = TelemetryWriter(cfg.telemetry) if cfg.telemetry else None
-        self.pipeline = Pipeline(bundle, model, self.step, self.guard, self.sink,
-                                 self.telemetry, self.monitor, cfg.stream.saturation_uv,
-                                 cfg.stream.settle_samples, **adapt_options(cfg),
-                                 on_prediction=self._observe)  # LSL / --also
+        self.pipeline = self._make_pipeline(cfg, bundle, model, self.step, self.guard,
+                                            self.telemetry)
+        self.monitor.hand_state = getattr(self.sink, "hand_state", None)
         # a source with a ``wanted`` hint (the armband's) is told the samples the next
         # window needs before each read, and polls accordingly
         self._wants = hasattr(self.source, "wanted")
@@ -221,10 +220,21 @@ class Daemon:
         log.info(text)
         self.notifier.status(text)
 
+    def _make_pipeline(self, cfg, bundle, model, step, guard, telemetry):
+        """The pipeline for ``bundle``: on a live (paced) source its guard runs on the
+        monotonic clock and predictions from signal older than ``guard.safe_after_ms`` are not
+        sent; a fast replay keeps the sample clock (its time runs faster than the wall's)."""
+        live = bool(getattr(self.source, "paced", True))
+        return Pipeline(bundle, model, step, guard, self.sink, telemetry, self.monitor,
+                        cfg.stream.saturation_uv, cfg.stream.settle_samples,
+                        **adapt_options(cfg), on_prediction=self._observe,  # LSL / --also
+                        guard_clock=time.monotonic if live else None,
+                        stale_s=guard.safe_after_s if live else None)
+
     def _go_safe(self, why):
         if not self.safe:
             self.sink.safe_pose()
-            self.guard.hold(self.guard.safe_pose, time.monotonic())
+            self.pipeline.hold_safe()
             self.safe = True
             log.warning("hand to safe pose: %s", why)
 
@@ -379,7 +389,7 @@ class Daemon:
         sample = self._commit_reload(new)
         seconds = time.monotonic() - t0
         ident = bundle_identity(self.bundle)
-        text = (f"reloaded in {seconds * 1000:.0f} ms: now running {ident}; "
+        text = (f"reloaded in {seconds * 1000:.0f} ms from sample {sample}: now running {ident}; "
                 f"{self.cfg.rate_hz:g} Hz; first prediction after "
                 f"{self.bundle.spec.context / self.bundle.spec.fs:.1f} s of new signal")
         log.info("%s", text)
@@ -423,15 +433,12 @@ class Daemon:
         sample = self.pipeline.n_samples  # sample indices stay monotonic across the swap
         self.cfg, self.bundle, self.model, self.step = cfg, bundle, model, step
         self.guard, self.telemetry = guard, telemetry
-        self.pipeline = Pipeline(bundle, model, step, guard, self.sink, telemetry,
-                                 self.monitor, cfg.stream.saturation_uv,
-                                 cfg.stream.settle_samples, **adapt_options(cfg),
-                                 on_prediction=self._observe)  # LSL / --also
+        self.pipeline = self._make_pipeline(cfg, bundle, model, step, guard, telemetry)
         self.pipeline.base = sample
         self.stall_s = cfg.stream.stall_ms / 1000.0
         self.sink.retry_min_s = cfg.stream.reconnect_min_s
         self.sink.retry_max_s = cfg.stream.reconnect_max_s
-        self.guard.hold(self.guard.safe_pose, time.monotonic())
+        self.pipeline.hold_safe()  # the new guard starts where the hand is: the safe pose
         return sample
 
     def _stalled(self, why):

@@ -2,12 +2,26 @@
 
 Whatever the sink, angles pass through a guard before they leave the host.
 :class:`JointGuard` clamps every joint to its limits and limits how far it may
-move since the previous output (``max_speed_dps * dt``); the first output after
-construction, ``reset`` or a safe pose is only clamped; NaN or infinite inputs
-hold the previous output.  ``silent`` / ``safe_pose_due`` tell the caller when
-the input has been quiet for longer than the silence timeout (250 ms by
-default).  :class:`Guard` adds the optional One-Euro smoothing (the authors'
-choice: min cutoff 1 Hz, beta 0.4) in front, as the daemon uses it.
+move since the previous output (``max_speed_dps * dt``, with ``dt`` at most
+``max_step_s``); NaN or infinite inputs hold the previous output.  ``silent`` /
+``safe_pose_due`` tell the caller when the input has been quiet for longer than
+the silence timeout (250 ms by default).  :class:`Guard` adds the optional
+One-Euro smoothing (the authors' choice: min cutoff 1 Hz, beta 0.4) in front, as
+the daemon uses it.
+
+Where the hand is, as the guard sees it: at the safe pose after construction and
+``reset`` (a hand that received nothing for its failsafe timeout is there), after
+``enter_safe_pose``, and after any silence of ``silence_s`` or more between two
+outputs (the hand's writer thread and its firmware send it there by themselves).
+From there the next outputs move at the speed limit, so every gap in predictions
+— a stall, a reload, NaN or artifact windows, a frozen process — ends in the same
+ramp from the safe pose.
+
+**One clock.** Every time a guard is given (``apply``, ``enter_safe_pose``,
+``silent``) must come from the same clock; the caller owns it
+(:class:`edge.pipeline.Pipeline` passes the monotonic clock on a live source and
+the sample clock in an offline replay). A time at or before the previous one
+allows no motion.
 
 Pure numpy; arrays are allocated once in the constructors.
 """
@@ -80,6 +94,7 @@ class OneEuro:
 
 
 DEFAULT_SILENCE_S = 0.25
+DEFAULT_MAX_STEP_S = 0.1
 
 
 def _as_vector(name: str, value: float | np.ndarray, n: int | None) -> np.ndarray:
@@ -106,6 +121,9 @@ class JointGuard:
         The pose the hand goes to on a silence; must lie within the limits.
     silence_s : float
         Input silence, in seconds, after which the safe pose is due (0.25 by default).
+    max_step_s : float
+        The longest time one step of the speed limit credits (0.1 s, one hop at 10 Hz): after
+        a gap the hand moves at most ``max_speed_dps * max_step_s`` in one output.
 
     Attributes
     ----------
@@ -113,6 +131,9 @@ class JointGuard:
     nonfinite_count : int
         Joint values that arrived as NaN or infinite and were replaced by the previous output
         (or the safe pose before any output).
+    gaps : int
+        Outputs that came after a silence of ``silence_s`` or more, so moved from the safe
+        pose.
     """
 
     def __init__(
@@ -122,6 +143,7 @@ class JointGuard:
         max_speed_dps: float | np.ndarray,
         safe_pose_deg: np.ndarray,
         silence_s: float = DEFAULT_SILENCE_S,
+        max_step_s: float = DEFAULT_MAX_STEP_S,
     ) -> None:
         lower = _as_vector("lower_deg", lower_deg, None)
         n = lower.shape[0]
@@ -150,6 +172,8 @@ class JointGuard:
             )
         if not (np.isfinite(silence_s) and silence_s > 0):
             raise ValueError(f"silence_s={silence_s!r} must be a positive number of seconds")
+        if not (np.isfinite(max_step_s) and max_step_s > 0):
+            raise ValueError(f"max_step_s={max_step_s!r} must be a positive number of seconds")
 
         self.n_joints = n
         self.lower_deg = lower
@@ -157,7 +181,9 @@ class JointGuard:
         self.max_speed_dps = speed
         self.safe_pose_deg = safe
         self.silence_s = float(silence_s)
+        self.max_step_s = float(max_step_s)
         self.nonfinite_count = 0
+        self.gaps = 0
 
         # Preallocated work arrays: apply() allocates nothing.
         self._out = np.empty(n, dtype=np.float64)
@@ -165,14 +191,15 @@ class JointGuard:
         self._step = np.empty(n, dtype=np.float64)
         self._delta = np.empty(n, dtype=np.float64)
         self._bad = np.empty(n, dtype=bool)
-        self._has_prev = False
-        self._t_prev = 0.0
+        self._t_prev: float | None = None  # time of self._prev; None: not known
         self._t_input: float | None = None
         self._in_safe_pose = False
 
     def reset(self) -> None:
-        """Forget the previous output and input time; the next output is only clamped."""
-        self._has_prev = False
+        """Forget the motion history: the hand is taken to be at the safe pose, and the next
+        output moves from there at the speed limit."""
+        self._prev[...] = self.safe_pose_deg
+        self._t_prev = None
         self._t_input = None
         self._in_safe_pose = False
 
@@ -186,8 +213,9 @@ class JointGuard:
         angles_deg : ndarray, shape (n_joints,)
             Requested joint angles in degrees.
         t_seconds : float
-            Monotonic time of this request. A time at or before the previous one allows no
-            motion (the previous output is repeated).
+            Time of this request on the guard's one clock. A time at or before the previous
+            one allows no motion (the previous output is repeated); one ``silence_s`` or more
+            after the previous request starts again from the safe pose.
         out : ndarray of float64, shape (n_joints,), optional
             Where to write the result. Without it the guard's own buffer is returned, which
             the next call overwrites.
@@ -202,6 +230,12 @@ class JointGuard:
         res = self._out if out is None else out
         if res.shape != (self.n_joints,):
             raise ValueError(f"out must have shape ({self.n_joints},), got {res.shape}")
+        t = float(t_seconds)
+        if self.gap(t):
+            # silent for the failsafe timeout: the hand's writer and firmware sent it to the
+            # safe pose by themselves, so that is where it moves from
+            self._prev[...] = self.safe_pose_deg
+            self.gaps += 1
         np.copyto(res, a, casting="unsafe")
         np.isfinite(res, out=self._bad)
         np.logical_not(self._bad, out=self._bad)
@@ -210,23 +244,29 @@ class JointGuard:
             np.copyto(res, self._prev, where=self._bad)
         np.clip(res, self.lower_deg, self.upper_deg, out=res)
 
-        t = float(t_seconds)
-        if self._has_prev:
-            dt = t - self._t_prev
-            if dt <= 0.0:
-                res[...] = self._prev
-                t = self._t_prev
-            else:
-                np.multiply(self.max_speed_dps, dt, out=self._step)
-                np.subtract(res, self._prev, out=self._delta)
-                np.clip(self._delta, -self._step, self._step, out=self._delta)
-                np.add(self._prev, self._delta, out=res)
+        dt = self.max_step_s if self._t_prev is None else t - self._t_prev
+        if dt <= -self.silence_s:
+            # a guard fed by two clocks would hold its output for as long as they differ
+            raise ValueError(f"guard time went back {-dt:.3f} s (t={t:.3f} after "
+                             f"{self._t_prev:.3f}): every time given to one guard must come "
+                             "from one clock")
+        if dt <= 0.0:
+            res[...] = self._prev
+            t = self._t_prev
+        else:
+            np.multiply(self.max_speed_dps, min(dt, self.max_step_s), out=self._step)
+            np.subtract(res, self._prev, out=self._delta)
+            np.clip(self._delta, -self._step, self._step, out=self._delta)
+            np.add(self._prev, self._delta, out=res)
         self._prev[...] = res
         self._t_prev = t
-        self._has_prev = True
         self._t_input = float(t_seconds)
         self._in_safe_pose = False
         return res
+
+    def gap(self, t: float) -> bool:
+        """True when a request at ``t`` follows the previous one by ``silence_s`` or more."""
+        return self._t_input is not None and t - self._t_input >= self.silence_s
 
     def silent(self, now: float) -> bool:
         """True when no input arrived for ``silence_s`` (or none at all yet)."""
@@ -256,7 +296,6 @@ class JointGuard:
         """Record that the hand was sent to the safe pose at time ``now``."""
         self._prev[...] = self.safe_pose_deg
         self._t_prev = float(now)
-        self._has_prev = True
         self._in_safe_pose = True
         logger.debug("safe pose at t=%.3f s", now)
 
@@ -313,13 +352,16 @@ class Guard(JointGuard):
         self.max_speed_dps[:] = np.inf if value in (None, 0) else float(value)
 
     def reset(self):
-        """Forget the motion history (the next output is only clamped)."""
+        """Forget the motion history and the smoothing (the hand is taken to be at the safe
+        pose: the next output moves from there at the speed limit)."""
         super().reset()
         if self.smoothing is not None:
             self.smoothing.reset()
 
     def apply(self, angles, t, out=None):
-        """Guarded angles for model output ``angles`` at time ``t`` (seconds)."""
+        """Guarded angles for model output ``angles`` at time ``t`` (seconds, the one clock)."""
+        if self.smoothing is not None and self.gap(t):
+            self.smoothing.reset()  # after a gap, smooth fresh angles only
         x = self.smoothing(angles, t) if self.smoothing is not None else angles
         return super().apply(x, t, out)
 

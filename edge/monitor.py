@@ -212,6 +212,8 @@ class Monitor:
         self.overruns = 0
         self.skipped_windows = 0
         self.artifact_windows = 0  # refused by the artifact gate (edge.adapt)
+        self.stale_predictions = 0  # from signal older than the bound: not sent (pipeline)
+        self.hand_state = None  # callable giving the hand's answers, when the hand has any
         self.adapt_status = None  # callable giving the adaptation's state (the pipeline's)
         self.dropped_samples = 0
         self.stalls = 0
@@ -296,5 +298,19 @@ class Monitor:
             f"rss {rss_mb():.0f} MB (peak {peak_rss_mb():.0f} MB) | dropped "
             f"{self.dropped_samples} | skipped windows {self.skipped_windows} | stalls "
             f"{self.stalls} | artifact windows {self.artifact_windows}"
+            + (f" | stale {self.stale_predictions}" if self.stale_predictions else "")
             + ("" if self.adapt_status is None else f" | adapt {self.adapt_status()}")
+            + self._hand_text()
         )
+
+    def _hand_text(self):
+        """`` | hand answering`` / ``not answering (N timeouts)`` for a hand that answers."""
+        try:
+            state = self.hand_state() if self.hand_state is not None else None
+        except Exception:  # noqa: BLE001 - a summary line never fails on a hand's report
+            state = None
+        if not state or state.get("answering") is None:
+            return ""
+        if state["answering"]:
+            return " | hand answering"
+        return f" | hand not answering ({state.get('answer_timeouts', 0)} timeouts)"

@@ -11,6 +11,15 @@ so no sequence mixes two geometries and no prediction is lost at the switch. Win
 artifact gate refuses (``potato_sigma`` > 0) are skipped like NaN windows and counted in
 ``Monitor.artifact_windows``. With both off, the angles are those of a pipeline without
 them, bit for bit.
+
+The guard runs on one clock, the pipeline's ``guard_clock``: the monotonic clock where samples
+arrive in real time (the daemon on a paced source: speed limits and the safe pose in wall
+time), the sample clock (window end / fs) in an offline replay. :meth:`Pipeline.hold_safe` is
+the only way the rest of the program tells the guard that the hand went to its safe pose, so
+no caller can hand it a time from another clock. With ``stale_s`` set, a prediction whose
+newest sample is older than that when its chunk is pushed (a backlog after the process was
+frozen, a catch-up burst) updates the windows and sequences but is neither computed nor sent:
+it is counted in ``Monitor.stale_predictions``.
 """
 
 import logging
@@ -75,12 +84,19 @@ class Pipeline:
         Estimate an electrode rotation at the switch.
     potato_sigma : float
         Artifact threshold (standard deviations of the log distance); 0: no gating.
+    guard_clock : callable or None
+        The guard's one clock (seconds): ``time.monotonic`` for a live source; None: the
+        sample clock (the window's end sample / fs), for offline replays.
+    stale_s : float or None
+        A window that ends more than this many seconds before the newest sample of its chunk
+        is stale: no prediction is computed or sent from it. None: off (offline replays push
+        whole recordings at once).
     """
 
     def __init__(self, bundle, model, step=None, guard=None, sink=None, telemetry=None,
                  monitor=None, saturation=None, settle=100, on_prediction=None,
                  clock=time.perf_counter, adapt_s=0.0, adapt_rate=0.0, adapt_rotation=False,
-                 potato_sigma=0.0):
+                 potato_sigma=0.0, guard_clock=None, stale_s=None):
         self.bundle, self.model = bundle, model
         self.spec = bundle.spec
         self.step = self.spec.check_step(step)
@@ -93,6 +109,9 @@ class Pipeline:
         self.guard, self.sink, self.telemetry, self.monitor = guard, sink, telemetry, monitor
         self.on_prediction = on_prediction
         self.clock = clock
+        self.guard_clock = guard_clock
+        self.stale_samples = None if stale_s is None else float(stale_s) * self.spec.fs
+        self.n_stale = 0
         self.budget_ms = 1000.0 * self.step / self.spec.fs
         self._seq = np.zeros((self.spec.seq_len, self.spec.n_features), dtype=np.float32)
         self.base = 0  # samples before the last reset, so t stays monotonic
@@ -105,6 +124,18 @@ class Pipeline:
     def adapt_state(self):
         """``off``, ``adapting (N s left)`` or ``adapted``."""
         return self.adaptation.status()
+
+    def guard_time(self, sample=None):
+        """Now on the guard's clock (``sample``: the sample the prediction ends at, for the
+        sample clock; default the newest sample)."""
+        if self.guard_clock is not None:
+            return self.guard_clock()
+        return (self.n_samples if sample is None else sample) / self.spec.fs
+
+    def hold_safe(self):
+        """Tell the guard the hand was sent to its safe pose now (on the guard's clock)."""
+        if self.guard is not None:
+            self.guard.hold(self.guard.safe_pose, self.guard_time())
 
     def reset(self):
         """Start over after a gap, stall or reconnect: filters, windows and motion history."""
@@ -138,6 +169,7 @@ class Pipeline:
         feat_ms = 1000.0 * (self.clock() - t0) / max(k, 1)
         made = 0
         switch = self.features.switch_index
+        newest = self.features.n_samples  # the chunk's last sample, for the staleness bound
         for i in range(k):
             end = int(self.features.ends[i])
             if i == switch:
@@ -153,12 +185,19 @@ class Pipeline:
                 continue
             if not self.sequences.ready():
                 continue
+            if self.stale_samples is not None and newest - end > self.stale_samples:
+                # computed from signal older than the bound: the windows keep it, the hand not
+                self.n_stale += 1
+                if self.monitor is not None:
+                    self.monitor.stale_predictions += 1
+                continue
             self.sequences.sequence(self._seq)
             t1 = self.clock()
             raw = self.model.predict_one(self._seq)
             inf_ms = 1000.0 * (self.clock() - t1)
             t = self.base + end
-            guarded = raw if self.guard is None else self.guard.apply(raw, t / self.spec.fs)
+            guarded = raw if self.guard is None else \
+                self.guard.apply(raw, self.guard_time(t))
             if self.sink is not None:
                 self.sink.write(t, guarded)
             total_ms = 1000.0 * (self.clock() - arrival)

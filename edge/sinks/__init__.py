@@ -156,6 +156,18 @@ class ResilientSink:
         except Exception as exc:  # noqa: BLE001 - closing must finish
             log.warning("%s sink %s: close failed: %s", self.role, self.name, exc)
 
+    def hand_state(self):
+        """What a hand that answers reports (``docs/protocol.md``): the inner sink's
+        ``hand_state()``, or ``{}`` for a sink that has none or fails to tell."""
+        get = getattr(self.sink, "hand_state", None)
+        if get is None:
+            return {}
+        try:
+            return get() or {}
+        except Exception as exc:  # noqa: BLE001 - a report never reaches the loop as an error
+            log.debug("%s sink %s: hand_state failed: %s", self.role, self.name, exc)
+            return {}
+
 
 def plugin_sinks():
     """Hand sinks registered by installed packages: ``{name: entry point}``."""

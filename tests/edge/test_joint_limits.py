@@ -40,8 +40,11 @@ def test_interior_limits_are_clamped_to_0_180(bundle_dir):
     guard = make_guard(b, Config())
     out = guard.apply(np.full(b.n_joints, 190.0), 0.0)
     assert out.max() <= 180.0
-    out = guard.apply(np.full(b.n_joints, -20.0), 10.0)  # long after: no speed limit left
-    assert out.min() >= 0.0
+    t = 0.0
+    for _ in range(100):  # at the speed limit, down to the lower limit and no further
+        t += 0.1
+        out = guard.apply(np.full(b.n_joints, -20.0), t)
+    assert out.min() == 0.0
 
 
 def test_limits_inside_the_range_are_kept(bundle_dir):

@@ -83,6 +83,16 @@ class Recorder:
         return [e for e in self.events if e[0] == "angles"]
 
 
+def wait_until(predicate, timeout=30.0):
+    """Poll until ``predicate()`` holds (True) or ``timeout`` seconds pass (False)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return bool(predicate())
+
+
 class EmgSender:
     """An EMG outlet fed from the synthetic generator, with explicit per-sample stamps:
     sample k of the run is stamped ``t0 + k / FS`` (k counts across outlets)."""
@@ -103,10 +113,13 @@ class EmgSender:
     def close(self):
         self.outlet = None
 
-    def push(self, n, chunk=25, speed=2.0, scale=1.0):
-        """``n`` samples in chunks, ``speed`` times faster than real time."""
+    def push(self, n, chunk=25, speed=2.0, scale=1.0, until=None):
+        """``n`` samples in chunks, ``speed`` times faster than real time; with ``until``,
+        stop early once ``until()`` is true (a wait on what the test sees, not on time)."""
         assert self.outlet.wait_for_consumers(timeout=10.0), "the daemon never connected"
         for _ in range(n // chunk):
+            if until is not None and until():
+                return
             emg, _, _ = self.gen.generate(chunk)
             stamps = self.t0 + (self.k + np.arange(chunk)) / FS
             self.outlet.push_chunk(np.ascontiguousarray(emg[: self.n_channels].T * scale,
@@ -272,7 +285,10 @@ def test_daemon_angle_stream_is_stamped_with_the_emg_stamps(loaded, caplog):
         th.join(5)
         sender.close()
     sent = hand.angles()
-    assert len(sent) >= 20 and len(got) == len(sent)
+    # chunks the inlet took in a burst (those pushed before its subscription) make stale
+    # predictions that are not sent
+    assert len(sent) >= 10 and len(sent) + d.monitor.stale_predictions >= 20
+    assert len(got) == len(sent)
     # the same guarded angles as the hand, exactly (float32)
     np.testing.assert_array_equal(got, np.stack([e[3] for e in sent]).astype(np.float32))
     t = np.asarray([e[2] for e in sent])
@@ -330,16 +346,20 @@ def test_source_stream_that_stops_and_comes_back(loaded, caplog):
     caplog.set_level(logging.INFO)
     th = start(d)
     try:
-        sender.push(1000, speed=2.0)  # 2 s of signal: predictions after 1.2 s
-        time.sleep(0.1)
+        # real time until the hand has 5 targets (predictions start after 1.2 s of signal),
+        # however slowly a busy machine gets there
+        sender.push(60 * int(FS), speed=1.0, until=lambda: len(hand.angles()) >= 5)
         t_gone = time.monotonic()
         sender.close()  # the sending program goes away
-        time.sleep(1.0)
+        assert wait_until(lambda: d.monitor.stalls >= 1 and
+                          any(e[0] == "safe" and e[1] > t_gone for e in hand.events),
+                          timeout=30)
+        time.sleep(max(0.0, t_gone + 1.0 - time.monotonic()))  # gone for at least 1 s
         assert th.is_alive(), "the daemon ended when the stream stopped"
         sender.skip(500)  # its clock ran on while it was gone
         sender.open()  # and it comes back under the same name
-        sender.push(1250, speed=2.0)
-        time.sleep(0.3)
+        n_back = len(hand.angles())
+        sender.push(60 * int(FS), speed=1.0, until=lambda: len(hand.angles()) >= n_back + 5)
     finally:
         d.request_stop()
         th.join(5)
@@ -351,7 +371,9 @@ def test_source_stream_that_stops_and_comes_back(loaded, caplog):
           f"{d.monitor.stalls} stall(s), {d.source.inlets} inlets, "
           f"{d.monitor.dropped_samples} samples counted lost")
     assert len(before) >= 5 and len(after) >= 5
-    assert safe and t_gone < safe[0][1] < t_gone + 1.0  # the hand went safe in the gap
+    gone = [e for e in safe if e[1] > t_gone]
+    assert gone and gone[0][1] < t_gone + 5.0  # the hand went safe in the gap
+    assert all(not (t_gone + 0.3 < e[1] < gone[0][1]) for e in hand.angles())
     assert d.monitor.stalls >= 1 and d.source.inlets >= 2
     assert d.monitor.dropped_samples >= 400  # the gap was marked, not joined
     assert after[0][2] > before[-1][2]

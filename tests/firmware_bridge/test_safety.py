@@ -23,33 +23,41 @@ def make_guard(speed=100.0, silence_s=0.25):
     )
 
 
-def test_first_output_is_only_clamped():
-    g = make_guard(speed=1.0)
+def test_first_output_moves_from_the_safe_pose():
+    g = make_guard(speed=100.0)
     req = np.linspace(0.0, 250.0, N)
     out = g.apply(req, 10.0)
-    np.testing.assert_allclose(out, np.clip(req, 60.0, 185.0))
+    # the safe pose (175) moved towards the clamped request by at most 100 deg/s * 0.1 s
+    np.testing.assert_allclose(out, np.clip(np.clip(req, 60.0, 185.0), 165.0, 185.0))
+
+
+def settle(g, pose, until=0.0, dt=0.1, steps=200):
+    """Bring the guard to ``pose`` at its speed limit, the last output at ``until``."""
+    for k in range(steps, -1, -1):
+        out = g.apply(np.full(N, pose), until - k * dt)
+    assert np.allclose(out, pose)
 
 
 def test_rate_limit_relative_to_last_output():
     g = make_guard(speed=100.0)
-    g.apply(np.full(N, 100.0), 0.0)
+    settle(g, 100.0)
     np.testing.assert_allclose(g.apply(np.full(N, 180.0), 0.1), 110.0)  # 10 deg allowed
-    np.testing.assert_allclose(g.apply(np.full(N, 60.0), 0.3), 90.0)  # 20 deg, downwards
-    np.testing.assert_allclose(g.apply(np.full(N, 95.0), 1.0), 95.0)  # within reach
+    np.testing.assert_allclose(g.apply(np.full(N, 60.0), 0.2), 100.0)  # 10 deg, downwards
+    np.testing.assert_allclose(g.apply(np.full(N, 95.0), 0.3), 95.0)  # within reach
 
 
 def test_per_joint_speed_and_non_monotonic_time():
     speed = np.arange(1, N + 1, dtype=float) * 10.0
     g = make_guard(speed=speed)
-    g.apply(np.full(N, 100.0), 1.0)
-    out = g.apply(np.full(N, 185.0), 2.0).copy()
-    np.testing.assert_allclose(out, np.minimum(100.0 + speed, 185.0))
-    np.testing.assert_allclose(g.apply(np.full(N, 60.0), 2.0), out)  # same time: no motion
-    np.testing.assert_allclose(g.apply(np.full(N, 60.0), 1.5), out)  # time went backwards
+    settle(g, 100.0, until=1.0, steps=1000)
+    out = g.apply(np.full(N, 185.0), 1.1).copy()
+    np.testing.assert_allclose(out, np.minimum(100.0 + speed * 0.1, 185.0))
+    np.testing.assert_allclose(g.apply(np.full(N, 60.0), 1.1), out)  # same time: no motion
+    np.testing.assert_allclose(g.apply(np.full(N, 60.0), 1.0), out)  # time went backwards
 
 
 def test_nonfinite_inputs_hold_previous_output():
-    g = make_guard()
+    g = make_guard(speed=np.inf)
     first = np.full(N, 120.0)
     first[0] = np.nan  # before any output: the safe pose value
     out = g.apply(first, 0.0).copy()
@@ -57,7 +65,7 @@ def test_nonfinite_inputs_hold_previous_output():
     req = np.full(N, 121.0)
     req[3] = np.inf
     req[4] = -np.inf
-    out = g.apply(req, 1.0)
+    out = g.apply(req, 0.1)
     assert out[3] == 120.0 and out[4] == 120.0 and out[5] == 121.0
     assert g.nonfinite_count == 3
 
@@ -77,6 +85,8 @@ def test_out_parameter_and_input_untouched():
     st.lists(st.floats(0.0, 0.5), min_size=20, max_size=20),
 )
 def test_property_outputs_within_limits_and_speed(requests, dts):
+    """Each output is within the limits and within the speed limit of where the hand is: the
+    previous output, or the safe pose first and after a silence of 0.25 s or more."""
     g = make_guard(speed=50.0)
     t = 0.0
     prev = None
@@ -84,8 +94,9 @@ def test_property_outputs_within_limits_and_speed(requests, dts):
         t += dt
         out = g.apply(req, t).copy()
         assert np.all(out >= 60.0) and np.all(out <= 185.0)
-        if prev is not None:
-            assert np.all(np.abs(out - prev) <= 50.0 * dt + 1e-9)
+        origin = g.safe_pose_deg if prev is None or dt >= 0.25 else prev
+        assert np.all(np.abs(out - origin) <= 50.0 * min(dt if prev is not None else 0.1,
+                                                          0.1) + 1e-9)
         prev = out
 
 
@@ -100,8 +111,8 @@ def test_silence_and_safe_pose_due():
     assert g.safe_pose_due(10.3)
     assert not g.safe_pose_due(10.4)  # once per silence
     assert g.in_safe_pose
-    # resuming moves away from the safe pose at the speed limit
-    np.testing.assert_allclose(g.apply(np.full(N, 100.0), 10.5), 175.0 - 100.0 * 0.2)
+    # resuming moves away from the safe pose at the speed limit, one step of at most 0.1 s
+    np.testing.assert_allclose(g.apply(np.full(N, 100.0), 10.5), 175.0 - 100.0 * 0.1)
     assert not g.in_safe_pose
     assert not g.safe_pose_due(10.6)
     assert g.safe_pose_due(10.8)
@@ -110,8 +121,8 @@ def test_silence_and_safe_pose_due():
 def test_reset_forgets_history():
     g = make_guard(speed=1.0)
     g.apply(np.full(N, 100.0), 0.0)
-    g.reset()
-    np.testing.assert_allclose(g.apply(np.full(N, 180.0), 0.1), 180.0)
+    g.reset()  # the hand is taken to be at the safe pose again
+    np.testing.assert_allclose(g.apply(np.full(N, 180.0), 0.1), 175.0 + 1.0 * 0.1)
 
 
 @pytest.mark.parametrize(
