@@ -65,6 +65,8 @@ def assert_tracks(hand, cfg, bundle, emg, step, from_t, start=0):
     ``emg[:, start:]`` (a pipeline started at sample ``start``)."""
     want = {t + start: v for t, v in offline_guarded(bundle, cfg, emg[:, start:], step).items()}
     n, equal, worst = compare_after(hand.targets(), want, from_t)
+    print(f"after the fault: {equal} of {n} targets equal the offline guarded replay "
+          f"(max |diff| {worst:.4f} deg)")
     assert equal == n, f"{n - equal} of {n} targets after the fault differ from the offline " \
                        f"guarded replay (max {worst:.3f} deg)"
     return n
@@ -153,6 +155,8 @@ def test_a_frozen_loop_sends_no_backlog_and_follows_again(bundle, rate):
     assert stale >= (stop - start - cfg.guard.safe_after_ms / 1000.0 * FS) // step - 5, stale
     # no target made from signal older than the bound when it was sent
     ages = [(e[4] - e[2]) / FS for e in hand.events if e[0] == "angles"]
+    print(f"frozen loop at {rate} Hz: {stale} stale predictions not sent; oldest signal "
+          f"behind a target {max(ages):.3f} s")
     assert max(ages) <= cfg.guard.safe_after_ms / 1000.0, max(ages)
     first = first_after(hand, t_end)
     assert_ramps_from_safe(first, cfg)
@@ -275,8 +279,10 @@ def test_sigcont_after_sigstop_sends_no_backlog(bundle, no_gate_config):
     t0 = min(arrival - t / FS for arrival, t, _ in got)
     ages = np.array([arrival - t / FS - t0 for arrival, t, _ in got])
     after = [g for g in got if g[0] >= t_cont]
-    assert (ages[len(got) - len(after):] > 0.5).sum() == 0, \
-        f"{(ages > 0.5).sum()} targets older than 0.5 s reached the hand after SIGCONT"
+    late = int((ages[len(got) - len(after):] > 0.5).sum())
+    print(f"SIGCONT: {len(after)} targets after it, {late} older than 0.5 s, oldest "
+          f"{ages[len(got) - len(after):].max():.3f} s")
+    assert late == 0, f"{late} targets older than 0.5 s reached the hand after SIGCONT"
     cfg = config(bundle)
     assert np.abs(after[0][2] - SAFE).max() <= cfg.guard.max_speed_dps * 0.1 + 0.01
     received = {t: a for _, t, a in got}
@@ -284,6 +290,7 @@ def test_sigcont_after_sigstop_sends_no_backlog(bundle, no_gate_config):
     want = offline_guarded(bundle, cfg, emg, 10)
     from_t = after[0][1] + int(SETTLE_S * FS)
     n, equal, worst = compare_after(received, want, from_t)
+    print(f"after SIGCONT: {equal} of {n} targets equal the offline replay ({worst:.4f} deg)")
     assert equal == n, f"{n - equal} of {n} targets differ (max {worst:.3f} deg)"
 
 
@@ -319,4 +326,6 @@ def test_sighup_to_the_command_the_hand_follows_the_model_again(bundle, tmp_path
     cfg = config(bundle)
     want = {t + swap: v for t, v in offline_guarded(bundle, cfg, emg[:, swap:], 50).items()}
     n, equal, worst = compare_after(received, want, swap + CONTEXT + int(SETTLE_S * FS))
+    print(f"after SIGHUP: {len(after)} targets, {held} the safe pose; {equal} of {n} equal "
+          f"the offline replay ({worst:.4f} deg)")
     assert equal == n, f"{n - equal} of {n} targets differ (max {worst:.3f} deg)"
