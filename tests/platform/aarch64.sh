@@ -2,7 +2,8 @@
 # The device side proven on the Raspberry Pi's CPU without a Pi: a Debian arm64 root run
 # under user-mode emulation of a Cortex-A76 (the Pi 5's core) installs the device side from
 # aarch64 wheels, runs every device command, and replays recordings to the same angles as the
-# x86 host (max |diff| at most 1e-3 degrees).  docs/deploy-pi.md, "Check a change on the Pi's
+# x86 host (max |diff| at most 1e-3 degrees); the bundle's int8 model is replayed too and must
+# stay within INT8_BOUND_DEG of the float model on aarch64 and of the x86 int8 replay.  docs/deploy-pi.md, "Check a change on the Pi's
 # CPU before copying it", is the user's description.
 #
 # Steps (each timed; the first failure stops the run, says which step and shows its log tail):
@@ -18,11 +19,14 @@
 #   - the project as a wheel, built from the working tree's files (tracked and untracked, not
 #     ignored), so entry points and console scripts exist as on a Pi; the device's
 #     dependencies (the wheel's own requirements, the hand extra, mne) as aarch64 wheels;
-#   - on the host: a demo bundle, a synthetic FIF recording, its playback CSV, x86 replays;
+#   - on the host: a demo bundle (re-written with --quantize int8), a synthetic FIF
+#     recording, its playback CSV, x86 replays (the FIF also with --int8);
 #   - in the emulated Python: every module of edge and firmware_bridge, trr-edge --version,
 #     check, replay of the FIF and of the CSV, run on the playback source (the MindRove SDK's
 #     aarch64 library streaming its playback board) and on the synthetic source;
-#   - the aarch64 replays against the x86 ones.
+#   - the aarch64 replays against the x86 ones; the int8 replays against the float ones on
+#     each platform and against each other (the aarch64 difference is printed as an entry of
+#     the manifest's int8.platforms, run/aarch64-int8.json).
 # Downloads that fail make the run fail ("could not download ...: check the network"): this
 # proof lives in CI and is never skipped silently.
 #
@@ -46,6 +50,9 @@ HOST_PY=${TRR_AARCH64_PYTHON:-$REPO/.venv/bin/python}
 RUN_S=${TRR_AARCH64_RUN_S:-5}
 LIMIT_S=${TRR_AARCH64_LIMIT_S:-900}
 TOL_DEG=1e-3
+# int8 vs float on aarch64, and aarch64 int8 vs x86 int8 (docs/deploy-pi.md, section 11): the
+# demo model's int8 differs by about 0.1 deg; saturating x86 kernels made 1.9-7.9 deg
+INT8_BOUND_DEG=0.5
 PLATFORMS=(--platform manylinux2014_aarch64 --platform manylinux_2_28_aarch64)
 # Bump when the way the tools or the root are made changes: cached ones are then rebuilt.
 RECIPE=1
@@ -301,6 +308,9 @@ install_project() {
 
 host_bundle() {
     "$HOST_BIN/trr-export" demo --dir "$RUN/demo" --minutes 1 --epochs 5 --seconds 1
+    "$HOST_BIN/trr-export" bundle "$RUN/demo/run" --out "$BUNDLE" --quantize int8 --force \
+        | tee "$RUN/bundle.out"
+    grep '^int8: ' "$RUN/bundle.out" | sed 's/^int8: //; s/, validation MAE.*//' >"$NOTE"
 }
 
 host_recording() {
@@ -311,6 +321,8 @@ host_recording() {
 host_replays() {
     "$HOST_BIN/trr-edge" replay --bundle "$BUNDLE" --input "$FIF" --out "$RUN/x86-fif.npz"
     "$HOST_BIN/trr-edge" replay --bundle "$BUNDLE" --input "$CSV" --out "$RUN/x86-csv.npz"
+    "$HOST_BIN/trr-edge" replay --bundle "$BUNDLE" --input "$FIF" --int8 \
+        --out "$RUN/x86-fif-int8.npz"
 }
 
 guest_imports() {
@@ -326,10 +338,17 @@ guest_check() {
     guest "$PROJECT/bin/trr-edge" check --bundle "$BUNDLE"
 }
 
-guest_replay() {  # guest_replay INPUT OUT
-    guest "$PROJECT/bin/trr-edge" replay --bundle "$BUNDLE" --input "$1" --out "$2" \
+guest_replay() {  # guest_replay INPUT OUT [--int8]
+    guest "$PROJECT/bin/trr-edge" replay --bundle "$BUNDLE" --input "$1" --out "$2" "${@:3}" \
         | tee "$RUN/replay.out"
     sed 's/ written to .*//' "$RUN/replay.out" >"$NOTE"
+}
+
+guest_int8_replay() {
+    guest_replay "$FIF" "$RUN/aarch64-fif-int8.npz" --int8
+    # where the guest's difference is measured, as the bundle writer records its own
+    guest -c 'import json; from edge.model import runtime_platform as p; print(json.dumps(p()))' \
+        >"$RUN/aarch64-platform.json"
 }
 
 guest_run() {  # guest_run SOURCE NAME
@@ -346,6 +365,13 @@ compare_replays() {
     "$HOST_PY" "$HERE/compare.py" angles --tol "$TOL_DEG" --max-file "$RUN/max-diff" \
         "$RUN/x86-fif.npz" "$RUN/aarch64-fif.npz" "$RUN/x86-csv.npz" "$RUN/aarch64-csv.npz"
     echo "max |diff| $(<"$RUN/max-diff") deg, tolerance $TOL_DEG deg" >"$NOTE"
+}
+
+compare_int8() {
+    "$HOST_PY" "$HERE/compare.py" int8 --bound "$INT8_BOUND_DEG" --bundle "$BUNDLE" \
+        --platform "$RUN/aarch64-platform.json" --record "$RUN/aarch64-int8.json" \
+        --note "$NOTE" "$RUN/x86-fif.npz" "$RUN/x86-fif-int8.npz" "$RUN/aarch64-fif.npz" \
+        "$RUN/aarch64-fif-int8.npz"
 }
 
 # --- the run ---------------------------------------------------------------------------------
@@ -366,17 +392,20 @@ step "project wheel (pip wheel --no-deps)" \
 step "aarch64 wheels of the device dependencies" \
     "could not download the aarch64 wheels: $NET and the package index" get_deps
 step "project wheel into the aarch64 site" "" install_project
-step "x86: demo bundle (trr-export demo)" "" host_bundle
+step "x86: demo bundle with int8 (trr-export demo, bundle --quantize int8)" "" host_bundle
 step "x86: recording and its playback CSV" "" host_recording
-step "x86: replay of the FIF and of the CSV" "" host_replays
+step "x86: replay of the FIF and of the CSV, the FIF with --int8" "" host_replays
 step "aarch64: import every edge and firmware_bridge module" "" guest_imports
 step "aarch64: trr-edge --version" "" guest_version
 step "aarch64: trr-edge check" "" guest_check
 step "aarch64: trr-edge replay of the FIF" "" guest_replay "$FIF" "$RUN/aarch64-fif.npz"
 step "aarch64: trr-edge replay of the playback CSV" "" \
     guest_replay "$CSV" "$RUN/aarch64-csv.npz"
+step "aarch64: trr-edge replay --int8 of the FIF" "" guest_int8_replay
 step "aarch64: trr-edge run, playback source (MindRove SDK)" "" guest_run "playback:$CSV" playback
 step "aarch64: trr-edge run, synthetic source" "" guest_run synthetic synthetic
 step "aarch64 replays = x86 replays" "the device computes other angles on aarch64" \
     compare_replays
+step "aarch64 int8 = float within $INT8_BOUND_DEG deg, = x86 int8" \
+    "the int8 model computes other angles on aarch64" compare_int8
 echo "aarch64: OK in $((($(now_us) - T_START) / 1000000)) s (max |diff| $(<"$RUN/max-diff") deg)"

@@ -13,6 +13,13 @@ Host-side commands (the project's virtualenv):
   max |diff|.
 - ``predictions TELEMETRY.jsonl`` counts the predictions a ``trr-edge run`` wrote (each with
   finite angles) and fails below ``--at-least``.
+- ``int8 X86_FLOAT X86_INT8 ARM_FLOAT ARM_INT8`` measures the int8 model on each platform
+  against that platform's float replay and the two int8 replays against each other (mean
+  and max |diff|), prints them beside what the bundle's manifest records (``--bundle``), and
+  fails when the aarch64 int8 replay differs from its float one, or from the x86 int8
+  replay, by more than ``--bound`` degrees; ``--platform`` (the guest's
+  ``edge.model.runtime_platform()`` as JSON) names the aarch64 side, and ``--record`` writes
+  its difference in the form of the manifest's ``int8.platforms`` entries.
 
 Guest-side command (the emulated Python of the arm64 root):
 
@@ -165,35 +172,92 @@ def device_requirements(wheel, extras=DEVICE_EXTRAS, extra_packages=None):
 # --- results ---------------------------------------------------------------------------------
 
 
+def replay_diff(host, guest):
+    """|angles of ``host`` - angles of ``guest``| (degrees, float64) and the prediction
+    times, for two replays of the same recording; CheckFailed unless they are that."""
+    import numpy as np
+
+    try:
+        with np.load(host) as a, np.load(guest) as b:
+            ha, ga, ht, gt = a["angles"], b["angles"], a["t"], b["t"]
+    except (OSError, KeyError, ValueError) as exc:
+        raise CheckFailed(f"cannot read the replays {host} and {guest}: {exc}") from exc
+    if ha.shape != ga.shape or ht.shape != gt.shape or not np.array_equal(ht, gt):
+        raise CheckFailed(
+            f"{guest} has {ga.shape} angles at {gt.size} times, {host} {ha.shape} at "
+            f"{ht.size}: the replays are not of the same predictions")
+    if not ha.size:
+        raise CheckFailed(f"{host} holds no predictions: the recording is too short")
+    if not (np.isfinite(ha).all() and np.isfinite(ga).all()):
+        raise CheckFailed(f"non-finite angles in {host} or {guest}")
+    return np.abs(ha.astype(float) - ga.astype(float)), ht
+
+
 def compare_angles(pairs, tol):
     """Max |diff| (degrees) over pairs of replay files; CheckFailed beyond ``tol``."""
     import numpy as np
 
     worst, report = 0.0, []
     for host, guest in pairs:
-        try:
-            a, b = np.load(host), np.load(guest)
-            ha, ga, ht, gt = a["angles"], b["angles"], a["t"], b["t"]
-        except (OSError, KeyError, ValueError) as exc:
-            raise CheckFailed(f"cannot read the replays {host} and {guest}: {exc}") from exc
-        if ha.shape != ga.shape or ht.shape != gt.shape or not np.array_equal(ht, gt):
-            raise CheckFailed(
-                f"{guest} has {ga.shape} angles at {gt.size} times, {host} {ha.shape} at "
-                f"{ht.size}: the replays are not of the same predictions")
-        if not ha.size:
-            raise CheckFailed(f"{host} holds no predictions: the recording is too short")
-        if not (np.isfinite(ha).all() and np.isfinite(ga).all()):
-            raise CheckFailed(f"non-finite angles in {host} or {guest}")
-        diff = np.abs(ha.astype(float) - ga.astype(float))
+        diff, ht = replay_diff(host, guest)
         i, j = np.unravel_index(int(np.argmax(diff)), diff.shape)
         d = float(diff[i, j])
-        report.append(f"{Path(guest).name}: {ha.shape[0]} predictions x {ha.shape[1]} joints, "
+        report.append(f"{Path(guest).name}: {diff.shape[0]} predictions x {diff.shape[1]} joints, "
                       f"max |diff| {d:.3g} deg (prediction {i}, joint {j})")
         if d > tol:
             raise CheckFailed(f"aarch64 and x86 replays differ by {d:.3g} deg > {tol:g} deg at "
                               f"prediction {i} (t {int(ht[i])}), joint {j}: {guest} vs {host}")
         worst = max(worst, d)
     return worst, report
+
+
+def compare_int8(x86_float, x86_int8, arm_float, arm_int8, bound):
+    """The int8 model against the float one on each platform, and across platforms.
+
+    Returns
+    -------
+    figures : dict
+        ``"aarch64"``, ``"x86_64"`` (int8 vs that platform's float replay) and ``"across"``
+        (aarch64 int8 vs x86 int8): each ``{"n", "mean", "max"}`` in degrees, ``n`` the
+        number of predictions.
+
+    Raises
+    ------
+    CheckFailed
+        The aarch64 int8 replay differs from its float replay, or from the x86 int8 one, by
+        more than ``bound`` degrees (or the replays are not of the same predictions).
+    """
+    figures = {}
+    for key, (a, b) in {"aarch64": (arm_float, arm_int8), "x86_64": (x86_float, x86_int8),
+                        "across": (x86_int8, arm_int8)}.items():
+        diff, _ = replay_diff(a, b)
+        figures[key] = {"n": int(diff.shape[0]), "mean": float(diff.mean()),
+                        "max": float(diff.max())}
+    for key, what in (("aarch64", "its float replay"), ("across", "the x86 int8 replay")):
+        got = figures[key]["max"]
+        if got > bound:
+            raise CheckFailed(
+                f"the aarch64 int8 replay differs from {what} by up to {got:.3g} deg (mean "
+                f"{figures[key]['mean']:.3g}), more than the {bound:g} deg allowed: the int8 "
+                f"model computes other angles on aarch64 ({arm_int8} vs "
+                f"{arm_float if key == 'aarch64' else x86_int8})")
+    return figures
+
+
+def recorded_int8(manifest_path):
+    """The lines of the int8 differences a bundle's manifest records, one per platform."""
+    from edge.bundle import int8_deltas
+
+    try:
+        manifest = json.loads(Path(manifest_path).read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckFailed(f"cannot read the bundle manifest {manifest_path}: {exc}") from exc
+    deltas = int8_deltas(manifest, manifest_path)
+    if not deltas:
+        raise CheckFailed(f"{manifest_path} records no int8 difference: write the bundle with "
+                          "'trr-export bundle RUN --quantize int8'")
+    return [f"bundle records {d.describe()} ({d.n_sequences} validation sequences, ONNX "
+            f"Runtime {d.onnxruntime or '?'})" for d in deltas]
 
 
 def count_predictions(path):
@@ -298,6 +362,15 @@ def build_parser():
     p.add_argument("telemetry", help="the run's --telemetry file")
     p.add_argument("--at-least", type=int, default=1, help="fewest predictions accepted")
     p.set_defaults(func=_predictions)
+    p = sub.add_parser("int8", help="the int8 model against the float one, per platform")
+    p.add_argument("files", nargs=4, metavar="NPZ",
+                   help="X86_FLOAT X86_INT8 ARM_FLOAT ARM_INT8 replays of one recording")
+    p.add_argument("--bound", type=float, default=0.5, help="degrees")
+    p.add_argument("--bundle", help="the bundle, for the differences its manifest records")
+    p.add_argument("--platform", help="JSON of the aarch64 side's runtime_platform()")
+    p.add_argument("--record", help="write the aarch64 difference as an int8.platforms entry")
+    p.add_argument("--note", help="write a one-line summary to this file")
+    p.set_defaults(func=_int8)
     p = sub.add_parser("imports", help="(in the emulated Python) import the device side")
     p.set_defaults(func=lambda a: print("\n".join(check_guest())))
     return parser
@@ -312,6 +385,34 @@ def _angles(args):
     print(f"max |diff| {worst:.3g} deg (tolerance {args.tol:g} deg)")
     if args.max_file:
         Path(args.max_file).write_text(f"{worst:.3g}\n")
+
+
+def _int8(args):
+    figures = compare_int8(*args.files, args.bound)
+    arm = {"machine": "aarch64", "onnxruntime": None, "isa": []}
+    if args.platform:
+        try:
+            arm = json.loads(Path(args.platform).read_text())
+        except (OSError, ValueError) as exc:
+            raise CheckFailed(f"cannot read the aarch64 platform {args.platform}: {exc}") from exc
+    isa = " ".join(arm.get("isa") or []) or "no ISA flags"
+    a, x, c = figures["aarch64"], figures["x86_64"], figures["across"]
+    print(f"aarch64 ({isa}, ONNX Runtime {arm.get('onnxruntime') or '?'}) int8 vs float: "
+          f"{a['n']} predictions, |diff| mean {a['mean']:.3g} max {a['max']:.3g} deg "
+          f"(bound {args.bound:g} deg)")
+    print(f"x86_64 int8 vs float: |diff| mean {x['mean']:.3g} max {x['max']:.3g} deg")
+    print(f"aarch64 int8 vs x86_64 int8: |diff| mean {c['mean']:.3g} max {c['max']:.3g} deg "
+          f"(bound {args.bound:g} deg)")
+    if args.bundle:
+        print("\n".join(recorded_int8(Path(args.bundle) / "manifest.json")))
+    if args.record:
+        entry = {**arm, "n_sequences": a["n"], "mean_abs_diff_deg": a["mean"],
+                 "max_abs_diff_deg": a["max"]}
+        Path(args.record).write_text(json.dumps(entry, indent=1) + "\n")
+    if args.note:
+        Path(args.note).write_text(
+            f"int8 vs float max {a['max']:.3g} deg on aarch64, {x['max']:.3g} on x86_64\n"
+            f"aarch64 int8 vs x86_64 int8 max {c['max']:.3g} deg, bound {args.bound:g}\n")
 
 
 def _predictions(args):

@@ -221,3 +221,76 @@ def test_guest_check_names_each_module_that_fails_to_import(tmp_path, monkeypatc
         compare.check_guest(packages=("brokenpkg",), machine="aarch64")
     assert "1 of 4 modules fail to import" in str(err.value)
     assert "brokenpkg.sub.bad (ModuleNotFoundError: No module named " in str(err.value)
+
+
+# --- int8 ------------------------------------------------------------------------------------
+
+
+def _int8_replays(tmp_path, arm_shift=0.02, across_shift=0.0):
+    """x86 float/int8 and aarch64 float/int8 replays: the int8 ones off by ``arm_shift`` at
+    one angle, both aarch64 ones off the x86 ones by ``across_shift`` elsewhere."""
+    rng = np.random.default_rng(1)
+    f = rng.uniform(0, 180, size=(30, 15))
+    q = f + rng.uniform(-0.01, 0.01, size=f.shape)
+    q[4, 2] += arm_shift
+    arm_f, arm_q = f + 1e-6, q.copy()
+    arm_f[9, 7] += across_shift
+    arm_q[9, 7] += across_shift
+    return [_replay(tmp_path / n, a) for n, a in
+            (("x86-f.npz", f), ("x86-q.npz", q), ("arm-f.npz", arm_f), ("arm-q.npz", arm_q))]
+
+
+def test_int8_figures_per_platform_and_across(tmp_path):
+    files = _int8_replays(tmp_path, arm_shift=0.2, across_shift=0.05)
+    got = compare.compare_int8(*files, bound=0.5)
+    assert got["aarch64"]["n"] == 30
+    assert got["aarch64"]["max"] == pytest.approx(0.2, abs=0.011)
+    assert got["x86_64"]["max"] == pytest.approx(0.2, abs=0.011)
+    assert got["across"]["max"] == pytest.approx(0.05, rel=1e-4)
+    assert 0 < got["across"]["mean"] < got["across"]["max"]
+
+
+@pytest.mark.parametrize(("arm_shift", "across_shift", "what"), [
+    (0.8, 0.0, "from its float replay by up to 0.8"),
+    (0.0, 0.9, "from the x86 int8 replay by up to 0.9"),
+])
+def test_int8_beyond_the_bound_fails(tmp_path, arm_shift, across_shift, what):
+    files = _int8_replays(tmp_path, arm_shift, across_shift)
+    with pytest.raises(compare.CheckFailed, match=what):
+        compare.compare_int8(*files, bound=0.5)
+    proc = run_cli("int8", *map(str, files), "--bound", "0.5")
+    assert proc.returncode == 1
+    assert proc.stderr.count("\n") == 1 and "more than the 0.5 deg allowed" in proc.stderr
+
+
+def test_int8_cli_reports_records_and_reads_the_bundle(tmp_path):
+    from edge.bundle import int8_deltas
+
+    files = _int8_replays(tmp_path)
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "manifest.json").write_text(json.dumps({"files": {}, "int8": {
+        "file": "model.int8.onnx", "n_sequences": 119, "max_abs_diff_deg": 0.55,
+        "mean_abs_diff_deg": 0.087}}))  # the old single delta
+    plat = tmp_path / "platform.json"
+    plat.write_text(json.dumps({"machine": "aarch64", "onnxruntime": "1.23.2",
+                                "isa": ["asimd", "asimddp"]}))
+    record, note = tmp_path / "record.json", tmp_path / "note"
+    proc = run_cli("int8", *map(str, files), "--bundle", str(tmp_path / "b"),
+                   "--platform", str(plat), "--record", str(record), "--note", str(note))
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith("aarch64 (asimd asimddp, ONNX Runtime 1.23.2) int8 vs float: "
+                               "30 predictions, |diff| mean")
+    assert lines[1].startswith("x86_64 int8 vs float: |diff| mean")
+    assert lines[2].startswith("aarch64 int8 vs x86_64 int8: |diff| mean 0 max 0 deg")
+    assert lines[3] == ("bundle records |int8 - float| mean 0.087 max 0.550 deg on the "
+                        "workstation (119 validation sequences, ONNX Runtime ?)")
+    # the record is an entry the loader reads as a platform's delta
+    (delta,) = int8_deltas({"int8": {"platforms": [json.loads(record.read_text())]}})
+    assert delta.machine == "aarch64" and delta.n_sequences == 30
+    assert delta.max_abs_diff_deg == pytest.approx(0.02, abs=0.011)
+    assert "on aarch64" in note.read_text()
+    # a bundle without int8 figures is named
+    (tmp_path / "b" / "manifest.json").write_text(json.dumps({"files": {}}))
+    proc = run_cli("int8", *map(str, files), "--bundle", str(tmp_path / "b"))
+    assert proc.returncode == 1 and "records no int8 difference" in proc.stderr
