@@ -651,8 +651,7 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     # --- end live view
     if force:
         _remove_old_session(out)  # before anything new is written: never two sessions mixed
-    start_mono, start_unix = time.monotonic(), time.time()
-    info.update(start_monotonic=start_mono, start_unix=start_unix, seconds=seconds)
+    info["seconds"] = seconds
     try:
         stream = SessionStream(Path(out) / PARTIAL_DIR, {"format": STREAM_FORMAT, **info},
                                store, lstore, teleop, stream_every_s, src).open()
@@ -661,6 +660,9 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
         if server is not None:  # live view
             server.close()
         raise
+    start_mono, start_unix = time.monotonic(), time.time()
+    info.update(start_monotonic=start_mono, start_unix=start_unix)
+    stream.begin(start_mono, start_unix)
     signals = _Signals(install_signals)
     status, message = "complete", ""
     lt = None

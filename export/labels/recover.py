@@ -47,7 +47,8 @@ def partial_dir(path):
 
 def read_partial(directory):
     """``(meta, EmgStore, LabelStore, chunks read, counters)`` of a partial directory; the
-    counters are the last chunk's ``targets`` and ``source_dropped``."""
+    counters are the last chunk's ``targets``, ``source_dropped``, ``start_monotonic`` and
+    ``start_unix``."""
     meta = read_meta(directory)
     chunks = read_chunks(directory)
     store = EmgStore(int(meta["n_channels"]), float(meta["fs"]),
@@ -68,6 +69,8 @@ def read_partial(directory):
     lstore.detected = int(np.isfinite(lstore.rows["ang"]).all(axis=1).sum())
     last = chunks[-1] if chunks else {}
     counters = {k: int(last[k]) if k in last else 0 for k in ("targets", "source_dropped")}
+    counters.update({k: float(last[k]) if k in last else np.nan
+                     for k in ("start_monotonic", "start_unix")})
     return meta, store, lstore, len(chunks), counters
 
 
@@ -101,6 +104,7 @@ def recover(partial, out, force=False, progress=print):
     out_path.mkdir(parents=True, exist_ok=True)
     (out_path / "session.json").unlink(missing_ok=True)  # --force: the old one is no more
     info = dict(meta, source_dropped=counters["source_dropped"],
+                start_monotonic=counters["start_monotonic"], start_unix=counters["start_unix"],
                 targets=counters["targets"] if meta.get("hand") is not None else None)
     recovery = {"from": str(partial), "chunks": n_chunks, "samples": int(store.n),
                 "seconds": seconds, "frames": int(lstore.n),

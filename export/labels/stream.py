@@ -14,8 +14,8 @@ written.
 
 ``partial/`` holds:
 
-- ``meta.json``, written first: format, sampling rate, channels, the session's start on the
-  monotonic and unix clocks, the devices, the source, the hand's guard settings;
+- ``meta.json``, written first: format, sampling rate, channels, the planned length, the
+  devices, the source, the hand's guard settings;
 - ``chunk-NNNNNN.npz``, consecutive from 0, each with the rows that follow the previous
   chunk's: ``sample0`` (index of its first EMG sample), ``emg`` (m, channels) µV, ``sdk_t``
   and ``package`` (m,) (NaN where a sample was filled in), the arrival points ``arrival_n``,
@@ -23,7 +23,8 @@ written.
   ones the point counts), ``lost`` (k, 2) sample spans filled for lost packets,
   ``segment_start`` (the samples at which new segments started), the labelled frames
   ``frame0``, ``frame_t``, ``landmarks`` (f, 21, 3), ``angles`` (f, 15), and the counters
-  so far ``targets`` (hand targets sent) and ``source_dropped`` (the source's own).
+  so far ``targets`` (hand targets sent) and ``source_dropped`` (the source's own), and the
+  session's start ``start_monotonic``, ``start_unix`` (the same in every chunk).
 
 :func:`read_partial` reads it back into stores (``trr-export recover``,
 :mod:`export.labels.recover`).  A write that fails (a full disk) sets :attr:`SessionStream.error`
@@ -52,7 +53,7 @@ CHUNK_GLOB = "chunk-*.npz"
 PARTIAL_DIR = "partial"
 CHUNK_KEYS = frozenset({"sample0", "emg", "sdk_t", "package", "arrival_n", "arrival_t",
                         "arrival_segment", "lost", "segment_start", "frame0", "frame_t",
-                        "landmarks", "angles"})
+                        "landmarks", "angles", "start_monotonic", "start_unix"})
 SLOW_WRITE_S = 2.0
 #: bytes per EMG sample of a session's final files beyond the EMG channels' float32:
 #: 15 angles (float32) in the FIF, the SDK stamp and package number (float64) in the clock
@@ -133,8 +134,10 @@ def disk_full_message(where, need, then):
 
 class SessionStream(threading.Thread):
     """Copies a session's stores into ``directory`` every ``every_s`` seconds (see the module
-    docstring).  :meth:`open` writes ``meta.json`` (a full disk: :class:`UserError`) and
-    starts the thread; :meth:`close` writes the last chunk and stops it."""
+    docstring).  :meth:`open` writes ``meta.json`` (a full disk: :class:`UserError`),
+    :meth:`begin` starts the thread with the session's start (written in every chunk: it is
+    taken once ``meta.json`` is on disk, however slow the disk), :meth:`close` writes the last
+    chunk and stops it."""
 
     def __init__(self, directory, meta, store, lstore, teleop=None, every_s=1.0,
                  source=None):
@@ -153,22 +156,35 @@ class SessionStream(threading.Thread):
         self._segments = 1  # segment 0 starts at sample 0: not written
         self._halt = threading.Event()
         self._write_lock = threading.Lock()
+        self._clock = (np.nan, np.nan)
 
     def open(self):
         try:
             self.directory.mkdir(parents=True, exist_ok=False)
+        except FileExistsError as exc:
+            raise UserError(f"{self.directory} exists: another session is recording into "
+                            f"{self.directory.parent}, or one did not end (recover it with "
+                            "'trr-export recover'); choose another --out") from exc
+        except OSError as exc:
+            raise self._cannot_write(exc) from exc
+        try:
             write_durable(self.directory / META,
                           lambda f: f.write((json.dumps(self.meta, indent=2) + "\n").encode()))
         except OSError as exc:
-            shutil.rmtree(self.directory, ignore_errors=True)
-            if is_disk_full(exc):
-                raise UserError(disk_full_message(self.directory.parent, 1 << 20,
-                                                  "record again")) from exc
-            raise UserError(f"cannot write {self.directory}: {exc.strerror or exc}; choose "
-                            "another --out") from exc
+            shutil.rmtree(self.directory, ignore_errors=True)  # made just now, by this session
+            raise self._cannot_write(exc) from exc
         fsync_dir(self.directory.parent)
-        self.start()
         return self
+
+    def begin(self, start_monotonic, start_unix):
+        self._clock = (float(start_monotonic), float(start_unix))
+        self.start()
+
+    def _cannot_write(self, exc):
+        if is_disk_full(exc):
+            return UserError(disk_full_message(self.directory.parent, 1 << 20, "record again"))
+        return UserError(f"cannot write {self.directory}: {exc.strerror or exc}; choose "
+                         "another --out")
 
     def run(self):
         while not self._halt.wait(self.every_s):
@@ -234,6 +250,8 @@ class SessionStream(threading.Thread):
             "landmarks": frames["lm"], "angles": frames["ang"],
             "targets": np.int64(self.teleop.targets if self.teleop is not None else 0),
             "source_dropped": np.int64(getattr(self.source, "dropped", 0) or 0),
+            "start_monotonic": np.float64(self._clock[0]),
+            "start_unix": np.float64(self._clock[1]),
         }
         write_durable(self.directory / chunk_name(self.chunks),
                       lambda fh: np.savez(fh, **chunk))

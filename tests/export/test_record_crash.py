@@ -55,20 +55,23 @@ def on_disk(partial):
     return samples, frames, chunks
 
 
-def wait_for_samples(proc, partial, n):
-    """Wait until the chunks on disk hold ``n`` EMG samples; the time the last chunk landed."""
+def wait_for_samples(proc, partial, n, frames=1):
+    """Wait until the chunks on disk hold ``n`` EMG samples and ``frames`` labelled frames
+    (the hand model may take seconds to load on a busy machine); the time the last chunk
+    landed."""
     deadline = time.monotonic() + DEADLINE_S
-    seen = 0
+    seen = (0, 0)
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             pytest.fail(f"the recording ended before it was killed: {proc.stderr.read()}")
-        got = on_disk(partial)[0] if partial.is_dir() else 0
+        got = on_disk(partial)[:2] if partial.is_dir() else (0, 0)
         if got != seen:
             seen, landed = got, time.monotonic()
-            if got >= n:
+            if got[0] >= n and got[1] >= frames:
                 return landed
         time.sleep(0.02)
-    pytest.fail(f"{partial}: {seen} samples on disk after {DEADLINE_S:.0f} s, {n} awaited")
+    pytest.fail(f"{partial}: {seen} samples and frames on disk after {DEADLINE_S:.0f} s, "
+                f"{n} and {frames} awaited")
 
 
 def kill_and_recover(proc, partial, landed, out, capsys):
@@ -420,3 +423,29 @@ def test_recover_stops_at_a_damaged_or_missing_chunk(tmp_path, monkeypatch):
     with np.load(chunks[2].with_name(chunks[1].name)) as z:
         keep = int(z["sample0"]) + len(z["emg"])
     assert read_recording(tmp_path / "b" / "recording.fif").n_times == keep
+
+
+def test_a_slow_disk_holds_up_neither_the_emg_nor_the_session(tmp_path, monkeypatch, caplog):
+    """Every chunk write stalls 2.2 s (a disk that hangs): the EMG keeps arriving as fast as
+    ever, every sample is in the session, and the log says the disk is slow."""
+    import export.labels.stream as stream
+
+    real = stream.write_durable
+
+    def stalled(path, write):
+        time.sleep(2.2)
+        real(path, write)
+
+    monkeypatch.setattr(stream, "write_durable", stalled)
+    monkeypatch.setattr(SessionStream, "remove", lambda self: None)
+    out = tmp_path / "s"
+    result = record(out, minutes=3 / 60, source="synthetic", labels=flat_labels(60),
+                    progress=quiet, install_signals=False, stream_every_s=0.5)
+    assert result.status == "complete"
+    rec = read_recording(out / "recording.fif")
+    assert rec.n_times / rec.fs == pytest.approx(3.0, abs=0.3)
+    gaps = np.diff(np.load(out / "emg_clock.npz")["arrival_t"])
+    assert gaps.max() < 1.0  # the loop never waited for a 2.2 s write
+    assert "the disk is slow" in caplog.text
+    # what reached the disk late is whole: the stream holds the session
+    assert on_disk(out / "partial")[0] == rec.n_times
