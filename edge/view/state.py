@@ -15,15 +15,32 @@ Snapshot fields (the page and ``/state.json`` read them; ``docs/view.md`` lists 
 ``artifact_windows``, ``stalls``, ``reconnects``, ``sink_errors``, ``system`` (``temp_c``,
 ``freq_mhz``, ``throttled`` bits, ``throttling`` now, ``throttle_text``), ``cpu_percent``,
 ``stream`` (``streaming``, ``warming up``, ``stalled``, ``reconnecting``, ``no data``,
-``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``rate_hz``, ``uptime_s``.
+``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``rate_hz``, ``uptime_s``, ``hand`` (what
+the hand says about itself, :func:`hand_fields`: ``protocol``, ``answering``, ``state``,
+``present_deg``, ``unanswered``, ``answer_timeouts``, ``last_answer_age_s``, ``connected``;
+null for a hand that tells nothing) and, when the hand reports its present pose in the
+bundle's joint order, ``hands.present`` (one angle per joint, null for a joint it does not
+report), drawn over the commanded hand.
+
+The hand's report comes from ``daemon.sink.hand_state()`` (the hand's own snapshot, taken
+under its lock and copied: called in the view's threads, it never waits for the loop); a sink
+without the method, one that returns ``{}``, or one that fails gives ``hand: null``.
 """
 
 import collections
+import logging
+import math
 import time
 
 import numpy as np
 
 from edge.monitor import describe_throttled
+
+log = logging.getLogger(__name__)
+
+#: The fields of a hand's report the view shows (``hand_state()``, docs/protocol.md).
+HAND_FIELDS = ("protocol", "answering", "state", "present_deg", "unanswered",
+               "answer_timeouts", "last_answer_age_s", "connected")
 
 #: Throttling "now" bits of ``vcgencmd get_throttled`` (under-voltage, capped, throttled, soft
 #: temperature limit); the bits from 16 on say "since boot".
@@ -45,6 +62,49 @@ def system_fields(system):
             "throttled": bits,
             "throttling": None if bits is None else bool(bits & THROTTLE_NOW_MASK),
             "throttle_text": describe_throttled(bits)}
+
+
+def hand_fields(sink, n_joints=None):
+    """What the hand says about itself (``sink.hand_state()``), for the snapshot; or None.
+
+    Parameters
+    ----------
+    sink : object
+        The daemon's hand (an :class:`edge.sinks.ResilientSink`, which forwards the inner
+        sink's ``hand_state()`` or gives ``{}``), or any object with or without the method.
+    n_joints : int, optional
+        The bundle's joint count: a ``present_deg`` of another length is left out.
+
+    Returns
+    -------
+    dict or None
+        The :data:`HAND_FIELDS` (missing ones None); None when the hand tells nothing.
+    """
+    get = getattr(sink, "hand_state", None)
+    if get is None:
+        return None
+    try:
+        state = get()
+    except Exception as exc:  # noqa: BLE001 - a hand's report never breaks the view
+        log.debug("view: hand_state failed: %s", exc)
+        return None
+    if not state:
+        return None
+    out = {k: state.get(k) for k in HAND_FIELDS}
+    present, age = out["present_deg"], out["last_answer_age_s"]
+    try:
+        present = None if present is None else [
+            None if a is None or not math.isfinite(float(a)) else float(a) for a in present]
+    except (TypeError, ValueError):
+        present = None
+    if present is not None and n_joints is not None and len(present) != n_joints:
+        present = None
+    out["present_deg"] = present
+    try:
+        out["last_answer_age_s"] = None if age is None else float(age)
+    except (TypeError, ValueError):
+        out["last_answer_age_s"] = None
+    return out
 
 
 class RateMeter:
@@ -95,10 +155,16 @@ class DaemonState:
         now = self.clock()
         angles = p.last_angles
         stream = self.stream_state(now)
+        joints = list(d.bundle.joints.names)
+        hand = hand_fields(getattr(d, "sink", None), len(joints))
+        hands = {"model": None if angles is None else [float(a) for a in angles]}
+        if hand is not None and hand["present_deg"] is not None:
+            hands["present"] = hand["present_deg"]
         return {
             "mode": "run",
-            "joints": list(d.bundle.joints.names),
-            "hands": {"model": None if angles is None else [float(a) for a in angles]},
+            "joints": joints,
+            "hands": hands,
+            "hand": hand,
             "predictions": int(m.predictions),
             "pred_per_s": self._rate.rate(time.monotonic(), int(m.predictions)),
             "latency": {"features": latency(m.features_ms), "inference": latency(m.inference_ms),

@@ -352,6 +352,76 @@ def test_stream_state_and_safe_pose_before_data(loaded):
     assert DaemonState(d)()["stream"] == "reconnecting"
 
 
+class AnsweringHand:
+    """A hand stand-in that answers (protocol v2 style): the sink methods and hand_state()."""
+
+    name = "answering-hand"
+
+    def __init__(self, state):
+        self.state = state
+        self.calls = 0
+
+    def open(self):
+        pass
+
+    def write(self, t, angles):
+        pass
+
+    def safe_pose(self):
+        pass
+
+    def close(self):
+        pass
+
+    def hand_state(self):
+        self.calls += 1
+        if isinstance(self.state, Exception):
+            raise self.state
+        return dict(self.state)
+
+
+def test_the_hands_own_report_is_in_the_snapshot(loaded):
+    from edge.sinks import ResilientSink
+    from edge.view.server import _clean
+    from edge.view.state import DaemonState
+
+    cfg = load_config(None, {"rate_hz": 10})
+    bundle, model = loaded
+    d = Daemon(cfg, bundle, model, source=SyntheticSource(seed=9))
+    present = [170.0 - 3 * k for k in range(15)]
+    present[12:] = [None, None, None]  # a hand that moves no pinky reports none
+    report = {"protocol": 2, "answering": True, "state": "tracking", "present_deg": present,
+              "unanswered": 1, "answer_timeouts": 3, "last_answer_age_s": 0.02,
+              "connected": True, "stale_refused": 0}
+    hand = AnsweringHand(report)
+    d.sink = ResilientSink(hand)  # the daemon's own wrapper, which forwards hand_state()
+    state = DaemonState(d)
+    s = state()
+    assert hand.calls == 1
+    assert s["hand"] == {k: report[k] for k in ("protocol", "answering", "state", "present_deg",
+                                                 "unanswered", "answer_timeouts",
+                                                 "last_answer_age_s", "connected")}
+    assert s["hands"]["present"] == present and s["hands"]["model"] is None
+    assert json.loads(json.dumps(_clean(s), allow_nan=False))["hands"]["present"][12] is None
+    # not answering: said so; a NaN angle becomes null
+    hand.state = dict(report, answering=False, state="failsafe",
+                      present_deg=[float("nan")] + present[1:])
+    s = state()
+    assert s["hand"]["answering"] is False and s["hand"]["state"] == "failsafe"
+    assert s["hands"]["present"][0] is None
+    # a present pose of another length than the bundle's joints is not drawn
+    hand.state = dict(report, protocol="dynamixel", present_deg=[90.0] * 16)
+    s = state()
+    assert s["hand"]["protocol"] == "dynamixel" and s["hand"]["present_deg"] is None
+    assert "present" not in s["hands"]
+    # a hand that tells nothing, fails to tell, or has no such method: hand null, no present
+    for sink in (ResilientSink(AnsweringHand({})), ResilientSink(AnsweringHand(OSError("x"))),
+                 AnsweringHand(RuntimeError("y")), object()):
+        d.sink = sink
+        s = state()
+        assert s["hand"] is None and set(s["hands"]) == {"model"}, sink
+
+
 def test_a_stalled_viewer_costs_the_loop_no_predictions(loaded):
     """Predictions over a fixed run: with a client that never reads (and one reading at the
     same time), the same count as without a viewer, within a small margin."""

@@ -8,6 +8,7 @@ has no websocket client).
 """
 
 import base64
+import contextlib
 import json
 import os
 import shutil
@@ -139,29 +140,47 @@ def png_size(data):
     return struct.unpack(">II", data[16:24])
 
 
-def view_in_browser(bundle, tmp, screenshot, seconds=3.0, width=1280, height=1000):
-    """Run the daemon with --view and Chromium on its page; two reads and a screenshot."""
-    port, dport = free_port(), free_port()
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--bundle", str(bundle),
-                               "--source", "synthetic", "--view", f"127.0.0.1:{port}",
-                               "--duration", "60"], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, env=env)
-    browser = None
+@contextlib.contextmanager
+def chromium(url, tmp, width=1280, height=1000):
+    """Headless Chromium on ``url``: a :class:`DevTools` client of its page."""
+    dport = free_port()
+    browser = subprocess.Popen([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
+                                "--no-first-run", f"--user-data-dir={tmp / 'profile'}",
+                                f"--remote-debugging-port={dport}",
+                                f"--window-size={width},{height}", url],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        url = f"http://127.0.0.1:{port}/"
-        wait_for(lambda: get_json(url + "state.json")["predictions"] > 0, 30,
-                 "the daemon's first prediction")
-        browser = subprocess.Popen([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
-                                    "--no-first-run", f"--user-data-dir={tmp / 'profile'}",
-                                    f"--remote-debugging-port={dport}",
-                                    f"--window-size={width},{height}", url],
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         pages = wait_for(lambda: [p for p in get_json(f"http://127.0.0.1:{dport}/json/list")
                                   if p.get("type") == "page" and p["url"].startswith(url)],
                          30, "Chromium's page")
         dt = DevTools(pages[0]["webSocketDebuggerUrl"])
         try:
+            yield dt
+        finally:
+            dt.close()
+    finally:
+        browser.terminate()
+        try:
+            browser.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            browser.kill()
+            browser.wait()
+        shutil.rmtree(tmp / "profile", ignore_errors=True)
+
+
+def view_in_browser(bundle, tmp, screenshot, seconds=3.0, width=1280, height=1000):
+    """Run the daemon with --view and Chromium on its page; two reads and a screenshot."""
+    port = free_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--bundle", str(bundle),
+                               "--source", "synthetic", "--view", f"127.0.0.1:{port}",
+                               "--duration", "60"], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, env=env)
+    try:
+        url = f"http://127.0.0.1:{port}/"
+        wait_for(lambda: get_json(url + "state.json")["predictions"] > 0, 30,
+                 "the daemon's first prediction")
+        with chromium(url, tmp, width, height) as dt:
             def page_with_data():
                 text = dt.evaluate(READ_PAGE)
                 state = json.loads(text) if text else None
@@ -173,20 +192,15 @@ def view_in_browser(bundle, tmp, screenshot, seconds=3.0, width=1280, height=100
             dt.call("Emulation.setDeviceMetricsOverride", width=width, height=height,
                     deviceScaleFactor=1, mobile=False)
             shot = base64.b64decode(dt.call("Page.captureScreenshot", format="png")["data"])
-        finally:
-            dt.close()
         Path(screenshot).write_bytes(shot)
         return first, second, shot
     finally:
-        for p in (browser, daemon):
-            if p is not None:
-                p.terminate()
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
-        shutil.rmtree(tmp / "profile", ignore_errors=True)
+        daemon.terminate()
+        try:
+            daemon.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            daemon.kill()
+            daemon.wait()
 
 
 def test_page_draws_and_updates_in_chromium(tiny_bundle, tmp_path):
@@ -203,3 +217,52 @@ def test_page_draws_and_updates_in_chromium(tiny_bundle, tmp_path):
     assert second["angles"] != first["angles"]
     w, h = png_size(shot)
     assert (w, h) == (1280, 1000) and len(shot) > 20_000  # a drawn page, not a blank one
+
+
+READ_HAND = """JSON.stringify({
+  messages: +document.body.dataset.messages,
+  present: document.getElementById('hand-model').dataset.presentAngles,
+  fingers: document.querySelectorAll('#hand-model polyline.present').length,
+  bones: document.querySelectorAll('#hand-model polyline.bone').length,
+  legend: !document.getElementById('present-legend').hidden,
+  status: document.getElementById('hand-status').textContent,
+  shown: !document.getElementById('hand-status').hidden,
+  answering: document.getElementById('hand-status').dataset.answering,
+})"""
+
+
+def test_page_draws_the_hands_own_report(tmp_path):
+    """The hand's report (answering, state, the present pose over the commanded one), from a
+    view of a snapshot the test sets, and its change from answering to not answering."""
+    from edge.view.server import ViewServer
+
+    joints = [f"J{k}" for k in range(15)]
+    present = [150.0 - 2 * k for k in range(12)] + [None, None, None]  # no pinky reported
+    hand = {"protocol": 2, "answering": True, "state": "tracking", "present_deg": present,
+            "unanswered": 1, "answer_timeouts": 0, "last_answer_age_s": 0.02, "connected": True}
+    snap = {"mode": "run", "joints": joints, "predictions": 1, "stream": "streaming",
+            "safe_pose": False, "stale": False, "hand": hand,
+            "hands": {"model": [160.0] * 15, "present": present}}
+    v = ViewServer(("127.0.0.1", 0), lambda: json.loads(json.dumps(snap))).start()
+    try:
+        with chromium(v.url, tmp_path) as dt:
+            def read(check):
+                text = dt.evaluate(READ_HAND)
+                got = json.loads(text) if text else None
+                return got if got and got["messages"] >= 1 and check(got) else None
+
+            first = wait_for(lambda: read(lambda g: g["answering"] == "true"), 20,
+                             "the hand's report drawn")
+            hand.update(answering=False, state="failsafe", answer_timeouts=4)
+            second = wait_for(lambda: read(lambda g: g["answering"] == "false"), 20,
+                              "the hand's report updated")
+    finally:
+        v.close()
+    # four fingers of present pose over the five commanded ones, their angles as sent
+    assert first["bones"] == 5 and first["fingers"] == 4 and first["legend"] and first["shown"]
+    assert first["present"].split(",")[:2] == ["150.0", "148.0"]
+    assert first["present"].split(",")[12:] == ["", "", ""]
+    assert first["status"].startswith("hand (protocol 2): answering, state tracking")
+    assert "1 unanswered, 0 timeouts" in first["status"]
+    assert "NOT ANSWERING" in second["status"] and "state failsafe" in second["status"]
+    assert "4 timeouts" in second["status"]

@@ -57,11 +57,12 @@ function flexColour(interior) {
   return `hsl(${140 - 140 * f}, 70%, 55%)`;
 }
 
-function drawHand(svg, angles) {
+function drawHand(svg, angles, present) {
   svg.textContent = "";
   if (!angles) {
     make("text", { x: -60, y: -60, fill: "#8a94a3" }, svg).textContent = "no angles yet";
     svg.setAttribute("data-angles", "");
+    svg.setAttribute("data-present-angles", "");
     return;
   }
   make("path", { class: "palm", d: "M-40,-76 L40,-68 L44,14 Q0,34 -44,14 Z" }, svg);
@@ -75,6 +76,54 @@ function drawHand(svg, angles) {
     });
   });
   svg.setAttribute("data-angles", angles.map((a) => a.toFixed(1)).join(","));
+  drawPresent(svg, present);
+}
+
+// The pose the hand reports (hands.present), drawn over the commanded one in another colour;
+// a finger with a joint the hand does not report (null) is left out.
+function drawPresent(svg, present) {
+  if (!present) {
+    svg.setAttribute("data-present-angles", "");
+    return;
+  }
+  let fingers = 0;
+  FINGERS.forEach((finger, k) => {
+    const interior = present.slice(3 * k, 3 * k + 3);
+    if (interior.length < 3 || interior.some((a) => a === null)) return;
+    const pts = fingerPoints(finger, interior);
+    make("polyline", { class: "present", "data-finger": finger.name,
+      points: pts.map((p) => p.join(",")).join(" ") }, svg);
+    fingers += 1;
+  });
+  svg.setAttribute("data-present-fingers", fingers);
+  svg.setAttribute("data-present-angles",
+    present.map((a) => (a === null ? "" : a.toFixed(1))).join(","));
+}
+
+// What the hand says about itself (the snapshot's "hand"); null: it tells nothing.
+function drawHandStatus(s) {
+  const line = el("hand-status");
+  line.hidden = !("hand" in s);
+  const h = s.hand;
+  el("present-legend").hidden = !(s.hands && s.hands.present);
+  if (!h) {
+    line.textContent = "hand: reports nothing about itself (no hand, or protocol 1)";
+    line.setAttribute("data-answering", "");
+    line.setAttribute("data-state", "");
+    return;
+  }
+  const proto = h.protocol === "dynamixel" ? "Dynamixel" : `protocol ${h.protocol ?? "?"}`;
+  const parts = [h.answering === true ? "answering" : h.answering === false ? "NOT ANSWERING"
+    : "answers unknown"];
+  if (h.connected === false) parts.push("disconnected");
+  if (h.state) parts.push(`state ${h.state}`);
+  if (h.last_answer_age_s !== null && h.last_answer_age_s !== undefined) {
+    parts.push(`last answer ${fmt(h.last_answer_age_s, 2)} s ago`);
+  }
+  parts.push(`${h.unanswered ?? 0} unanswered, ${h.answer_timeouts ?? 0} timeouts`);
+  line.textContent = `hand (${proto}): ${parts.join(", ")}`;
+  line.setAttribute("data-answering", String(h.answering));
+  line.setAttribute("data-state", h.state ?? "");
 }
 
 function setupJoints(names) {
@@ -149,8 +198,11 @@ function update(s) {
   for (const name of ["camera", "model"]) {
     const fig = document.querySelector(`figure[data-hand="${name}"]`);
     fig.hidden = !(name in hands);
-    if (name in hands) drawHand(el(`hand-${name}`), hands[name]);
+    if (name in hands) {
+      drawHand(el(`hand-${name}`), hands[name], name === "model" ? hands.present : null);
+    }
   }
+  drawHandStatus(s);
   const main = hands.model || hands.camera;
   if (main) {
     history.push({ angles: main });
@@ -198,11 +250,17 @@ function update(s) {
       : "streaming: the hand follows the model";
 }
 
+// EventSource reconnects by itself when a stream ends (the server ends one that has been open
+// a while when all stream slots are taken); a refused stream (503) closes it for good, so the
+// page opens a new one a little later.
 function connect() {
   const es = new EventSource("/events");
   es.onopen = () => { el("link-state").textContent = "view: live"; };
   es.onmessage = (e) => update(JSON.parse(e.data));
-  es.onerror = () => { el("link-state").textContent = "view: reconnecting"; };
+  es.onerror = () => {
+    el("link-state").textContent = "view: reconnecting";
+    if (es.readyState === EventSource.CLOSED) setTimeout(connect, 2000);
+  };
 }
 
 connect();
