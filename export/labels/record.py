@@ -701,10 +701,9 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     info["source_dropped"] = int(getattr(src, "dropped", 0))
     info["targets"] = teleop.targets if teleop is not None else None
     partial = Path(out) / PARTIAL_DIR
-    then = (f"run 'trr-export recover {partial} --out DIR' to write the session "
-            "recorded so far")
-    summary = write_session(out, store, lstore, info, status, message, progress,
-                            disk_full_then=then)
+    then = (f"run 'trr-export recover {partial} --out DIR' to write the session from what "
+            "reached the disk")
+    summary = write_session(out, store, lstore, info, status, message, progress, then=then)
     stream.remove()  # the session's files hold everything it streamed
     return SessionResult(status, message, out, summary)
 
@@ -853,8 +852,7 @@ def _stream_failed(stream, store, lstore, seconds, start):
     exc = stream.error
     partial = stream.directory
     if not is_disk_full(exc):
-        return (f"cannot stream the session to {partial}: {exc.strerror or exc}; what was "
-                "written there can be recovered with 'trr-export recover'")
+        return f"cannot stream the session to {partial}: {exc.strerror or exc}"
     # what the whole session would still need: the rest of its stream and its final files
     left = max(0.0, seconds - (time.monotonic() - start))
     fs, ch = store.fs, store.n_channels
@@ -874,14 +872,14 @@ def _progress_line(elapsed, seconds, store, lstore):
 
 
 def write_session(out, store, lstore, info, status, message, progress, extra=None,
-                  disk_full_then="run the command again"):
+                  then="run the command again"):
     """Write a session's files into ``out`` from its stores (the end of :func:`record`, and
     :func:`export.labels.recover.recover`) -> the ``session.json`` document.
 
     ``info`` is :func:`session_info` with ``start_monotonic``, ``start_unix`` and, known at
     the end, ``source_dropped`` and ``targets``; ``extra`` is added to ``session.json``.  A
     failed write leaves nothing under the final names and raises :class:`UserError` (a full
-    disk: how much space is needed, and ``disk_full_then``).
+    disk: how much space is needed), which ends with what to do ``then``.
     """
     staging = Path(out) / f"{STAGING_PREFIX}{os.getpid()}"
     try:
@@ -891,12 +889,12 @@ def write_session(out, store, lstore, info, status, message, progress, extra=Non
         shutil.rmtree(staging, ignore_errors=True)
         if is_disk_full(exc):
             need = final_bytes(store.n, store.n_channels, lstore.n)
-            raise UserError(disk_full_message(out, need, disk_full_then)) from exc
-        raise UserError(f"cannot write the session to {out}: {exc.strerror or exc}; choose "
-                        "another --out") from exc
+            raise UserError(disk_full_message(out, need, then)) from exc
+        raise UserError(f"cannot write the session to {out}: {exc.strerror or exc}; make it "
+                        f"writable, then {then}") from exc
 
 
-def _write_session(out, partial, store, lstore, info, status, message, progress, extra):
+def _write_session(out, staging, store, lstore, info, status, message, progress, extra):
     from edge.recordings import Recording
 
     from .sync import MIN_SEGMENT_S, N_SEGMENTS, estimate_offset, sync_recording
@@ -906,7 +904,7 @@ def _write_session(out, partial, store, lstore, info, status, message, progress,
     start_mono, start_unix = info["start_monotonic"], info["start_unix"]
     doc = {"format": 1, "status": status, "exit_code": EXIT_CODES[status], "message": message,
            "devices": info["devices"]}
-    partial.mkdir(parents=True, exist_ok=True)
+    staging.mkdir(parents=True, exist_ok=True)
     written = []
     if store.n:
         emg, times, fit, spans, sdk_t, pkg = assemble_emg(store)
@@ -946,9 +944,9 @@ def _write_session(out, partial, store, lstore, info, status, message, progress,
         rec.annotations = sorted(ann)
         from edge.recordings import write_recording
 
-        write_recording(rec, partial / "recording.fif")
+        write_recording(rec, staging / "recording.fif")
         written.append("recording.fif")
-        _savez(partial / "emg_clock.npz", arrival_t=store.arrivals["t"] - t0,
+        _savez(staging / "emg_clock.npz", arrival_t=store.arrivals["t"] - t0,
                arrival_n=store.arrivals["n"], arrival_segment=store.arrivals["seg"],
                sdk_timestamp=sdk_t, package=pkg)
         written.append("emg_clock.npz")
@@ -991,18 +989,18 @@ def _write_session(out, partial, store, lstore, info, status, message, progress,
     if info.get("hand") is not None:
         doc["hand"] = {"targets": info.get("targets"), **info["hand"]}
     doc.update(extra or {})
-    _savez(partial / "landmarks.npz", t=rel_t, sample=sample_pos, landmarks=lm, angles=ang,
+    _savez(staging / "landmarks.npz", t=rel_t, sample=sample_pos, landmarks=lm, angles=ang,
            detected=detected)
     written.append("landmarks.npz")
-    (partial / "session.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (staging / "session.json").write_text(json.dumps(doc, indent=2) + "\n")
     written.append("session.json")
     for name in written:
-        with open(partial / name, "rb") as f:
+        with open(staging / name, "rb") as f:
             os.fsync(f.fileno())
     for name in written:  # session.json last: its presence means the session is complete
-        os.replace(partial / name, Path(out) / name)
+        os.replace(staging / name, Path(out) / name)
     fsync_dir(out)
-    shutil.rmtree(partial, ignore_errors=True)
+    shutil.rmtree(staging, ignore_errors=True)
     progress(_summary_line(doc, out))
     return doc
 

@@ -113,5 +113,4 @@ def recover(partial, out, force=False, progress=print):
                "reached the disk")
     return write_session(out_path, store, lstore, info, "interrupted", message, progress,
                          extra={"recovery": recovery},
-                         disk_full_then="run 'trr-export recover' again (or choose another "
-                         "--out)")
+                         then="run 'trr-export recover' again (or choose another --out)")
