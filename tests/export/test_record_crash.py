@@ -350,14 +350,18 @@ def test_force_replaces_an_old_stream_and_without_force_it_is_kept(tmp_path):
 
 @needs_model
 def test_a_session_with_no_emg_is_not_complete_on_the_command_line(tmp_path, capsys):
-    # a session over before its first EMG chunk (60 ns): it ends, with nothing recorded
+    # over an old session, a session over before its first EMG chunk (60 ns): it ends with
+    # nothing recorded, says so, and nothing of the old session is left beside it
     out = tmp_path / "s"
+    record(out, minutes=1 / 60, source="synthetic", labels=flat_labels(60), progress=quiet,
+           install_signals=False)
     line = user_error(main, capsys, ["record", "--out", str(out), "--minutes", "1e-9",
-                                     "--source", "synthetic", "--camera", str(GIF)],
+                                     "--source", "synthetic", "--camera", str(GIF), "--force"],
                       "no EMG arrived from synthetic")
     assert "ended early" in line
     doc = json.loads((out / "session.json").read_text())
     assert doc["status"] == "fault" and doc["emg"]["samples"] == 0
+    assert not (out / "recording.fif").exists()
 
 
 # --------------------------------------------------------------------------- recover errors
