@@ -26,9 +26,9 @@ written.
   so far ``targets`` (hand targets sent) and ``source_dropped`` (the source's own), and the
   session's start ``start_monotonic``, ``start_unix`` (the same in every chunk).
 
-:func:`read_partial` reads it back into stores (``trr-export recover``,
-:mod:`export.labels.recover`).  A write that fails (a full disk) sets :attr:`SessionStream.error`
-and stops the thread; the chunks already written stay readable.
+:func:`read_chunks` reads the chunks back, consecutive and whole (``trr-export recover``,
+:func:`export.labels.recover.read_partial`).  A write that fails (a full disk) sets
+:attr:`SessionStream.error` and stops the thread; the chunks already written stay readable.
 """
 
 import errno
