@@ -23,6 +23,9 @@ PTY_RECEIVE_BUFFER = 4096
 FRAME_BYTES = len(P.encode_frame(P.MSG_JOINT_TARGETS, 0, np.zeros(15, dtype=np.int16)))
 
 
+AFTER = 20_000  # index of the first targets written after the hand resumed (< int16 range)
+
+
 def value_of(i):
     """Write ``i`` carries the angle 100 + i/100 deg on every joint: its index is readable."""
     return np.full(15, 100.0 + i / 100.0)
@@ -63,16 +66,24 @@ def test_a_hand_that_stops_reading_gets_no_queue_of_old_targets(pty_hand_cls, mo
         sink.open()
         stream_targets(sink, 0.3)
         hand.pause()
-        times = stream_targets(sink, 3.0, period=0.001, start=1000)
+        # at least 3 s, and until the writes timed out twice (the pty filled twice): a busy
+        # machine streams slower and needs longer
+        t_pause, times, start = time.monotonic(), {}, 1000
+        while start < AFTER - 500 and (time.monotonic() - t_pause < 3.0 or (
+                sink.stats["write_errors"] < (2 if discard else 1)
+                and time.monotonic() - t_pause < 60.0)):
+            chunk = stream_targets(sink, 0.25, period=0.001, start=start)
+            times.update(chunk)
+            start = max(chunk, default=start) + 1
         hand.start_reading()
         t_resume = time.monotonic()
-        times.update(stream_targets(sink, 0.6, start=10000))
+        times.update(stream_targets(sink, 0.6, start=AFTER))
         stats = sink.stats
     finally:
         sink.close()
     read = [m for m, t in zip(hand.snapshot(), hand.arrivals, strict=True)
             if t >= t_resume and m.msg_type == P.MSG_JOINT_TARGETS]
-    old = [m for m in read if 1000 <= index_of(m) < 10000
+    old = [m for m in read if 1000 <= index_of(m) < AFTER
            and t_resume - times[index_of(m)] > 1.2]
     assert stats["write_errors"] >= 1
     if not discard:
@@ -81,7 +92,7 @@ def test_a_hand_that_stops_reading_gets_no_queue_of_old_targets(pty_hand_cls, mo
     assert stats["write_errors"] >= 2 and stats["discards"] >= 4
     assert len(old) * FRAME_BYTES <= PTY_RECEIVE_BUFFER + FRAME_BYTES, (
         f"{len(old)} target frames older than 1.2 s reached the hand after it resumed")
-    assert index_of(read[-1]) >= 10000  # and the hand follows the newest targets again
+    assert index_of(read[-1]) >= AFTER  # and the hand follows the newest targets again
     assert hand.reader.bad_frames <= stats["discards"]  # at most the frames a discard cut
 
 
