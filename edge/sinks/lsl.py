@@ -14,6 +14,13 @@ only, and a pause in it is how a receiver sees that the hand went safe.
 
 Built without the network (``check``); the outlet is created by ``open()``. mne-lsl is
 imported on ``open()`` only.
+
+Exposure: liblsl binds the outlet's data port (TCP) and time port (UDP), from ``[ports]
+BasePort`` (16572) up, to every address whatever its configuration, and answers discovery on
+UDP ``MulticastPort`` (16571, on ``[multicast] ListenAddress``, every address by default), for
+IPv4 and IPv6. ``open()`` logs one warning naming the sockets the outlet opened beyond
+loopback (:class:`edge.view.exposure.Opened`) and how to restrict them
+(:func:`exposure_message`; ``docs/deploy-pi.md``, "Network ports").
 """
 
 import hashlib
@@ -42,6 +49,30 @@ def device_id():
         if text:
             return text
     return socket.gethostname()
+
+
+def exposure_message(stream_name, exposed, config_path=None):
+    """The start-up warning for an outlet whose sockets ``exposed`` reach beyond loopback.
+
+    Parameters
+    ----------
+    stream_name : str
+    exposed : list of str or None
+        The sockets (``"TCP 0.0.0.0:16572"``), None when they could not be listed.
+    config_path : str, optional
+        The liblsl configuration file in force (None: liblsl's defaults).
+    """
+    where = (", ".join(exposed) if exposed is not None else
+             "liblsl's ports (by default TCP and UDP from 16572 up, UDP 16571 for discovery)")
+    config = f"liblsl configuration: {config_path}" if config_path else \
+        "liblsl configuration: its defaults (no lsl_api.cfg)"
+    return (f"LSL outlet {stream_name!r} listens beyond this machine on {where}: anyone who can "
+            "reach this device can find the stream and read the angles. liblsl binds its data "
+            "and time ports to every address whatever its configuration: restrict them with "
+            "IPAddressAllow= in the service unit (or a firewall); restrict discovery in "
+            "lsl_api.cfg (LSLAPICFG) with [multicast] ResolveScope = machine and ListenAddress "
+            f"= 127.0.0.1, and drop the IPv6 sockets with [ports] IPv6 = disable ({config}; "
+            "docs/deploy-pi.md, 'Network ports')")
 
 
 def source_id(name, device=None):
@@ -73,6 +104,8 @@ class LslOutlet:
         self.clock = clock
         self.source_id = source_id(stream_name)
         self.pushed = 0
+        self.exposed = None  # the sockets the outlet opened beyond loopback (see open())
+        self._exposure_named = False
         self._outlet = None
         self._local_clock = None
 
@@ -112,9 +145,17 @@ class LslOutlet:
             self.clock.calibrate(lsl.local_clock)
         else:
             log.warning("%s: no sample clock; samples are stamped when pushed", self.name)
+        from edge.view.exposure import Opened, lsl_config_path
+
+        watch = Opened()
         self._outlet = lsl.StreamOutlet(info, chunk_size=1, max_buffered=60)
+        exposed = watch.exposed()
         log.info("LSL outlet %r (%d joints at %g Hz, source id %s)", self.stream_name,
                  len(self.joint_names), self.rate_hz, self.source_id)
+        self.exposed = exposed
+        if not self._exposure_named and (exposed is None or exposed):  # once, not per reopen
+            self._exposure_named = True
+            log.warning("%s", exposure_message(self.stream_name, exposed, lsl_config_path()))
 
     def write(self, t, angles):
         stamp = self.clock.stamp(t) if self.clock is not None else None

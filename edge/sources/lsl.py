@@ -18,6 +18,13 @@ Contract:
   The first chunk of a new inlet, and a jump in the stamps of more than :data:`GAP_S`, is a
   gap (:meth:`take_gap`; the samples lost between are counted in ``dropped``), so the
   pipeline restarts rather than joining two signals.
+- Exposure: the inlet opens no listening port of its own (discovery answers come to a
+  temporary UDP port, the samples over a TCP connection it opens), but it takes the first
+  stream of that name that answers, from any host liblsl asks: with ``[multicast]
+  ResolveScope`` other than ``machine`` that is every host on the network. The first
+  :meth:`LslSource.start` logs one warning saying so (:func:`exposure_message`), with any
+  socket the start left open beyond loopback, unless the configuration in force
+  (:func:`edge.view.exposure.lsl_config`) already says ``ResolveScope = machine``.
 """
 
 import importlib.util
@@ -89,6 +96,19 @@ def unit_factor(units):
     return factors.pop() if factors else 1.0
 
 
+def exposure_message(stream_name, scope, config_path, sender, exposed):
+    """The start-up warning of an inlet whose discovery reaches beyond this machine."""
+    listens = f"; it listens on {', '.join(exposed)}" if exposed else ""
+    config = config_path or "its defaults (no lsl_api.cfg)"
+    return (f"LSL inlet {stream_name!r}: liblsl looks the stream up on the network "
+            f"(ResolveScope = {scope}: multicast and broadcast) and takes the first stream of "
+            f"that name that answers, from any host (this one is from {sender}){listens}: "
+            "anyone on the network can send the EMG that drives the hand. To take it from this "
+            "machine only, set [multicast] ResolveScope = machine in lsl_api.cfg (LSLAPICFG), "
+            "and [lab] KnownPeers = {HOST} for a sender on another host (liblsl configuration: "
+            f"{config}; docs/deploy-pi.md, 'Network ports')")
+
+
 class LslSource(Source):
     """An EMG stream found by name on the network.
 
@@ -119,6 +139,7 @@ class LslSource(Source):
         self.first_stamp = None  # the stamp of the first sample this source delivered
         self._new_inlet = False
         self._check = None
+        self._exposure_named = False
 
     def expect(self, fs, n_channels, check=None):
         """What the bundle expects; ``check(fs, n_channels)`` raises with the bundle's words."""
@@ -142,7 +163,10 @@ class LslSource(Source):
                               "as numbers (float32)")
 
     def start(self):
+        from edge.view.exposure import Opened, lsl_config
+
         lsl = import_lsl()
+        watch = Opened()
         try:
             found = lsl.resolve_streams(timeout=self.resolve_s, name=self.stream_name)
         except Exception as exc:  # noqa: BLE001 - liblsl errors are a source failure
@@ -180,6 +204,14 @@ class LslSource(Source):
         self._new_inlet = True
         log.info("LSL stream %r from %s: %d channels at %g Hz", self.stream_name,
                  sinfo.hostname, sinfo.n_channels, sinfo.sfreq)
+        if not self._exposure_named:  # once, not on every reconnect
+            self._exposure_named = True
+            path, cfg = lsl_config()
+            scope = cfg.get("multicast.ResolveScope", "site")
+            exposed = watch.exposed()
+            if scope != "machine" or exposed:
+                log.warning("%s", exposure_message(self.stream_name, scope, path,
+                                                   sinfo.hostname, exposed))
 
     def stop(self):
         inlet, self._inlet = self._inlet, None

@@ -19,6 +19,12 @@ until the missing samples can have arrived (they cannot arrive before their time
 polls every ``poll_ms`` as before (the first read, with nothing known yet, asks the SDK
 how many samples it holds). The latency stays within one poll period; at 10 Hz a window
 costs two or three polls instead of twenty, and a poll is one read of the SDK's buffer.
+
+Exposure: while the armband streams, the SDK listens on UDP port 4210 on every address,
+whatever ``ip_address`` says, and takes the packets anyone sends there. The first start of
+the Wi-Fi board logs one warning naming the sockets it opened beyond loopback
+(:class:`edge.view.exposure.Opened`) and how to restrict them (``IPAddressAllow=`` in the
+service unit; ``docs/deploy-pi.md``, "Network ports"). The playback board opens none.
 """
 
 import logging
@@ -102,6 +108,8 @@ class MindroveSource(Source):
         self._board = None
         self._last_package = None
         self._t_drained = None  # monotonic time of the last read (it drains the buffer)
+        self.exposed = None  # the sockets the board opened beyond loopback (see start())
+        self._exposure_named = False
 
     def start(self):
         ids, shim, params_cls = _sdk()
@@ -118,7 +126,10 @@ class MindroveSource(Source):
             if self.ip_port:
                 params.ip_port = int(self.ip_port)
             params.timeout = int(self.timeout_s)
+        from edge.view.exposure import Opened
+
         board = shim(board_id, params)
+        watch = Opened()
         try:
             board.prepare_session()
             board.start_stream(self.buffer_samples)
@@ -134,6 +145,27 @@ class MindroveSource(Source):
         self.finished = False
         log.info("%s board streaming (%g Hz, %d EMG channels)", self.name, self.fs,
                  self.n_channels)
+        self._name_exposure(watch.exposed())
+
+    def _name_exposure(self, exposed):
+        """One warning (the first start only) for what the SDK listens on beyond loopback."""
+        self.exposed = exposed
+        if self._exposure_named:
+            return
+        if exposed is None:  # not listed here: what the SDK is known to do with the armband
+            if self.playback_file is not None:
+                return
+            exposed = ["UDP 0.0.0.0:4210 (the SDK's port)"]
+        if not exposed:
+            return
+        self._exposure_named = True
+        asked = f" (ip_address {self.ip_address})" if self.ip_address else ""
+        log.warning("%s: the MindRove SDK listens on %s, every network address, for the "
+                    "armband's packets whatever ip_address says%s: anyone on the network can "
+                    "send it samples. Restrict it to the armband's network with "
+                    "IPAddressAllow= in the service unit, e.g. the armband's subnet only "
+                    "(docs/deploy-pi.md, 'Network ports')", self.name, ", ".join(exposed),
+                    asked)
 
     def stop(self):
         board, self._board = self._board, None
