@@ -292,6 +292,7 @@ class _Server(ThreadingHTTPServer):
             try:
                 request.setblocking(False)
                 request.send(_REFUSED)
+                request.recv(65536)  # what has arrived: closing on unread data would reset
             except OSError:
                 pass
             self.shutdown_request(request)

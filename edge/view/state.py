@@ -22,8 +22,8 @@ null for a hand that tells nothing) and, when the hand reports its present pose 
 bundle's joint order, ``hands.present`` (one angle per joint, null for a joint it does not
 report), drawn over the commanded hand.
 
-The hand's report comes from ``daemon.sink.hand_state()`` (the hand's own snapshot, taken
-under its lock and copied: called in the view's threads, it never waits for the loop); a sink
+The hand's report comes from ``daemon.sink.hand_state()``, called in the view's threads (the
+hand copies a few fields under its own counter lock, held for those reads only); a sink
 without the method, one that returns ``{}``, or one that fails gives ``hand: null``.
 """
 

@@ -136,8 +136,10 @@ def test_connections_beyond_the_caps_are_refused_at_once(server):
         while v.open_connections < 4 and time.monotonic() < deadline:
             time.sleep(0.02)
         assert v.open_connections == 4
-        assert get(v.port, "/state.json", "127.0.0.2")[0].split()[1] == "503"  # per address
-        assert get(v.port, "/state.json", "127.0.0.4")[0].split()[1] == "503"  # in all
+        # answered 503 at once (or reset, when the request arrives as the refusal closes)
+        for source in ("127.0.0.2", "127.0.0.4"):  # over its address's cap; over the total
+            code = get(v.port, "/state.json", source)[0]
+            assert code.startswith("HTTP/1.0 503") or code == "ConnectionResetError", code
     finally:
         for t in trickle:
             t.close()
