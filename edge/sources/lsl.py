@@ -166,7 +166,7 @@ class LslSource(Source):
         from edge.view.exposure import Opened, lsl_config
 
         lsl = import_lsl()
-        watch = Opened()
+        watch = None if self._exposure_named else Opened()  # the first start is named
         try:
             found = lsl.resolve_streams(timeout=self.resolve_s, name=self.stream_name)
         except Exception as exc:  # noqa: BLE001 - liblsl errors are a source failure
@@ -204,7 +204,7 @@ class LslSource(Source):
         self._new_inlet = True
         log.info("LSL stream %r from %s: %d channels at %g Hz", self.stream_name,
                  sinfo.hostname, sinfo.n_channels, sinfo.sfreq)
-        if not self._exposure_named:  # once, not on every reconnect
+        if watch is not None:  # once, not on every reconnect
             self._exposure_named = True
             path, cfg = lsl_config()
             scope = cfg.get("multicast.ResolveScope", "site")

@@ -129,7 +129,7 @@ class MindroveSource(Source):
         from edge.view.exposure import Opened
 
         board = shim(board_id, params)
-        watch = Opened()
+        watch = None if self._exposure_named else Opened()  # the first start is named
         try:
             board.prepare_session()
             board.start_stream(self.buffer_samples)
@@ -145,7 +145,8 @@ class MindroveSource(Source):
         self.finished = False
         log.info("%s board streaming (%g Hz, %d EMG channels)", self.name, self.fs,
                  self.n_channels)
-        self._name_exposure(watch.exposed())
+        if watch is not None:
+            self._name_exposure(watch.exposed())
 
     def _name_exposure(self, exposed):
         """One warning (the first start only) for what the SDK listens on beyond loopback."""

@@ -3,7 +3,8 @@
 Contract: :class:`DaemonState` reads only fields the processing loop sets anyway
 (``Pipeline.last_angles``, ``n_predictions``, ``last_prediction_time``, the
 :class:`~edge.monitor.Monitor` counters and latency rings, ``Daemon.state``, ``Daemon.safe``);
-the loop does no work at all for the view, takes no lock and never waits for it. Values are
+the loop does no work at all for the view and takes no lock for it (the one lock the view
+takes is a hand's own counter lock, for the few reads of ``hand_state()``, below). Values are
 read without a lock, so a snapshot may mix counters of two neighbouring predictions, and the
 angles (the guard's output buffer) may be caught while the guard writes the next ones; the
 next snapshot, a view period later, is whole again. Nothing here is written back.

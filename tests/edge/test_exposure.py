@@ -61,7 +61,7 @@ def test_the_armband_board_names_udp_4210(caplog):
     assert len(said) == 1, said
     assert "UDP 0.0.0.0:4210" in said[0] and "every network address" in said[0]
     assert "ip_address 127.0.0.1" in said[0] and "IPAddressAllow=" in said[0]
-    assert "UDP 0.0.0.0:4210" in src.exposed or src.exposed == []  # the reconnect's own list
+    assert "UDP 0.0.0.0:4210" in src.exposed
 
 
 def test_the_playback_board_opens_nothing_and_says_nothing(tmp_path, caplog):
