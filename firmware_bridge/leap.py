@@ -2,7 +2,8 @@
 
 Startup (``open``), for motor ids 0-15:
 
-1. ping every id; a missing one is an error that names it;
+1. ping every id; a missing one is an error that names it (each exchange of the start-up is
+   tried up to three times when its status packet does not come);
 2. clear a bus-watchdog error left by an earlier session (98 = 0: while it is set every goal
    value is read-only), torque off, operating mode 5 (current-based position, address 11);
 3. position gains P (84) = 600, scaled by 0.75 on the finger side joints 0, 4, 8; I (82) = 0;
@@ -77,6 +78,7 @@ ADDR_GOAL_POSITION = 116
 ADDR_PRESENT_POSITION = 132
 MODE_CURRENT_BASED_POSITION = 5
 WATCHDOG_UNIT_MS = 20
+_TRIES = 3  # attempts of one start-up exchange whose status packet did not come
 
 _REGISTER_NAMES = {
     ADDR_OPERATING_MODE: "operating mode (11)",
@@ -426,18 +428,27 @@ class LeapHandSink(SlotSink):
                 f"LEAP motor {dxl_id}: {what} rejected: {self._packet.getRxPacketError(error)}"
             )
 
+    def _txrx(self, call: Any, *args: Any) -> Any:
+        """One request/status exchange, tried up to ``_TRIES`` times when the status packet
+        did not come (or came corrupt): every request used here (ping, register read or
+        write) is idempotent, and a status lost once must not abort the start-up."""
+        out = call(self._port, *args)
+        for _ in range(_TRIES - 1):
+            result = out[-2]
+            if result not in (self._sdk.COMM_RX_TIMEOUT, self._sdk.COMM_RX_CORRUPT):
+                break
+            self._port.clearPort()  # drop a late or partial status before asking again
+            out = call(self._port, *args)
+        return out
+
     def _write_reg(self, dxl_id: int, addr: int, size: int, value: int) -> None:
-        p, port = self._packet, self._port
-        if size == 1:
-            result, error = p.write1ByteTxRx(port, dxl_id, addr, value)
-        elif size == 2:
-            result, error = p.write2ByteTxRx(port, dxl_id, addr, value)
-        else:
-            result, error = p.write4ByteTxRx(port, dxl_id, addr, value)
+        p = self._packet
+        call = {1: p.write1ByteTxRx, 2: p.write2ByteTxRx}.get(size, p.write4ByteTxRx)
+        result, error = self._txrx(call, dxl_id, addr, value)
         self._check(dxl_id, f"write {value} to {_REGISTER_NAMES.get(addr, addr)}", result, error)
 
     def _read_reg(self, dxl_id: int, addr: int) -> int:
-        value, result, error = self._packet.read1ByteTxRx(self._port, dxl_id, addr)
+        value, result, error = self._txrx(self._packet.read1ByteTxRx, dxl_id, addr)
         self._check(dxl_id, f"read {_REGISTER_NAMES.get(addr, addr)}", result, error)
         return int(value)
 
@@ -446,7 +457,7 @@ class LeapHandSink(SlotSink):
         sdk = self._sdk
         missing = []
         for dxl_id in self.ids:
-            model, result, error = self._packet.ping(self._port, dxl_id)
+            model, result, error = self._txrx(self._packet.ping, dxl_id)
             if result != sdk.COMM_SUCCESS:
                 missing.append(dxl_id)
             elif model not in KNOWN_MODELS:

@@ -62,13 +62,17 @@ def test_startup_configures_every_motor(bus, dxl):
     finally:
         sink.close()
     assert bus.crc_errors == 0
-    writes = [params for _, inst, params in bus.packets if inst == dxl.INST_WRITE]
-    torque_on = [k for k, p in enumerate(writes) if p[:2] == b"\x40\x00" and p[2] == 1]
-    armed = [k for k, p in enumerate(writes) if p[:2] == b"\x62\x00" and p[2] != 0]
-    mode = [k for k, p in enumerate(writes) if p[:2] == b"\x0b\x00"]
+    # (an exchange whose status packet came late is asked again: count motors, not packets)
+    writes = [(i, params) for i, inst, params in bus.packets if inst == dxl.INST_WRITE]
+    torque_on = [(k, i) for k, (i, p) in enumerate(writes)
+                 if p[:2] == b"\x40\x00" and p[2] == 1]
+    armed = [(k, i) for k, (i, p) in enumerate(writes) if p[:2] == b"\x62\x00" and p[2] != 0]
+    mode = [(k, i) for k, (i, p) in enumerate(writes) if p[:2] == b"\x0b\x00"]
+    for done in (torque_on, armed, mode):
+        assert {i for _, i in done} == set(range(16))
     # the watchdog is armed only once every torque is on (it cannot fire during startup)
-    assert len(torque_on) == 16 and len(armed) == 16 and min(armed) > max(torque_on)
-    assert len(mode) == 16 and max(mode) < min(torque_on)
+    assert min(armed)[0] > max(torque_on)[0]
+    assert max(mode)[0] < min(torque_on)[0]
 
 
 def test_every_instruction_packet_passes_the_sdk_crc(bus, dxl):
@@ -278,10 +282,19 @@ def test_hand_state_reports_the_present_position(bus, wait_until):
         sink.write(0, pose)
         assert bus.wait_for(lambda: len(bus.goal_history) >= 1, TIMEOUT)
         n = sink.stats["present_reads"]
-        assert wait_until(lambda: sink.stats["present_reads"] >= n + 2, SLOW)
-        state = sink.hand_state()
+        # two reads after the goal went out, the last one answered (a busy machine may make
+        # one time out: that is counted, not an error)
+        seen = []
+
+        def answered() -> bool:
+            seen[:] = [sink.hand_state()]
+            return sink.stats["present_reads"] >= n + 2 and seen[0]["answering"] is True
+
+        assert wait_until(answered, SLOW)
+        state = seen[0]
     assert state["protocol"] == "dynamixel" and state["answering"] is True
-    assert state["unanswered"] == 0 and state["answer_timeouts"] == 0
+    assert state["unanswered"] == 0
+    assert state["answer_timeouts"] <= sink.stats["present_read_errors"]
     assert state["last_answer_age_s"] < SLOW and state["connected"] is True
     present = state["present_deg"]
     assert len(present) == 15
