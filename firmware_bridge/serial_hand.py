@@ -333,7 +333,10 @@ class SerialHandSink(SlotSink):
             ser.write(b"\x00")  # receiver drops any partial frame
         except (serial.SerialException, OSError) as exc:
             logger.debug("serial hand %s: flush byte failed: %s", self.port, exc)
-            self._close_port()
+            try:
+                ser.close()  # not yet self._ser
+            except (serial.SerialException, OSError):
+                pass
             self._bump("open_errors")
             return False
         try:
