@@ -53,10 +53,14 @@ def test_the_hand_follows_the_guarded_camera_angles(tmp_path, pty_hand_cls):
     got = np.array([m.joints_centideg for m in targets]) / 100.0
     assert len(got) >= 25
     # every target the hand decoded is a guarded camera pose, in order (newest wins: a
-    # superseded one may be skipped, none is reordered or invented)
-    idx = [int(np.argmin(np.abs(want - g).max(axis=1))) for g in got]
-    assert all(np.abs(want[i] - g).max() <= 0.006 for i, g in zip(idx, got, strict=True))
-    assert idx == sorted(idx)
+    # superseded one may be skipped, none is reordered or invented); matched in order, as
+    # both ramps from the safe pose (at the start and after the gap) pass the same poses
+    idx, k = [], 0
+    for g in got:
+        d = np.abs(want[k:] - g).max(axis=1)
+        k += int(np.argmin(d))
+        assert np.abs(want[k] - g).max() <= 0.006, (len(idx), g)
+        idx.append(k)
     assert got.max() <= 180.0 and got.min() >= 0.0
     # the jump at frame 15 reaches the hand rate-limited: 12 deg per 1/30 s at most
     assert np.abs(np.diff(want[10:20], axis=0)).max() <= 360.0 / FPS + 1e-6
