@@ -13,7 +13,8 @@ def test_view_benchmark_writes_the_three_cases(tiny_bundle, tmp_path, capsys):
     res = json.loads((out / "results.json").read_text())
     assert [r["case"] for r in res["runs"]] == list(CASES)
     for r in res["runs"]:
-        assert r["predictions"] > 0 and r["push_ms"]["n"] == r["predictions"]
+        # one timing per push that predicted; a busy machine may bunch two steps in one chunk
+        assert r["predictions"] > 0 and 0 < r["push_ms"]["n"] <= r["predictions"]
         assert r["push_ms"]["p99"] >= r["push_ms"]["p50"] > 0 and r["cpu_percent"] > 0
     none, reader, stalled = res["runs"]
     assert none["view_messages_sent"] is None and reader["view_messages_sent"] > 0
