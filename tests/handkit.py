@@ -45,7 +45,13 @@ class HandTape:
     def open(self):
         pass
 
+    _fail = 0
+
     def write(self, t, angles):
+        if self._fail:
+            self._fail -= 1
+            self.events.append(("error", time.monotonic(), int(t), None, None))
+            raise OSError("the hand's port failed (injected)")
         n = self.newest() if self.newest is not None else None
         self.events.append(("angles", time.monotonic(), int(t), np.array(angles, float), n))
 
@@ -54,6 +60,10 @@ class HandTape:
 
     def close(self):
         self.events.append(("close", time.monotonic(), None, None, None))
+
+    def fail_next(self, n):
+        """Make the next ``n`` writes raise ``OSError`` (a hand driver that fails)."""
+        self._fail = n
 
     def targets(self):
         """``{t: angles}`` of every target received."""
@@ -70,7 +80,9 @@ class FaultySynthetic(SyntheticSource):
     3 NaN), ``knock`` (every channel + 3000 µV), ``silent`` (no chunk while the tape is in
     the range: the daemon's stall; the samples come afterwards, as after a reconnect),
     ``block`` (one read that blocks ``(stop - start) / fs`` seconds once the range starts: a
-    frozen loop; the backlog comes at once afterwards).
+    frozen loop; the backlog comes at once afterwards), ``raise`` (reads raise
+    ``RuntimeError`` for ``(stop - start) / fs`` seconds: a driver's unexpected error),
+    ``spike`` (every channel 1e150 µV over the range).
     """
 
     def __init__(self, faults=None, **kw):
@@ -94,6 +106,14 @@ class FaultySynthetic(SyntheticSource):
             if self._silent_until is not None and time.monotonic() < self._silent_until:
                 time.sleep(self.chunk_s)
                 return self._empty
+        if "raise" in self.faults:
+            a, b = self.faults["raise"]
+            if n >= a and "raise" not in self.fault_times:
+                self.fault_times["raise"] = [time.monotonic(), time.monotonic() + (b - a) / self.fs]
+            until = self.fault_times.get("raise", [0, 0])[1]
+            if time.monotonic() < until:
+                time.sleep(self.chunk_s)
+                raise RuntimeError("the driver failed (injected)")
         if "block" in self.faults and "block" not in self.fault_times:
             a, b = self.faults["block"]
             if n >= a:
@@ -102,7 +122,7 @@ class FaultySynthetic(SyntheticSource):
                 self.fault_times["block"] = [t0, time.monotonic()]
         chunk = super().read()
         if chunk.shape[1]:
-            for kind in ("nan", "knock"):
+            for kind in ("nan", "knock", "spike"):
                 if kind not in self.faults:
                     continue
                 a, b = self.faults[kind]
@@ -110,6 +130,8 @@ class FaultySynthetic(SyntheticSource):
                 if lo < hi:
                     if kind == "nan":
                         chunk[3, lo:hi] = np.nan
+                    elif kind == "spike":
+                        chunk[:, lo:hi] = 1e150
                     else:
                         chunk[:, lo:hi] += 3000.0
                     times = self.fault_times.setdefault(kind, [time.monotonic(), None])

@@ -168,6 +168,63 @@ def test_a_frozen_loop_sends_no_backlog_and_follows_again(bundle, rate):
     assert_tracks(hand, cfg, bundle, src.samples(), step, stop + int(SETTLE_S * FS))
 
 
+def test_an_unexpected_source_error_safe_during_then_the_model_again(bundle):
+    """Reads raise RuntimeError for 0.6 s (a driver's bug): handled as a stall, the safe pose,
+    then a pipeline from the reconnect that the hand follows."""
+    start, stop = 3000, 3300
+    cfg = config(bundle)
+    src, hand = FaultySynthetic({"raise": (start, stop)}, seed=9), HandTape()
+    with Running(cfg, src, hand) as d:
+        wait_until(lambda: hand.count() and max(hand.targets()) >= start + 4000,
+                   what="targets well after the source errors")
+    assert d.monitor.stalls >= 1
+    restart = d.pipeline.base
+    ev = [e for e in hand.events if e[0] != "close"]
+    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < restart)
+    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= restart)
+    assert any(e[0] == "safe" for e in ev[last:nxt]), "no safe pose while the source failed"
+    assert ev[nxt][2] >= restart + CONTEXT - 1
+    assert_ramps_from_safe(ev[nxt], cfg)
+    assert_tracks(hand, cfg, bundle, src.samples(), 50, restart + int(SETTLE_S * FS),
+                  start=restart)
+
+
+def test_a_huge_spike_without_the_saturation_check_then_the_model_again(bundle):
+    """1e150 µV on every channel for 20 ms with ``stream.saturation_uv: null``: the windows
+    that overflow are skipped, the hand goes safe, then follows the offline replay."""
+    start, stop = 3000, 3010
+    cfg = config(bundle, **{"stream.saturation_uv": None})
+    src, hand = FaultySynthetic({"spike": (start, stop)}, seed=9), HandTape()
+    with Running(cfg, src, hand) as d:
+        wait_until(lambda: hand.count() and max(hand.targets()) >= stop + 4000,
+                   what="targets well after the spike")
+    assert d.monitor.skipped_windows > 0
+    ev = [e for e in hand.events if e[0] != "close"]
+    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < start)
+    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= start)
+    assert any(e[0] == "safe" for e in ev[last:nxt]), "no safe pose over the skipped windows"
+    assert all(np.isfinite(e[3]).all() for e in ev if e[0] == "angles")
+    assert_tracks(hand, cfg, bundle, src.samples(), 50, stop + int(SETTLE_S * FS) + 1000)
+
+
+def test_a_failing_hand_driver_is_reopened_and_then_follows_the_model(bundle):
+    """Three writes raise OSError: the sink is reopened in the background, and the targets
+    that reach the hand afterwards are the offline replay's."""
+    cfg = config(bundle)
+    cfg.stream.reconnect_min_s = 0.05
+    src, hand = FaultySynthetic(seed=9), HandTape()
+    with Running(cfg, src, hand) as d:
+        wait_until(lambda: hand.count() >= 10, what="targets before the failure")
+        hand.fail_next(3)
+        wait_until(lambda: sum(e[0] == "error" for e in hand.events) == 3 and
+                   d.sink.reopens >= 1, what="the three failures and the reopen")
+        n_at = src.n
+        wait_until(lambda: max(hand.targets()) >= n_at + SETTLE_S * FS + 500,
+                   what="targets after the reopen")
+    assert d.sink.errors >= 3
+    assert_tracks(hand, cfg, bundle, src.samples(), 50, n_at + int(SETTLE_S * FS))
+
+
 # ----------------------------------------------------------------------------- reloads
 
 
