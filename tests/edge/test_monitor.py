@@ -181,3 +181,29 @@ def test_zero_cpu_is_believed_for_short_or_idle_windows(seconds, predictions):
     _predict(m, predictions)
     now[0] = seconds
     assert "| cpu 0% |" in m.summary(seconds)
+
+
+@pytest.mark.parametrize(("state", "text"), [
+    ({}, None),  # a v1 hand: nothing to say
+    ({"answering": None}, None),
+    ({"answering": True, "answer_timeouts": 0}, "| hand answering"),
+    ({"answering": False, "answer_timeouts": 3}, "| hand not answering (3 timeouts)"),
+])
+def test_the_summary_says_whether_a_hand_that_answers_does(state, text):
+    m = Monitor(SystemProbe("/nonexistent", vcgencmd=None), summary_every_s=0)
+    m.hand_state = lambda: state
+    line = m.summary()
+    if text is None:
+        assert "hand" not in line
+    else:
+        assert line.endswith(text)
+
+
+def test_a_failing_hand_report_never_breaks_the_summary():
+    m = Monitor(SystemProbe("/nonexistent", vcgencmd=None), summary_every_s=0)
+
+    def broken():
+        raise OSError("port gone")
+
+    m.hand_state = broken
+    assert "hand" not in m.summary()
