@@ -54,6 +54,17 @@ def first_after(hand, t_fault_end):
     return next(e for e in hand.events if e[0] == "angles" and e[1] >= t_fault_end)
 
 
+def around(hand, at, what):
+    """The hand's events (no close) and the targets either side of sample ``at``: asserts a
+    safe pose came between the last target before it and the first at or after it (the
+    fault's span), and returns ``(events, first target after)``."""
+    ev = [e for e in hand.events if e[0] != "close"]
+    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < at)
+    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= at)
+    assert any(e[0] == "safe" for e in ev[last:nxt]), f"no safe pose {what}"
+    return ev, ev[nxt]
+
+
 def assert_ramps_from_safe(first, cfg):
     """The first target after a gap is within one speed-limit step of the safe pose."""
     step = cfg.guard.max_speed_dps * 0.1  # guard max_step_s
@@ -83,16 +94,11 @@ def test_a_nan_burst_safe_during_then_the_model_again(bundle, rate):
     with Running(cfg, src, hand):
         wait_until(lambda: any(e[0] == "angles" and e[2] >= stop + SETTLE_S * FS + 1000
                                for e in hand.events), what="targets well after the burst")
-    ev = [e for e in hand.events if e[0] != "close"]
-    before = [e for e in ev if e[0] == "angles" and e[2] < start]
-    assert len(before) >= 10
-    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < start)
-    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= start)
-    # safe during: the safe pose between the last target before the burst and the next one
-    assert any(e[0] == "safe" for e in ev[last:nxt]), "no safe pose during the burst"
+    ev, first = around(hand, start, "during the burst")
+    assert sum(1 for e in ev if e[0] == "angles" and e[2] < start) >= 10
     # no window holding NaN made a target: the next one comes from a full sequence after it
-    assert ev[nxt][2] >= stop + 149, ev[nxt][2]
-    assert_ramps_from_safe(ev[nxt], cfg)
+    assert first[2] >= stop + 149, first[2]
+    assert_ramps_from_safe(first, cfg)
     n = assert_tracks(hand, cfg, bundle, src.samples(), step, stop + int(SETTLE_S * FS))
     assert n >= 10
 
@@ -106,12 +112,9 @@ def test_artifact_windows_safe_during_then_the_model_again(bundle):
         wait_until(lambda: any(e[0] == "angles" and e[2] >= stop + SETTLE_S * FS + 1000
                                for e in hand.events), what="targets well after the knock")
     assert d.monitor.artifact_windows >= 3
-    ev = [e for e in hand.events if e[0] != "close"]
-    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < start)
-    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= start)
-    assert any(e[0] == "safe" for e in ev[last:nxt]), "no safe pose during the knock"
-    assert ev[nxt][2] >= stop, ev[nxt][2]
-    assert_ramps_from_safe(ev[nxt], cfg)
+    _, first = around(hand, start, "during the knock")
+    assert first[2] >= stop, first[2]
+    assert_ramps_from_safe(first, cfg)
     assert_tracks(hand, cfg, bundle, src.samples(), 50, stop + int(SETTLE_S * FS))
 
 
@@ -127,12 +130,9 @@ def test_a_stall_safe_during_then_warm_up_then_the_model_again(bundle):
     assert d.monitor.stalls >= 1
     restart = d.pipeline.base  # the filters and windows restarted here
     assert start <= restart <= start + 100
-    ev = [e for e in hand.events if e[0] != "close"]
-    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < restart)
-    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= restart)
-    assert any(e[0] == "safe" for e in ev[last:nxt]), "no safe pose during the stall"
-    assert ev[nxt][2] >= restart + CONTEXT - 1  # warm-up: a full sequence of fresh signal
-    assert_ramps_from_safe(ev[nxt], cfg)
+    _, first = around(hand, restart, "during the stall")
+    assert first[2] >= restart + CONTEXT - 1  # warm-up: a full sequence of fresh signal
+    assert_ramps_from_safe(first, cfg)
     assert_tracks(hand, cfg, bundle, src.samples(), 50, restart + int(SETTLE_S * FS),
                   start=restart)
 
@@ -179,12 +179,9 @@ def test_an_unexpected_source_error_safe_during_then_the_model_again(bundle):
                    what="targets well after the source errors")
     assert d.monitor.stalls >= 1
     restart = d.pipeline.base
-    ev = [e for e in hand.events if e[0] != "close"]
-    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < restart)
-    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= restart)
-    assert any(e[0] == "safe" for e in ev[last:nxt]), "no safe pose while the source failed"
-    assert ev[nxt][2] >= restart + CONTEXT - 1
-    assert_ramps_from_safe(ev[nxt], cfg)
+    _, first = around(hand, restart, "while the source failed")
+    assert first[2] >= restart + CONTEXT - 1
+    assert_ramps_from_safe(first, cfg)
     assert_tracks(hand, cfg, bundle, src.samples(), 50, restart + int(SETTLE_S * FS),
                   start=restart)
 
@@ -199,10 +196,7 @@ def test_a_huge_spike_without_the_saturation_check_then_the_model_again(bundle):
         wait_until(lambda: hand.count() and max(hand.targets()) >= stop + 4000,
                    what="targets well after the spike")
     assert d.monitor.skipped_windows > 0
-    ev = [e for e in hand.events if e[0] != "close"]
-    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < start)
-    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= start)
-    assert any(e[0] == "safe" for e in ev[last:nxt]), "no safe pose over the skipped windows"
+    ev, first = around(hand, start, "over the skipped windows")
     assert all(np.isfinite(e[3]).all() for e in ev if e[0] == "angles")
     assert_tracks(hand, cfg, bundle, src.samples(), 50, stop + int(SETTLE_S * FS) + 1000)
 
@@ -242,13 +236,10 @@ def test_after_a_reload_the_hand_follows_the_new_pipeline(bundle, tmp_path):
         wait_until(lambda: max(hand.targets()) >= swap + CONTEXT + SETTLE_S * FS + 500,
                    what="targets well after the reload")
     assert d.reloads[0]["ok"], d.reloads
-    ev = [e for e in hand.events if e[0] != "close"]
-    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < swap)
-    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= swap)
-    assert any(e[0] == "safe" for e in ev[last:nxt])
-    assert ev[nxt][2] >= swap + CONTEXT - 1
-    assert_ramps_from_safe(ev[nxt], cfg)
-    after = [e for e in ev[nxt:] if e[0] == "angles"]
+    ev, first = around(hand, swap, "between the models")
+    assert first[2] >= swap + CONTEXT - 1
+    assert_ramps_from_safe(first, cfg)
+    after = [e for e in ev if e[0] == "angles" and e[2] >= swap]
     held = sum(1 for e in after if np.all(e[3] == SAFE))
     assert held == 0, f"{held} of {len(after)} targets after the reload were the safe pose"
     assert_tracks(hand, cfg, bundle, src.samples(), 50, swap + CONTEXT + int(SETTLE_S * FS),
