@@ -10,6 +10,7 @@ import urllib.error
 import urllib.request
 
 import pytest
+from viewkit import Snap
 
 from edge.bundle import load_bundle
 from edge.cli import main as edge_main
@@ -17,6 +18,7 @@ from edge.config import load_config
 from edge.daemon import Daemon
 from edge.errors import UserError
 from edge.model import Model
+from edge.sinks import NullSink
 from edge.sources.synthetic import SyntheticSource
 from edge.view.address import parse_view
 from edge.view.server import ViewServer
@@ -26,33 +28,6 @@ def free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-class Snap:
-    """A snapshot source counting its calls."""
-
-    def __init__(self, pad=0):
-        self.calls = 0
-        self.pad = "x" * pad
-
-    def __call__(self):
-        self.calls += 1
-        return {"n": self.calls, "pad": self.pad, "nan": float("nan")}
-
-
-@pytest.fixture
-def server():
-    started = []
-
-    def make(**kw):
-        snap = kw.pop("snapshot", None) or Snap()
-        v = ViewServer(("127.0.0.1", 0), snap, **kw).start()
-        started.append(v)
-        return v
-
-    yield make
-    for v in started:
-        v.close()
 
 
 def raw(port, data, read=65536, timeout=3.0):
@@ -352,26 +327,15 @@ def test_stream_state_and_safe_pose_before_data(loaded):
     assert DaemonState(d)()["stream"] == "reconnecting"
 
 
-class AnsweringHand:
-    """A hand stand-in that answers (protocol v2 style): the sink methods and hand_state()."""
+class AnsweringHand(NullSink):
+    """A hand stand-in that answers (protocol v2 style): a sink that drops what it is sent,
+    with hand_state()."""
 
     name = "answering-hand"
 
     def __init__(self, state):
         self.state = state
         self.calls = 0
-
-    def open(self):
-        pass
-
-    def write(self, t, angles):
-        pass
-
-    def safe_pose(self):
-        pass
-
-    def close(self):
-        pass
 
     def hand_state(self):
         self.calls += 1

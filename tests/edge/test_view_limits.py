@@ -13,34 +13,9 @@ import threading
 import time
 
 import pytest
-
-from edge.view.server import ViewServer
+from viewkit import Snap
 
 pytestmark = pytest.mark.skipif(not hasattr(socket, "SO_REUSEPORT"), reason="needs Linux")
-
-
-class Snap:
-    def __init__(self, pad=0):
-        self.calls = 0
-        self.pad = "x" * pad
-
-    def __call__(self):
-        self.calls += 1
-        return {"n": self.calls, "pad": self.pad}
-
-
-@pytest.fixture
-def server():
-    started = []
-
-    def make(**kw):
-        v = ViewServer(("127.0.0.1", 0), kw.pop("snapshot", None) or Snap(), **kw).start()
-        started.append(v)
-        return v
-
-    yield make
-    for v in started:
-        v.close()
 
 
 def connect(port, source="127.0.0.1", timeout=3.0):
