@@ -118,19 +118,21 @@ def test_artifact_windows_safe_during_then_the_model_again(bundle):
     assert_tracks(hand, cfg, bundle, src.samples(), 50, stop + int(SETTLE_S * FS))
 
 
-def test_a_stall_safe_during_then_warm_up_then_the_model_again(bundle):
-    """The source silent for 0.6 s: safe pose, reconnect, 1.2 s of fresh signal, then the
+@pytest.mark.parametrize("fault", ["silent", "raise"])
+def test_a_source_fault_safe_during_then_warm_up_then_the_model_again(bundle, fault):
+    """The source silent for 0.6 s (a stall), or its reads raising RuntimeError for 0.6 s (a
+    driver's bug, handled as a stall): safe pose, reconnect, 1.2 s of fresh signal, then the
     angles of a pipeline started at the reconnect."""
     start, stop = 3000, 3300
     cfg = config(bundle)
-    src, hand = FaultySynthetic({"silent": (start, stop)}, seed=9), HandTape()
+    src, hand = FaultySynthetic({fault: (start, stop)}, seed=9), HandTape()
     with Running(cfg, src, hand) as d:
         wait_until(lambda: hand.count() and max(hand.targets()) >= start + 4000,
-                   what="targets well after the stall")
+                   what="targets well after the fault")
     assert d.monitor.stalls >= 1
     restart = d.pipeline.base  # the filters and windows restarted here
     assert start <= restart <= start + 100
-    _, first = around(hand, restart, "during the stall")
+    _, first = around(hand, restart, "during the fault")
     assert first[2] >= restart + CONTEXT - 1  # warm-up: a full sequence of fresh signal
     assert_ramps_from_safe(first, cfg)
     assert_tracks(hand, cfg, bundle, src.samples(), 50, restart + int(SETTLE_S * FS),
@@ -166,24 +168,6 @@ def test_a_frozen_loop_sends_no_backlog_and_follows_again(bundle, rate):
         assert np.abs(e[3] - SAFE).max() <= cfg.guard.max_speed_dps * (e[1] - first[1] + 0.1) \
             + cfg.guard.max_speed_dps * 0.1 + 1e-6
     assert_tracks(hand, cfg, bundle, src.samples(), step, stop + int(SETTLE_S * FS))
-
-
-def test_an_unexpected_source_error_safe_during_then_the_model_again(bundle):
-    """Reads raise RuntimeError for 0.6 s (a driver's bug): handled as a stall, the safe pose,
-    then a pipeline from the reconnect that the hand follows."""
-    start, stop = 3000, 3300
-    cfg = config(bundle)
-    src, hand = FaultySynthetic({"raise": (start, stop)}, seed=9), HandTape()
-    with Running(cfg, src, hand) as d:
-        wait_until(lambda: hand.count() and max(hand.targets()) >= start + 4000,
-                   what="targets well after the source errors")
-    assert d.monitor.stalls >= 1
-    restart = d.pipeline.base
-    _, first = around(hand, restart, "while the source failed")
-    assert first[2] >= restart + CONTEXT - 1
-    assert_ramps_from_safe(first, cfg)
-    assert_tracks(hand, cfg, bundle, src.samples(), 50, restart + int(SETTLE_S * FS),
-                  start=restart)
 
 
 def test_a_huge_spike_without_the_saturation_check_then_the_model_again(bundle):
