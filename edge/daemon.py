@@ -173,7 +173,7 @@ class Daemon:
         self.telemetry = TelemetryWriter(cfg.telemetry) if cfg.telemetry else None
         self.pipeline = self._make_pipeline(cfg, bundle, model, self.step, self.guard,
                                             self.telemetry)
-        self.monitor.hand_state = getattr(self.sink, "hand_state", None)
+        self.monitor.hand_state = self.sink.hand_state  # ResilientSink: {} for a v1 hand
         # a source with a ``wanted`` hint (the armband's) is told the samples the next
         # window needs before each read, and polls accordingly
         self._wants = hasattr(self.source, "wanted")

@@ -111,7 +111,6 @@ class Pipeline:
         self.clock = clock
         self.guard_clock = guard_clock
         self.stale_samples = None if stale_s is None else float(stale_s) * self.spec.fs
-        self.n_stale = 0
         self.budget_ms = 1000.0 * self.step / self.spec.fs
         self._seq = np.zeros((self.spec.seq_len, self.spec.n_features), dtype=np.float32)
         self.base = 0  # samples before the last reset, so t stays monotonic
@@ -135,7 +134,7 @@ class Pipeline:
     def hold_safe(self):
         """Tell the guard the hand was sent to its safe pose now (on the guard's clock)."""
         if self.guard is not None:
-            self.guard.hold(self.guard.safe_pose, self.guard_time())
+            self.guard.enter_safe_pose(self.guard_time())
 
     def reset(self):
         """Start over after a gap, stall or reconnect: filters, windows and motion history."""
@@ -187,7 +186,6 @@ class Pipeline:
                 continue
             if self.stale_samples is not None and newest - end > self.stale_samples:
                 # computed from signal older than the bound: the windows keep it, the hand not
-                self.n_stale += 1
                 if self.monitor is not None:
                     self.monitor.stale_predictions += 1
                 continue
