@@ -9,6 +9,7 @@ import logging
 import sys
 
 from edge.cliutil import ArgumentParser, main_for
+from edge.endpoints import registry
 from edge.errors import UserError
 
 PROG = "trr-edge"
@@ -35,8 +36,8 @@ def cmd_run(args):
     overrides = {"bundle": args.bundle, "source": args.source, "hand": args.hand,
                  "rate_hz": args.rate, "telemetry": args.telemetry,
                  "duration_s": args.duration}
-    overrides["view"] = args.view  # live view: --view [HOST:]PORT over the config's view:
-    overrides["also"] = args.also  # LSL / --also SINK (repeatable) replaces the config's also:
+    overrides["view"] = args.view  # --view [HOST:]PORT over the config's view:
+    overrides["also"] = args.also  # --also SINK (repeatable) replaces the config's also:
 
     def read_config():
         # the same on start and on every reload: the file, then the start's flags over it
@@ -54,7 +55,7 @@ def cmd_run(args):
     bundle = load_bundle(cfg.bundle)
     # the validation `check` runs, before the model is loaded (Daemon runs it again)
     validate(cfg, bundle)
-    daemon = Daemon(cfg, bundle, Model(bundle, quantized=cfg.quantized))
+    daemon = Daemon(cfg, bundle, Model(bundle, quantized=cfg.int8))
     daemon.config_loader = read_config  # SIGHUP: re-read, re-validate, swap or keep the old
     daemon.install_signals()
     log.info("%s", bundle.summary())
@@ -205,16 +206,14 @@ def build_parser():
     r.add_argument("--config", help="YAML config, see docs/config.md (default: none, the "
                    "built-in settings)")
     r.add_argument("--bundle", help="bundle directory (default: the config's 'bundle:')")
-    r.add_argument("--source", help="synthetic, mindrove, playback:FILE.csv, replay:REC.fif, "
-                   "lsl:NAME (default: the config's, else synthetic)")
-    r.add_argument("--hand", help="none, stdout, serial:PORT[,BAUD], leap:PORT, lsl[:NAME] "
-                   "(default: the config's, else none)")
-    # --- LSL / observers (docs/lsl.md)
+    # the endpoint strings each flag takes, from the registry (a plug-in's kinds included)
+    r.add_argument("--source", help=f"{registry.forms('source', ', ')} (default: the "
+                   "config's, else synthetic)")
+    r.add_argument("--hand", help=f"{registry.forms('hand', ', ')} (default: the config's, "
+                   "else none)")
     r.add_argument("--also", action="append", metavar="SINK",
-                   help="an output beside the hand, repeatable: lsl[:NAME] (an LSL stream of "
-                   "the angles; NAME trr-edge-angles if not given) or stdout (default: the "
-                   "config's also, else none)")
-    # --- end LSL
+                   help=f"an output beside the hand, repeatable: {registry.forms('observer')} "
+                   "(default: the config's also, else none; docs/lsl.md)")
     r.add_argument("--rate", type=rate_hz, help="predictions per second: 10, 20 or 50 "
                    "(default: the config's, else 10)")
     r.add_argument("--telemetry", help="append per-prediction timings to this JSONL file "
@@ -227,12 +226,12 @@ def build_parser():
                    help="seconds of signal to adapt to the session on before switching to "
                    "its own z-score and references, 0 for none (default: the config's "
                    "adapt.seconds, else 60)")
-    # --- live view (edge/view, docs/view.md)
     r.add_argument("--view", metavar="[HOST:]PORT",
                    help="serve a read-only live view of the hand and the device on this "
                    "port (host 127.0.0.1 unless given; 0.0.0.0:PORT for every network, with "
-                   "a warning) (default: the config's view, else off)")
-    # --- end live view
+                   "a warning) (default: the config's view, else off; docs/view.md)")
+    r.epilog = "endpoint kinds (--source; --hand, --also):\n" + "\n".join(
+        registry.summaries())
     r.set_defaults(func=cmd_run)
 
     rp = add_command(sub, "replay", help="run a recording through the device path",

@@ -19,6 +19,7 @@ import argparse
 import logging
 import math
 import sys
+import textwrap
 from pathlib import Path
 
 from edge.errors import UserError
@@ -54,6 +55,17 @@ class HelpFormatter(argparse.HelpFormatter):
     No suffix for defaults of None (the option is off or comes from elsewhere; the help says
     so in the same form), False (a flag), or a count (``-v``).
     """
+
+    def _fill_text(self, text, width, indent):
+        """Each line of a description or epilog filled on its own (a list stays a list)."""
+        out = []
+        for line in text.splitlines():
+            depth = len(line) - len(line.lstrip())  # an indented line is a list item
+            lead = indent + " " * depth
+            out.append(textwrap.fill(" ".join(line.split()), width, initial_indent=lead,
+                                     subsequent_indent=lead + "    " * bool(depth))
+                       if line.strip() else "")
+        return "\n".join(out)
 
     def _get_help_string(self, action):
         text = action.help or ""

@@ -35,7 +35,7 @@ running, and the log and ``STATUS=`` say why. Otherwise the new bundle's model, 
 pipeline replace the old ones: new filters, windows, sequences and guard history, so the first
 prediction of the new model comes from a full sequence of signal read after the swap and no
 sequence mixes the two. Either way ``READY=1`` ends the reload. A reload may change the bundle,
-``quantized``, ``guard`` (but ``guard.safe_after_ms``), ``rate_hz``, ``telemetry``,
+``int8``, ``guard`` (but ``guard.safe_after_ms``), ``rate_hz``, ``telemetry``,
 ``stream``, ``adapt`` and ``potato`` (a reload is a new session: the adaptation starts over);
 the keys in :data:`RESTART_ONLY` (the source, the hand and their options, the
 hand's own safe-pose timeout, the monitor, the log level) keep their running values, with a
@@ -57,20 +57,18 @@ import time
 
 import numpy as np
 
+from edge.bundle import load_bundle
+from edge.endpoints import registry
+from edge.endpoints.contract import SourceError
 from edge.errors import UserError
 from edge.guard import Guard, OneEuro
+from edge.model import Model
 from edge.monitor import Monitor, SystemProbe
 from edge.notify import Notifier
 from edge.pipeline import Pipeline, adapt_options, step_for_rate
-from edge.sinks import (  # Observers, SampleClock, open_observer: LSL / --also (docs/lsl.md)
-    Observers,
-    ResilientSink,
-    SampleClock,
-    TelemetryWriter,
-    open_observer,
-    open_sink,
-)
-from edge.sources import SourceError, open_source
+from edge.sinks.clock import SampleClock
+from edge.sinks.resilient import Observers, ResilientSink
+from edge.sinks.telemetry import TelemetryWriter
 from edge.validate import check_guard, validate
 
 log = logging.getLogger(__name__)
@@ -78,13 +76,12 @@ log = logging.getLogger(__name__)
 #: While a fault repeats, its log line is repeated at most this often (seconds).
 LOG_REPEAT_S = 10.0
 
-#: Config keys a reload does not apply: the source and the hand (and their options) are opened
-#: once, the hand's writer thread has its own copy of ``guard.safe_after_ms``, the monitor and
-#: the log level are set at start. They keep their running values until a restart.
-RESTART_ONLY = ("source", "mindrove", "synthetic", "replay", "hand", "serial", "leap",
-                "guard.safe_after_ms", "monitor", "log_level", "duration_s",
-                "view",  # view: the server binds its port once, at start
-                "also", "lsl")  # also, lsl: observers and the LSL inlet are opened once
+#: Config keys a reload does not apply: the source, the hand and the observers (and every
+#: endpoint kind's section and key: the view binds its port once) are opened once, the hand's
+#: writer thread has its own copy of ``guard.safe_after_ms``, the monitor and the log level are
+#: set at start. They keep their running values until a restart.
+RESTART_ONLY = ("source", "hand", "also", "guard.safe_after_ms", "monitor", "log_level",
+                "duration_s", *registry.restart_only_keys())
 
 
 def _get(cfg, key):
@@ -146,26 +143,29 @@ class Daemon:
     """
 
     def __init__(self, cfg, bundle, model, source=None, sink=None, notifier=None):
-        validate(cfg, bundle, source=source is None, hand=sink is None)  # as `check` does
+        # as `check` does; what it parsed is what is opened here
+        found = validate(cfg, bundle, source=source is None, hand=sink is None)
         self.cfg, self.bundle, self.model = cfg, bundle, model
-        self.source = source if source is not None else open_source(cfg.source, cfg)
-        if hasattr(self.source, "expect"):  # LSL: the stream is checked once resolved
-            self.source.expect(bundle.spec.fs, bundle.spec.n_channels, bundle.check_source)
+        self.source = source if source is not None else \
+            found.source.kind.open(found.source, cfg, bundle, "source")
+        # a source that learns its shape when it runs (LSL) checks it then
+        self.source.expect(bundle.spec.fs, bundle.spec.n_channels, bundle.check_source)
         bundle.check_source(self.source.fs, self.source.n_channels)
         self.step = step_for_rate(bundle.spec, cfg.rate_hz)
-        inner = sink if sink is not None else open_sink(cfg.hand, bundle, cfg)
-        self.sink = ResilientSink(inner, cfg.stream.reconnect_min_s, cfg.stream.reconnect_max_s)
-        # --- LSL / --also (docs/lsl.md): observers beside the hand, isolated from it; LSL
-        # sinks stamp each prediction with its newest sample's time (SampleClock, per chunk)
-        self.observers = Observers([open_observer(t, bundle, cfg) for t in cfg.also or ()],
-                                   cfg.stream.reconnect_min_s, cfg.stream.reconnect_max_s)
+        inner = sink if sink is not None else found.hand.kind.open(found.hand, cfg, bundle,
+                                                                     "hand")
+        retry = cfg.stream.reconnect_min_s, cfg.stream.reconnect_max_s
+        self.sink = ResilientSink(inner, *retry)
+        # observers beside the hand (also: docs/lsl.md), each isolated from it
+        self.observers = Observers([e.kind.open(e, cfg, bundle, "observer")
+                                    for e in found.also], *retry)
+        # sinks that stamp each prediction with its newest sample's time (LSL) share a clock
         self.sample_clock = None
-        for s in [inner, *self.observers.inner()]:
-            if hasattr(s, "use_clock"):
+        for s in [self.sink, *self.observers.sinks]:
+            if s.needs_sample_clock:
                 self.sample_clock = self.sample_clock or SampleClock(bundle.spec.fs)
                 s.use_clock(self.sample_clock)
         self._observe = self.observers if self.observers else None
-        # --- end LSL
         self.guard = make_guard(bundle, cfg)
         self.notifier = notifier if notifier is not None else Notifier()
         self.monitor = Monitor(SystemProbe(cfg.monitor.sysfs_root),
@@ -174,9 +174,9 @@ class Daemon:
         self.pipeline = self._make_pipeline(cfg, bundle, model, self.step, self.guard,
                                             self.telemetry)
         self.monitor.hand_state = self.sink.hand_state  # ResilientSink: {} for a v1 hand
-        # a source with a ``wanted`` hint (the armband's) is told the samples the next
+        # a source that takes the ``wanted`` hint (the armband's) is told the samples the next
         # window needs before each read, and polls accordingly
-        self._wants = hasattr(self.source, "wanted")
+        self._wants = self.source.takes_wanted
         self.stop_event = threading.Event()
         self.reload_event = threading.Event()
         self.config_loader = None
@@ -191,13 +191,12 @@ class Daemon:
         self.stalls_in_a_row = 0  # stalls since the source last delivered samples
         self._stall_log = RateLimitedLog(LOG_REPEAT_S)
         self._t_start = None
-        # --- live view (edge/view): served from its own threads; the loop does nothing for it
-        self.view = None
-        if getattr(cfg, "view", None) is not None:
-            from edge.view import start_view
-
-            self.view = start_view(cfg.view, self, getattr(cfg, "where", ""))
-        # --- end live view
+        # services beside the loop (the live view), from their own threads: the loop does
+        # nothing for them
+        self.services = [e.kind.start(e, self, getattr(cfg, "where", ""))
+                         for e in found.services]
+        self.view = next((s for e, s in zip(found.services, self.services, strict=True)
+                          if e.name == "view"), None)
 
     # ------------------------------------------------------------------ control
     def request_stop(self, *_):
@@ -224,7 +223,7 @@ class Daemon:
         """The pipeline for ``bundle``: on a live (paced) source its guard runs on the
         monotonic clock and predictions from signal older than ``guard.safe_after_ms`` are not
         sent; a fast replay keeps the sample clock (its time runs faster than the wall's)."""
-        live = bool(getattr(self.source, "paced", True))
+        live = bool(self.source.paced)
         return Pipeline(bundle, model, step, guard, self.sink, telemetry, self.monitor,
                         cfg.stream.saturation_uv, cfg.stream.settle_samples,
                         **adapt_options(cfg), on_prediction=self._observe,  # LSL / --also
@@ -338,7 +337,7 @@ class Daemon:
                 arrival = time.perf_counter()
                 if self.sample_clock is not None:  # LSL: where this chunk's samples sit in time
                     self.sample_clock.chunk(self.pipeline.n_samples, chunk.shape[1], arrival,
-                                            getattr(self.source, "stamps", None))
+                                            self.source.stamps)
                 if self.pipeline.push(chunk, arrival):
                     self.safe = False
                 last_data = now
@@ -400,9 +399,6 @@ class Daemon:
 
     def _prepare_reload(self):
         """Read and check everything a swap needs; change nothing that is running."""
-        from edge.bundle import load_bundle
-        from edge.model import Model
-
         cfg = self.config_loader() if self.config_loader is not None \
             else copy.deepcopy(self.cfg)
         where = getattr(cfg, "where", "config")
@@ -417,7 +413,7 @@ class Daemon:
         bundle = load_bundle(cfg.bundle)
         validate(cfg, bundle, **self._checks)  # as `check` does
         bundle.check_source(self.source.fs, self.source.n_channels)
-        model = Model(bundle, quantized=cfg.quantized)
+        model = Model(bundle, quantized=cfg.int8)
         step = step_for_rate(bundle.spec, cfg.rate_hz)
         guard = make_guard(bundle, cfg)
         telemetry = self.telemetry
@@ -482,8 +478,8 @@ class Daemon:
             finally:
                 if self.telemetry is not None:
                     self.telemetry.close()
-        if self.view is not None:  # live view: last, so it shows "stopped" meanwhile
-            self.view.close()
+        for service in self.services:  # the live view: last, so it shows "stopped" meanwhile
+            service.close()
         log.info("stopped: %d predictions", self.monitor.predictions)
 
 

@@ -13,14 +13,24 @@ joint order and the shared base class, in :mod:`firmware_bridge.interface`, re-e
 
 :func:`serial_factory` and :func:`leap_factory` build the same sinks from the ``PORT[,BAUD]``
 part alone, with the ``factory(argument, bundle=..., config=...)`` signature of the runtime's
-hand-sink plug-ins (entry-point group ``trr_edge.sinks``).
+hand-sink factories.
+
+The endpoint kinds ``serial`` and ``leap`` (:data:`SERIAL_KIND`, :data:`LEAP_KIND`), registered
+with the runtime under the entry-point group ``trr_edge.endpoints``, own the hands' spec-string
+grammar (``KIND:PORT[,BAUD]``), their config sections (``serial``, ``leap``) and their checks;
+they build the sinks with the factories above.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
+
+from edge.endpoints.kind import Kind
+from edge.errors import UserError
+from edge.schema import PERIOD_S, Range
 
 from .interface import (
     JOINT_NAMES,
@@ -153,8 +163,6 @@ def leap_factory(argument: str, bundle: Any = None, config: Any = None) -> HandS
     try:
         return parse_sink_spec(f"leap:{argument}", **options)
     except LeapHandError as exc:  # the SDK is missing: the fix is an install, not a value
-        from edge.errors import UserError
-
         raise UserError(str(exc)) from exc
     except TypeError as exc:  # e.g. a number where the mapping wants a list or a mapping
         raise ValueError(f"malformed LEAP mapping or options: {exc}") from exc
@@ -208,3 +216,60 @@ def parse_sink_spec(spec: str, **options: Any) -> HandSink:
             options["baud"] = baud
         return LeapHandSink(port, **options)
     raise _spec_error(spec, f"unknown kind {kind!r}")
+
+
+#: The firmware's own timeout (DESIGN.md, wire protocol v1): the heartbeat must come sooner.
+SERIAL_FAILSAFE_MS = 250.0
+_BAUD = Range(1, hi=2 ** 31 - 1)
+
+
+@dataclass
+class SerialConfig:
+    baud: int = 115200
+    heartbeat_ms: float = 100.0
+    reopen_s: float = 0.5
+
+
+@dataclass
+class LeapConfig:
+    baud: int = 4000000
+    torque_off_on_exit: bool = True
+    mapping: dict | None = None
+
+
+class HandKind(Kind):
+    """A hand of this package: ``KIND:PORT[,BAUD]``, built by its factory (never opened by
+    ``check``)."""
+
+    roles = ("hand",)
+
+    def __init__(self, name, factory, summary, settings, ranges):
+        self.name, self.form, self.summary = name, f"{name}:PORT[,BAUD]", summary
+        self.factory, self.section, self.settings, self.ranges = factory, name, settings, ranges
+
+    def parse(self, text, arg, sep, role):
+        if not arg.strip():
+            raise UserError(f"hand {self.name} needs a port: --hand {self.name}:/dev/ttyUSB0")
+        try:
+            _split_port_baud(text, arg)
+        except ValueError as exc:
+            raise UserError(f"hand {text!r} cannot be used: {exc}") from exc
+        return arg
+
+    def check(self, endpoint, config, bundle, role):
+        self.open(endpoint, config, bundle, role)  # built, never opened: no port, no thread
+
+    def open(self, endpoint, config, bundle, role):
+        try:
+            return self.factory(endpoint.arg, bundle=bundle, config=config)
+        except ValueError as exc:
+            raise UserError(f"hand {endpoint.text!r} cannot be used: {exc}") from exc
+
+
+SERIAL_KIND = HandKind(
+    "serial", serial_factory, "a hand speaking the framed serial protocol (docs/protocol.md)",
+    SerialConfig, {"baud": _BAUD, "reopen_s": PERIOD_S,
+                   "heartbeat_ms": Range(0, lo_open=True, hi=SERIAL_FAILSAFE_MS, hi_open=True)})
+LEAP_KIND = HandKind(
+    "leap", leap_factory, "a LEAP Hand (16 Dynamixel motors; needs the hand extra)",
+    LeapConfig, {"baud": _BAUD})

@@ -19,8 +19,10 @@ Exposure: liblsl binds the outlet's data port (TCP) and time port (UDP), from ``
 BasePort`` (16572) up, to every address whatever its configuration, and answers discovery on
 UDP ``MulticastPort`` (16571, on ``[multicast] ListenAddress``, every address by default), for
 IPv4 and IPv6. ``open()`` logs one warning naming the sockets the outlet opened beyond
-loopback (:class:`edge.view.exposure.Opened`) and how to restrict them
+loopback (:class:`edge.endpoints.exposure.Opened`) and how to restrict them
 (:func:`exposure_message`; ``docs/deploy-pi.md``, "Network ports").
+
+The endpoint kind ``lsl[:NAME]`` (:data:`KINDS`) serves as the hand or as an observer.
 """
 
 import hashlib
@@ -29,7 +31,11 @@ import socket
 
 import numpy as np
 
+from edge.endpoints.contract import BaseSink
+from edge.endpoints.exposure import Opened, lsl_config_path
+from edge.endpoints.kind import Kind
 from edge.errors import UserError
+from edge.sources.lsl import import_lsl, require_lsl
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +88,7 @@ def source_id(name, device=None):
     return f"trr-edge-{digest}"
 
 
-class LslOutlet:
+class LslOutlet(BaseSink):
     """An LSL outlet of the guarded angles (see the module docstring).
 
     Parameters
@@ -95,6 +101,8 @@ class LslOutlet:
     clock : edge.sinks.SampleClock, optional
         Sample index -> LSL time; without one, the push time is used (said in the log).
     """
+
+    needs_sample_clock = True  # stamps each sample with its newest EMG sample's time
 
     def __init__(self, stream_name=DEFAULT_NAME, joint_names=None, rate_hz=10.0, clock=None):
         self.stream_name = stream_name
@@ -111,14 +119,8 @@ class LslOutlet:
 
     @classmethod
     def from_text(cls, text, arg, sep, bundle=None, config=None):
-        """``lsl`` or ``lsl:NAME``, as :func:`edge.sinks.open_sink` hands it over."""
-        from edge.sources.lsl import require_lsl
-
-        name = arg if sep else DEFAULT_NAME
-        if not name.strip() or name != name.strip():
-            raise UserError(f"{text!r}: give the stream a name without surrounding spaces, "
-                            f"or none for {DEFAULT_NAME!r}: lsl or lsl:NAME")
-        require_lsl()
+        """``lsl`` or ``lsl:NAME``: the outlet, built (not opened)."""
+        name = stream_name(text, arg, sep)
         joints = bundle.joints.names if bundle is not None else None
         rate = config.rate_hz if config is not None else 10.0
         return cls(name, joints, rate)
@@ -128,8 +130,6 @@ class LslOutlet:
         self.clock = clock
 
     def open(self):
-        from edge.sources.lsl import import_lsl
-
         if self._outlet is not None:
             return
         if self.joint_names is None:
@@ -145,8 +145,6 @@ class LslOutlet:
             self.clock.calibrate(lsl.local_clock)
         else:
             log.warning("%s: no sample clock; samples are stamped when pushed", self.name)
-        from edge.view.exposure import Opened, lsl_config_path
-
         watch = Opened()
         self._outlet = lsl.StreamOutlet(info, chunk_size=1, max_buffered=60)
         exposed = watch.exposed()
@@ -171,3 +169,31 @@ class LslOutlet:
     def close(self):
         outlet, self._outlet = self._outlet, None
         del outlet  # liblsl destroys the outlet with its last reference
+
+
+def stream_name(text, arg, sep):
+    """The NAME of ``lsl[:NAME]`` (:data:`DEFAULT_NAME` without one); needs the lsl extra."""
+    name = arg if sep else DEFAULT_NAME
+    if not name.strip() or name != name.strip():
+        raise UserError(f"{text!r}: give the stream a name without surrounding spaces, "
+                        f"or none for {DEFAULT_NAME!r}: lsl or lsl:NAME")
+    require_lsl()
+    return name
+
+
+class LslSinkKind(Kind):
+    name, form = "lsl", "lsl[:NAME]"
+    roles = ("hand", "observer")
+    summary = (f"the angles as an LSL stream (NAME {DEFAULT_NAME} if not given; needs the lsl "
+               "extra; docs/lsl.md)")
+
+    def parse(self, text, arg, sep, role):
+        return stream_name(text, arg, sep)
+
+    def open(self, endpoint, config, bundle, role):
+        joints = bundle.joints.names if bundle is not None else None
+        rate = config.rate_hz if config is not None else 10.0
+        return LslOutlet(endpoint.arg, joints, rate)
+
+
+KINDS = (LslSinkKind(),)

@@ -24,17 +24,21 @@ Contract:
   ResolveScope`` other than ``machine`` that is every host on the network. The first
   :meth:`LslSource.start` logs one warning saying so (:func:`exposure_message`), with any
   socket the start left open beyond loopback, unless the configuration in force
-  (:func:`edge.view.exposure.lsl_config`) already says ``ResolveScope = machine``.
+  (:func:`edge.endpoints.exposure.lsl_config`) already says ``ResolveScope = machine``.
 """
 
 import importlib.util
 import logging
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
+from edge.endpoints.contract import Source, SourceError
+from edge.endpoints.exposure import Opened, lsl_config
+from edge.endpoints.kind import Kind, section_of
 from edge.errors import UserError
-from edge.sources import Source, SourceError
+from edge.schema import Range
 
 log = logging.getLogger(__name__)
 
@@ -163,7 +167,6 @@ class LslSource(Source):
                               "as numbers (float32)")
 
     def start(self):
-        from edge.view.exposure import Opened, lsl_config
 
         lsl = import_lsl()
         watch = None if self._exposure_named else Opened()  # the first start is named
@@ -243,3 +246,25 @@ class LslSource(Source):
         self.stamps = ts
         chunk = np.array(data, dtype=float).T
         return chunk * self.factor if self.factor != 1.0 else chunk
+
+
+@dataclass
+class LslConfig:
+    resolve_s: float = 2.0  # how long a start/reconnect looks for the stream
+
+
+class LslSourceKind(Kind):
+    name, form = "lsl", "lsl:NAME"
+    roles = ("source",)
+    summary = "an LSL stream of EMG found by name (needs the lsl extra; docs/lsl.md)"
+    section, settings = "lsl", LslConfig
+    ranges = {"resolve_s": Range(0, lo_open=True, hi=60)}  # a start blocks the loop this long
+
+    def parse(self, text, arg, sep, role):
+        return check_name(text, arg)  # parsed without the network; needs the lsl extra
+
+    def open(self, endpoint, config, bundle, role):
+        return LslSource(endpoint.arg, resolve_s=section_of(config, self).resolve_s)
+
+
+KINDS = (LslSourceKind(),)

@@ -23,17 +23,25 @@ costs two or three polls instead of twenty, and a poll is one read of the SDK's 
 Exposure: while the armband streams, the SDK listens on UDP port 4210 on every address,
 whatever ``ip_address`` says, and takes the packets anyone sends there. The first start of
 the Wi-Fi board logs one warning naming the sockets it opened beyond loopback
-(:class:`edge.view.exposure.Opened`) and how to restrict them (``IPAddressAllow=`` in the
+(:class:`edge.endpoints.exposure.Opened`) and how to restrict them (``IPAddressAllow=`` in the
 service unit; ``docs/deploy-pi.md``, "Network ports"). The playback board opens none.
+
+The endpoint kinds ``mindrove`` (the Wi-Fi armband, no argument) and ``playback:FILE.csv``
+(the SDK's playback board) (:data:`KINDS`) share the config section ``mindrove``.
 """
 
 import logging
+import os
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
+from edge.endpoints.contract import Source, SourceError
+from edge.endpoints.exposure import Opened
+from edge.endpoints.kind import Kind, section_of
 from edge.errors import UserError
-from edge.sources import Source, SourceError
+from edge.schema import PERIOD_S, Range
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +75,8 @@ class MindroveSource(Source):
     """
 
     name = "mindrove"
+    #: The daemon sets :attr:`wanted` before each read (the contract's capability).
+    takes_wanted = True
     #: Samples the reader can use next (a hint, None: unknown); see the module docstring.
     wanted = None
     #: The longest sleep of one read with a hint (the daemon's stall check runs between reads).
@@ -79,8 +89,6 @@ class MindroveSource(Source):
         self.board_id = int(ids.MINDROVE_WIFI_BOARD)
         self.playback_file = playback_file
         if playback_file is not None:
-            import os
-
             if not os.path.isfile(playback_file):
                 raise UserError(f"playback file {playback_file} does not exist; write one with "
                                 "'trr-edge record-playback REC.fif OUT.csv'")
@@ -126,7 +134,6 @@ class MindroveSource(Source):
             if self.ip_port:
                 params.ip_port = int(self.ip_port)
             params.timeout = int(self.timeout_s)
-        from edge.view.exposure import Opened
 
         board = shim(board_id, params)
         watch = None if self._exposure_named else Opened()  # the first start is named
@@ -229,3 +236,62 @@ class MindroveSource(Source):
             self._gap = True
             log.warning("%s: %d packet(s) lost (package numbers jumped)", self.name, lost)
         self._last_package = int(pkg[-1])
+
+
+#: Where a missing playback file comes from (said when it does not exist).
+WRITE_ONE = "write one with 'trr-edge record-playback REC.fif OUT.csv'"
+
+
+@dataclass
+class MindroveConfig:
+    ip_address: str | None = None
+    ip_port: int | None = None
+    timeout_s: float = 3.0
+    buffer_samples: int = 5000
+    package_modulo: int = 256
+    poll_ms: float = 5.0
+
+
+class _BoardKind(Kind):
+    roles = ("source",)
+    section, settings = "mindrove", MindroveConfig
+    ranges = {"ip_port": Range(1, hi=65535), "timeout_s": PERIOD_S,
+              "buffer_samples": Range(1, hi=10_000_000),
+              "package_modulo": Range(1, hi=2 ** 32),
+              "poll_ms": Range(0, lo_open=True, hi=1000)}
+
+    def shape(self, endpoint):
+        return 500.0, 8  # the armband's Wi-Fi board, live or its playback board
+
+    def open(self, endpoint, config, bundle, role):
+        m = section_of(config, self)
+        return MindroveSource(playback_file=endpoint.arg, ip_address=m.ip_address,
+                              ip_port=m.ip_port, timeout_s=m.timeout_s,
+                              buffer_samples=m.buffer_samples,
+                              package_modulo=m.package_modulo, poll_ms=m.poll_ms)
+
+
+class ArmbandKind(_BoardKind):
+    name = form = "mindrove"
+    summary = "the MindRove armband over Wi-Fi (config section mindrove)"
+
+    def parse(self, text, arg, sep, role):
+        if sep:
+            raise UserError(f"source {text!r}: mindrove takes no argument; write 'mindrove' "
+                            "(a file is streamed with playback:FILE.csv)")
+        return None
+
+
+class PlaybackKind(_BoardKind):
+    name, form = "playback", "playback:FILE.csv"
+    summary = "an SDK file streamed by the SDK's playback board, as the armband streams"
+
+    def parse(self, text, arg, sep, role):
+        if not arg:
+            raise UserError("playback needs a file: --source playback:FILE.csv")
+        if not os.path.isfile(arg):
+            raise UserError(f"playback file {arg} does not exist; {WRITE_ONE}")
+        return arg
+
+
+KINDS = (ArmbandKind(), PlaybackKind())

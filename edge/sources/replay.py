@@ -1,12 +1,21 @@
-"""Replay a recording (FIF or the SDK's CSV) as a source, paced or as fast as possible."""
+"""Replay a recording (FIF or the SDK's CSV) as a source, paced or as fast as possible.
 
+The endpoint kind ``replay:REC.fif`` (:data:`KINDS`): an existing recording (EMG-FK ``.fif``,
+emg2pose ``.hdf5``, an SDK ``.csv``); config section ``replay`` (``realtime``, ``chunk``). Its
+stream shape is read when it opens.
+"""
+
+import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from edge.endpoints.contract import Source
+from edge.endpoints.kind import Kind, section_of
 from edge.errors import UserError
-from edge.sources import Source
+from edge.schema import Range
 
 EMG_ROWS = slice(0, 8)
 
@@ -95,3 +104,38 @@ class ReplaySource(Source):
         out = self.emg[:, self.pos : end]
         self.pos = end
         return out
+
+
+REPLAY_SUFFIXES = RECORDING_SUFFIXES + SDK_SUFFIXES  # what read_emg reads
+
+
+@dataclass
+class ReplayConfig:
+    realtime: bool = True
+    chunk: int = 25
+
+
+class ReplayKind(Kind):
+    name, form = "replay", "replay:REC.fif"
+    roles = ("source",)
+    summary = "a recording (.fif, emg2pose .hdf5, SDK .csv), paced at its rate"
+    section, settings = "replay", ReplayConfig
+    ranges = {"chunk": Range(1, hi=1_000_000)}
+
+    def parse(self, text, arg, sep, role):
+        if not arg:
+            raise UserError("replay needs a recording: --source replay:REC.fif")
+        if not os.path.isfile(arg):
+            raise UserError(f"recording {arg} does not exist; give an existing .fif recording "
+                            "or SDK .csv file: --source replay:REC.fif")
+        if os.path.splitext(arg)[1].lower() not in REPLAY_SUFFIXES:
+            raise UserError(f"cannot replay {arg}: use a .fif or emg2pose .hdf5 recording or an "
+                            "SDK .csv file")
+        return arg
+
+    def open(self, endpoint, config, bundle, role):
+        r = section_of(config, self)
+        return ReplaySource(endpoint.arg, realtime=r.realtime, chunk=r.chunk)
+
+
+KINDS = (ReplayKind(),)

@@ -6,13 +6,19 @@ ahead, :data:`GENERATE_S` at a time while the source would wait anyway: a call o
 generator costs about the same for 10 samples as for 250, so the source's own CPU drops
 from a few percent of a core to a fraction of one.  The generator is chunk-invariant, so
 the stream is sample for sample what it was.
+
+The endpoint kind ``synthetic`` (:data:`KINDS`): no argument; config section ``synthetic``
+(``seed``, ``subject``, ``chunk_ms``).
 """
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
-from edge.sources import Source
+from edge.endpoints.contract import Source
+from edge.endpoints.kind import Kind, section_of
+from edge.schema import Range
 from edge.synthetic import SyntheticSubject
 
 #: Seconds of signal synthesised per call of the generator.
@@ -70,3 +76,29 @@ class SyntheticSource(Source):
         emg, self._ahead = self._ahead[:, :due].copy(), self._ahead[:, due:]
         self._sent += due
         return emg
+
+
+@dataclass
+class SyntheticConfig:
+    seed: int = 0
+    subject: int = 1
+    chunk_ms: float = 20.0
+
+
+class SyntheticKind(Kind):
+    name = form = "synthetic"
+    roles = ("source",)
+    summary = "the built-in synthetic EMG generator, paced at 500 Hz (no hardware)"
+    section, settings = "synthetic", SyntheticConfig
+    ranges = {"seed": Range(0, hi=2 ** 63 - 1), "subject": Range(0, hi=2 ** 63 - 1),
+              "chunk_ms": Range(0, lo_open=True, hi=1000)}
+
+    def shape(self, endpoint):
+        return SyntheticSource.fs, SyntheticSource.n_channels
+
+    def open(self, endpoint, config, bundle, role):
+        s = section_of(config, self)
+        return SyntheticSource(seed=s.seed, subject=s.subject, chunk_ms=s.chunk_ms)
+
+
+KINDS = (SyntheticKind(),)

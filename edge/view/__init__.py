@@ -5,7 +5,7 @@
   server (``/``, ``/static/...``, ``/state.json``, ``/events``) in threads of its own.
 - :mod:`edge.view.state` — :class:`~edge.view.state.DaemonState`, the snapshot of a running
   daemon, built in the server's threads from fields the loop sets anyway.
-- :mod:`edge.view.exposure` — what the daemon can be reached on: the sockets an endpoint
+- :mod:`edge.endpoints.exposure` — what the daemon can be reached on: the sockets an endpoint
   opened beyond loopback (named in a warning by the LSL outlet and inlet and the MindRove
   source when they open) and the liblsl configuration in force.
 - ``static/`` — the page (index.html, app.js, style.css): plain JS and SVG, nothing fetched

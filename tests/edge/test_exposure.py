@@ -1,4 +1,4 @@
-"""Every listener beyond loopback is named when it opens (edge/view/exposure.py).
+"""Every listener beyond loopback is named when it opens (edge/endpoints/exposure.py).
 
 The real libraries: the MindRove SDK's Wi-Fi board (started against 127.0.0.1: it streams
 nothing, and binds its UDP port all the same) and its playback board; an LSL outlet opened as
@@ -16,9 +16,9 @@ import uuid
 import numpy as np
 import pytest
 
+from edge.endpoints.exposure import Opened, bound_sockets, describe, lsl_config
 from edge.sources.mindrove import MindroveSource
 from edge.sources.recording_file import write_playback_file
-from edge.view.exposure import Opened, bound_sockets, describe, lsl_config
 
 
 def unique(prefix):
@@ -130,7 +130,7 @@ import logging, sys
 logging.basicConfig(level=logging.WARNING, format="%(name)s|%(message)s", stream=sys.stdout)
 from edge.sinks.lsl import LslOutlet
 from edge.sources.lsl import LslSource
-from edge.view.exposure import bound_sockets
+from edge.endpoints.exposure import bound_sockets
 import mne_lsl.lsl as lsl
 out = LslOutlet(sys.argv[1], [f"J{k}" for k in range(3)], 10.0)
 out.open()
