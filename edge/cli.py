@@ -154,7 +154,7 @@ def cmd_deploy(args):
     import shutil
     import subprocess
 
-    from edge.deploy import deploy_bundle
+    from edge.bundle.deploy import deploy_bundle
 
     result = deploy_bundle(args.bundle, args.to, name=args.name)
     print(f"deployed {args.bundle} as {result.bundle_dir}; {result.current} -> "

@@ -148,7 +148,7 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
                  + score.summary())
     deployed = None
     if deploy is not None:
-        from edge.deploy import deploy_bundle
+        from edge.bundle.deploy import deploy_bundle
 
         deployed = deploy_bundle(out / "bundle", deploy)
         progress(f"deployed to {deployed.bundle_dir}; {deployed.current} -> {deployed.target}. "

@@ -27,6 +27,7 @@ import onnx
 import pytest
 
 from edge import bundle as eb
+from edge.bundle import onnx_wire
 from edge.errors import UserError
 
 N_JSON = 7000          # JSON-level pipeline mutations (in memory; every 25th also on disk)
@@ -357,7 +358,7 @@ def test_fuzz_file_bytes_in_memory(base, tmp_path):
         data, how = flip_or_truncate(raw["model.onnx"], rng)
 
         def load(data=data):
-            infos = eb._model_infos(tmp_path, manifest, {"model.onnx": data})
+            infos = onnx_wire._model_infos(tmp_path, manifest, {"model.onnx": data})
             return eb.validate_pipeline(pipeline, where, infos)
         ok, _ = _verdict(load, ("model", how), out)
         out.refused += ok is False

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-import edge.deploy as deploy_mod
+import edge.bundle.deploy as deploy_mod
 from edge.bundle import BundleError, load_bundle
+from edge.bundle.deploy import deploy_bundle
 from edge.cli import main as edge_main
-from edge.deploy import deploy_bundle
 from edge.errors import UserError
 
 

@@ -37,7 +37,7 @@ from handkit import (
     wait_until,
 )
 
-from edge.deploy import deploy_bundle
+from edge.bundle.deploy import deploy_bundle
 
 FS = 500
 CONTEXT = 600  # samples behind the first prediction of a fresh pipeline (1.2 s)

@@ -24,9 +24,9 @@ import numpy as np
 import pytest
 
 from edge.bundle import load_bundle
+from edge.bundle.deploy import deploy_bundle
 from edge.config import load_config
 from edge.daemon import Daemon, bundle_identity
-from edge.deploy import deploy_bundle
 from edge.model import Model
 from edge.notify import Notifier
 from edge.pipeline import Pipeline

@@ -33,6 +33,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from edge.bundle.load import load_bundle
 from edge.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -130,8 +131,6 @@ def deploy_bundle(src_bundle_dir, device_dir, name=None, now=None):
         ``bundles/NAME`` exists already, ``current`` is not a symlink, or the directory
         cannot be written (the message names it and the fix).
     """
-    from edge.bundle import load_bundle
-
     src = Path(src_bundle_dir)
     load_bundle(src)  # refuse a bad bundle before anything is written
     name = default_name(src, now) if name is None else name
