@@ -33,7 +33,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from .interface import SinkBase, check_angles
-from .protocol import MSG_JOINT_TARGETS, MSG_SAFE_POSE
+from .protocol.constants import MSG_JOINT_TARGETS, MSG_SAFE_POSE
 
 __all__ = ["SAFE", "TARGETS", "SlotSink"]
 

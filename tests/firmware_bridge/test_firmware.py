@@ -12,9 +12,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import firmware_bridge
 from firmware_bridge import protocol as P
 
-FIRMWARE = Path(P.__file__).resolve().parent / "firmware"
+FIRMWARE = Path(firmware_bridge.__file__).resolve().parent / "firmware"
 C_SOURCES = ["host_test.c", "trr_proto.c", "trr_servo.c"]
 WARNINGS = ["-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-Wshadow", "-Wconversion"]
 FW_MAX_JOINTS = 16  # TRR_MAX_JOINTS in trr_proto.h
