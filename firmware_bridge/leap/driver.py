@@ -1,15 +1,6 @@
 """LEAP Hand driver: 16 Dynamixel XC330 motors over protocol 2.0 (``dynamixel-sdk``).
 
-Startup (``open``), for motor ids 0-15:
-
-1. ping every id; a missing one is an error that names it (each exchange of the start-up is
-   tried up to three times when its status packet does not come);
-2. clear a bus-watchdog error left by an earlier session (98 = 0: while it is set every goal
-   value is read-only), torque off, operating mode 5 (current-based position, address 11);
-3. position gains P (84) = 600, scaled by 0.75 on the finger side joints 0, 4, 8; I (82) = 0;
-   D (80) = 200; goal current (102) = 350 (XC330 unit: 1 mA), which caps the grip force;
-4. write the safe pose as the goal position (116), torque on (64), then arm the bus watchdog
-   (98, 20 ms units) so a motor stops when the host goes silent.
+``open`` connects and configures the motors (:mod:`.bus` lists the start-up steps).
 
 Goal positions then go out as one Sync Write (address 116, 4 bytes per motor) from a
 background thread: ``write`` only stores the newest request (newest wins) and never blocks.
@@ -26,130 +17,32 @@ Every ``present_s`` the thread also reads the motors' present position (address 
 Sync Read) and maps it back to the bundle's joint angles through the mapping, for
 :meth:`LeapHandSink.hand_state`; a read that fails is counted, never a reason to reconnect.
 
-Dynamixel facts used here (XC330 e-Manual): the EEPROM area (operating mode) is writable only
-with torque off; once the bus watchdog fires, its register reads -1 and goal values are
-read-only until 98 is written with 0. Some 330-series firmware versions were reported to keep
-a motor moving in velocity/current modes after the watchdog fired; check yours.
+The Dynamixel exchanges are :mod:`.bus`, the control table :mod:`.registers`; both are parts
+of this sink, which holds its parameters, the requests it serves and ``hand_state``.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from ._slot import SAFE, TARGETS, SlotSink
-from .interface import N_JOINTS, HandError
-from .mapping import LEAP_SIDE_JOINTS, N_LEAP_JOINTS, LeapMapping
+from .._slot import SAFE, TARGETS, SlotSink
+from ..interface import N_JOINTS
+from ..mapping import N_LEAP_JOINTS, LeapMapping
+from .bus import DynamixelBus, LeapHandError, bus_errors, load_sdk
+from .registers import ADDR_BUS_WATCHDOG, ADDR_TORQUE_ENABLE, WATCHDOG_UNIT_MS, watchdog_units
 
 logger = logging.getLogger(__name__)
 
-__all__ = [
-    "LeapHandSink",
-    "LeapHandError",
-    "ADDR_OPERATING_MODE",
-    "ADDR_TORQUE_ENABLE",
-    "ADDR_POSITION_D_GAIN",
-    "ADDR_POSITION_I_GAIN",
-    "ADDR_POSITION_P_GAIN",
-    "ADDR_BUS_WATCHDOG",
-    "ADDR_GOAL_CURRENT",
-    "ADDR_GOAL_POSITION",
-    "ADDR_PRESENT_POSITION",
-    "MODE_CURRENT_BASED_POSITION",
-    "KNOWN_MODELS",
-    "watchdog_units",
-]
-
-ADDR_MODEL_NUMBER = 0
-ADDR_OPERATING_MODE = 11
-ADDR_TORQUE_ENABLE = 64
-ADDR_POSITION_D_GAIN = 80
-ADDR_POSITION_I_GAIN = 82
-ADDR_POSITION_P_GAIN = 84
-ADDR_BUS_WATCHDOG = 98
-ADDR_GOAL_CURRENT = 102
-ADDR_GOAL_POSITION = 116
-ADDR_PRESENT_POSITION = 132
-MODE_CURRENT_BASED_POSITION = 5
-WATCHDOG_UNIT_MS = 20
-_TRIES = 3  # attempts of one start-up exchange whose status packet did not come
-
-_REGISTER_NAMES = {
-    ADDR_OPERATING_MODE: "operating mode (11)",
-    ADDR_TORQUE_ENABLE: "torque enable (64)",
-    ADDR_POSITION_D_GAIN: "position D gain (80)",
-    ADDR_POSITION_I_GAIN: "position I gain (82)",
-    ADDR_POSITION_P_GAIN: "position P gain (84)",
-    ADDR_BUS_WATCHDOG: "bus watchdog (98)",
-    ADDR_GOAL_CURRENT: "goal current (102)",
-    ADDR_GOAL_POSITION: "goal position (116)",
-}
-
-# Model numbers from the ROBOTIS e-Manual control tables.
-KNOWN_MODELS = {
-    1190: "XL330-M077",
-    1200: "XL330-M288",
-    1220: "XC330-T288",
-    1230: "XC330-M181",
-    1240: "XC330-M288",
-}
+__all__ = ["LeapHandSink"]
 
 
-class LeapHandError(HandError):
-    """The LEAP Hand cannot be started: port missing, baud unsupported, a motor silent."""
-
-
-def watchdog_units(watchdog_ms: float) -> int:
-    """Bus Watchdog register value for ``watchdog_ms`` (20 ms units, rounded up; 0 = off).
-
-    Raises
-    ------
-    ValueError
-        Outside 0 (off) or 1..2540 ms.
-    """
-    if not (isinstance(watchdog_ms, (int, float)) and math.isfinite(watchdog_ms)):
-        raise ValueError(f"watchdog_ms={watchdog_ms!r} must be a number of milliseconds")
-    if watchdog_ms == 0:
-        return 0
-    units = math.ceil(watchdog_ms / WATCHDOG_UNIT_MS)
-    if watchdog_ms < 0 or units > 127:
-        raise ValueError(
-            f"watchdog_ms={watchdog_ms!r} is outside 0 (off) or 1..{127 * WATCHDOG_UNIT_MS} ms"
-        )
-    return units
-
-
-def _bus_errors() -> tuple[type[BaseException], ...]:
-    """Exceptions a failing serial bus raises through pyserial and the SDK."""
-    import serial
-
-    errors: list[type[BaseException]] = [serial.SerialException, OSError]
-    try:
-        import termios  # tcflush on a hung-up tty raises termios.error
-
-        errors.append(termios.error)
-    except ImportError:  # not POSIX
-        pass
-    return tuple(errors)
-
-
-def _sdk() -> Any:
-    try:
-        import dynamixel_sdk
-    except ImportError as exc:  # the optional "hand" extra
-        raise LeapHandError(
-            "the LEAP Hand needs the dynamixel-sdk package (pip install 'trr-edge[hand]')"
-        ) from exc
-    return dynamixel_sdk
-
-
-class LeapHandSink(SlotSink):
+class LeapHandSink(DynamixelBus, SlotSink):
     """Drive a LEAP Hand from the 15 human joint angles.
 
     Parameters
@@ -214,7 +107,7 @@ class LeapHandSink(SlotSink):
         stale_s: float = 0.25,
         present_s: float = 0.2,
     ) -> None:
-        sdk = _sdk()
+        sdk = load_sdk()
         if not isinstance(port, str) or not port:
             raise ValueError(f"port must be a non-empty device path, got {port!r}")
         if not isinstance(baud, int) or sdk.PortHandler(port).getCFlagBaud(baud) <= 0:
@@ -324,7 +217,7 @@ class LeapHandSink(SlotSink):
         self._port = self._connect()
         try:
             self._configure(first=True)
-        except _bus_errors() as exc:
+        except bus_errors() as exc:
             self._close_port()
             raise LeapHandError(f"LEAP hand {self.port}: bus failed during startup: {exc}") from exc
         except BaseException:
@@ -385,160 +278,6 @@ class LeapHandSink(SlotSink):
         """A copy of the last goal positions sent, ndarray of int64, shape (16,)."""
         return self._goal.copy()
 
-    # ------------------------------------------------------------------ bus helpers
-
-    def _connect(self) -> Any:
-        if not os.path.exists(self.port):
-            raise LeapHandError(
-                f"LEAP hand port {self.port} does not exist; is the U2D2 plugged in? "
-                "(stable names are under /dev/serial/by-id/)"
-            )
-        port = self._sdk.PortHandler(self.port)
-        try:
-            ok = port.setBaudRate(self.baud)  # opens the port
-        except _bus_errors() as exc:
-            raise LeapHandError(f"cannot open LEAP hand port {self.port}: {exc}") from exc
-        if not ok:
-            raise LeapHandError(f"cannot open LEAP hand port {self.port} at {self.baud} baud")
-        return port
-
-    def _drop_link(self) -> None:
-        self._close_port()
-
-    def _close_port(self) -> None:
-        port, self._port = self._port, None
-        self._sync = None
-        self._reader = None
-        self._set_connected(False)
-        if port is None or not port.is_open:
-            return
-        try:
-            port.closePort()
-        except _bus_errors() as exc:
-            logger.debug("LEAP hand %s: close failed: %s", self.port, exc)
-
-    def _check(self, dxl_id: int, what: str, result: int, error: int) -> None:
-        if result != self._sdk.COMM_SUCCESS:
-            raise LeapHandError(
-                f"LEAP motor {dxl_id}: {what} failed on {self.port}: "
-                f"{self._packet.getTxRxResult(result)}"
-            )
-        if error:
-            raise LeapHandError(
-                f"LEAP motor {dxl_id}: {what} rejected: {self._packet.getRxPacketError(error)}"
-            )
-
-    def _txrx(self, call: Any, *args: Any) -> Any:
-        """One request/status exchange, tried up to ``_TRIES`` times when the status packet
-        did not come (or came corrupt): every request used here (ping, register read or
-        write) is idempotent, and a status lost once must not abort the start-up."""
-        out = call(self._port, *args)
-        for _ in range(_TRIES - 1):
-            result = out[-2]
-            if result not in (self._sdk.COMM_RX_TIMEOUT, self._sdk.COMM_RX_CORRUPT):
-                break
-            self._port.clearPort()  # drop a late or partial status before asking again
-            out = call(self._port, *args)
-        return out
-
-    def _write_reg(self, dxl_id: int, addr: int, size: int, value: int) -> None:
-        p = self._packet
-        call = {1: p.write1ByteTxRx, 2: p.write2ByteTxRx}.get(size, p.write4ByteTxRx)
-        result, error = self._txrx(call, dxl_id, addr, value)
-        self._check(dxl_id, f"write {value} to {_REGISTER_NAMES.get(addr, addr)}", result, error)
-
-    def _read_reg(self, dxl_id: int, addr: int) -> int:
-        value, result, error = self._txrx(self._packet.read1ByteTxRx, dxl_id, addr)
-        self._check(dxl_id, f"read {_REGISTER_NAMES.get(addr, addr)}", result, error)
-        return int(value)
-
-    def _configure(self, first: bool) -> None:
-        """Ping and set up every motor; raises LeapHandError naming the motors at fault."""
-        sdk = self._sdk
-        missing = []
-        for dxl_id in self.ids:
-            model, result, error = self._txrx(self._packet.ping, dxl_id)
-            if result != sdk.COMM_SUCCESS:
-                missing.append(dxl_id)
-            elif model not in KNOWN_MODELS:
-                logger.warning("LEAP motor %d: unexpected model number %d", dxl_id, model)
-            else:
-                logger.debug("LEAP motor %d: %s", dxl_id, KNOWN_MODELS[model])
-        if missing:
-            raise LeapHandError(
-                f"LEAP motors {missing} did not answer a ping on {self.port} at {self.baud} "
-                f"baud (expected ids {list(self.ids)}); check power, cabling, ids and baud rate"
-            )
-        for dxl_id in self.ids:
-            # A watchdog error from an earlier session makes every goal value read-only.
-            self._write_reg(dxl_id, ADDR_BUS_WATCHDOG, 1, 0)
-            # EEPROM (operating mode) needs torque off; after a reconnect skip that if the
-            # motor kept its mode, so the hand does not go limp.
-            if first or self._read_reg(dxl_id, ADDR_OPERATING_MODE) != MODE_CURRENT_BASED_POSITION:
-                self._write_reg(dxl_id, ADDR_TORQUE_ENABLE, 1, 0)
-                self._write_reg(dxl_id, ADDR_OPERATING_MODE, 1, MODE_CURRENT_BASED_POSITION)
-        for j, dxl_id in enumerate(self.ids):
-            p = self.p_gain
-            if j in LEAP_SIDE_JOINTS:
-                p = int(round(p * self.side_gain_scale))
-            self._write_reg(dxl_id, ADDR_POSITION_P_GAIN, 2, p)
-            self._write_reg(dxl_id, ADDR_POSITION_I_GAIN, 2, self.i_gain)
-            self._write_reg(dxl_id, ADDR_POSITION_D_GAIN, 2, self.d_gain)
-            self._write_reg(dxl_id, ADDR_GOAL_CURRENT, 2, self.current_ma)
-            self._write_reg(dxl_id, ADDR_GOAL_POSITION, 4, int(self._goal[j]))
-        for dxl_id in self.ids:
-            self._write_reg(dxl_id, ADDR_TORQUE_ENABLE, 1, 1)
-        self._sync = sdk.GroupSyncWrite(self._port, self._packet, ADDR_GOAL_POSITION, 4)
-        for j, dxl_id in enumerate(self.ids):
-            self._sync.addParam(dxl_id, self._goal_bytes[j])
-        self._reader = sdk.GroupSyncRead(self._port, self._packet, ADDR_PRESENT_POSITION, 4)
-        for dxl_id in self.ids:
-            self._reader.addParam(dxl_id)
-        if self._watchdog_units:
-            for dxl_id in self.ids:
-                self._write_reg(dxl_id, ADDR_BUS_WATCHDOG, 1, self._watchdog_units)
-        self._set_connected(True)
-
-    def _sync_write_goal(self) -> bool:
-        for j, dxl_id in enumerate(self.ids):
-            v = int(self._goal[j])
-            b = self._goal_bytes[j]
-            b[0], b[1], b[2], b[3] = v & 0xFF, (v >> 8) & 0xFF, (v >> 16) & 0xFF, (v >> 24) & 0xFF
-            self._sync.changeParam(dxl_id, b)
-        try:
-            result = self._sync.txPacket()
-            ok = result == self._sdk.COMM_SUCCESS
-            failure = None if ok else self._packet.getTxRxResult(result)
-        except _bus_errors() as exc:
-            failure = str(exc)
-        if failure is None:
-            self._last_tx = time.monotonic()
-            return True
-        self._port.is_using = False  # the SDK leaves its busy flag set when the write raised
-        self._bump("write_errors")
-        logger.warning(
-            "LEAP hand %s: sync write failed (%s); reconnecting every %.2f s",
-            self.port,
-            failure,
-            self.reopen_s,
-        )
-        self._close_port()
-        self._next_open = time.monotonic() + self.reopen_s
-        return False
-
-    def _sync_write_byte(self, addr: int, value: int, what: str) -> None:
-        sync = self._sdk.GroupSyncWrite(self._port, self._packet, addr, 1)
-        for dxl_id in self.ids:
-            sync.addParam(dxl_id, [value & 0xFF])
-        try:
-            result = sync.txPacket()
-        except _bus_errors() as exc:
-            logger.warning("LEAP hand %s: %s failed: %s", self.port, what, exc)
-            return
-        if result != self._sdk.COMM_SUCCESS:
-            logger.warning(
-                "LEAP hand %s: %s failed: %s", self.port, what, self._packet.getTxRxResult(result)
-            )
 
     # ------------------------------------------------------------------ writer thread
 
@@ -557,7 +296,7 @@ class LeapHandSink(SlotSink):
         try:
             self._port = self._connect()
             self._configure(first=False)
-        except (LeapHandError, *_bus_errors()) as exc:
+        except (LeapHandError, *bus_errors()) as exc:
             logger.debug("LEAP hand %s: reconnect failed: %s", self.port, exc)
             self._close_port()
             return False
@@ -582,33 +321,6 @@ class LeapHandSink(SlotSink):
             self._stats["present_reads"] += 1
             self._hs_present = present
             self._hs_read_at = time.monotonic()
-
-    def _read_present(self) -> list[float | None] | None:
-        """One Sync Read of the present position, in the bundle's joint order and degrees;
-        None when it failed (logged at debug level: the writes tell whether the bus is up)."""
-        reader = self._reader
-        try:
-            result = reader.txRxPacket()
-        except _bus_errors() as exc:
-            self._port.is_using = False  # the SDK leaves its busy flag set when a read raised
-            logger.debug("LEAP hand %s: present position read failed: %s", self.port, exc)
-            return None
-        if result != self._sdk.COMM_SUCCESS:
-            logger.debug("LEAP hand %s: present position read failed: %s", self.port,
-                         self._packet.getTxRxResult(result))
-            return None
-        ids = self.ids
-        if not all(reader.isAvailable(i, ADDR_PRESENT_POSITION, 4) for i in ids):
-            return None
-        out: list[float | None] = [None] * N_JOINTS
-        for src, j, scale, offset in self._present_src:
-            counts = reader.getData(ids[j], ADDR_PRESENT_POSITION, 4)
-            if counts >= 1 << 31:  # a signed 32-bit register
-                counts -= 1 << 32
-            flexion = counts * (2.0 * math.pi / 4096.0) - math.pi
-            out[src] = math.degrees((flexion - offset) / scale)
-        return out
-
     def _take_targets(self, angles: np.ndarray) -> None:
         self.mapping.to_counts(angles, out=self._goal)
 
