@@ -328,6 +328,36 @@ def test_reader_rejects_bad_max_joints():
         P.FrameReader(max_joints=300)
 
 
+def test_frame_stream_frames_any_payload_for_its_subclass():
+    """The framing both readers share (resync at 0x00, overflow, seq gaps) decodes whatever
+    its subclass's ``_decode`` says; the base alone decodes nothing."""
+
+    class Seq:
+        def __init__(self, seq: int) -> None:
+            self.seq = seq
+
+    class SeqStream(P.FrameStream):
+        def _decode(self, raw: bytes) -> Seq:
+            payload = P.framing.unframe(raw)
+            if len(payload) != 2:
+                raise P.LengthError(f"{len(payload)} bytes")
+            return Seq(int.from_bytes(payload, "little"))
+
+    stream = SeqStream(max_frame_size=8)
+    frames = [P.cobs_encode(s.to_bytes(2, "little")) + b"\x00" for s in (5, 6, 8)]
+    got = stream.feed_events(b"\x00" + frames[0] + b"\x02\x07\x00" + frames[1] + b"\x01" * 9
+                             + b"\x00" + frames[2])
+    assert [type(e).__name__ for e in got] == ["Seq", "LengthError", "Seq",
+                                                "FrameOverflowError", "Seq"]
+    assert [e.seq for e in got if isinstance(e, Seq)] == [5, 6, 8]
+    assert (stream.frames_ok, stream.bad_frames, stream.seq_gaps) == (3, 2, 1)
+    assert stream.errors == {"length": 1, "overflow": 1}
+    assert isinstance(P.FrameReader(), P.FrameStream) and isinstance(P.AnswerReader(),
+                                                                      P.FrameStream)
+    with pytest.raises(NotImplementedError, match="subclass"):
+        P.FrameStream(max_frame_size=8).feed(frames[0])
+
+
 # ----------------------------------------------------------------------------- docs
 
 
