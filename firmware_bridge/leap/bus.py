@@ -56,7 +56,6 @@ class LeapHandError(HandError):
     """The LEAP Hand cannot be started: port missing, baud unsupported, a motor silent."""
 
 
-
 def bus_errors() -> tuple[type[BaseException], ...]:
     """Exceptions a failing serial bus raises through pyserial and the SDK."""
     import serial  # optional: pyserial loads with the driver, not the package

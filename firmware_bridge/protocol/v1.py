@@ -127,7 +127,6 @@ def encode_frame(
     return cobs_encode(build_payload(msg_type, seq, joints_centideg)) + b"\x00"
 
 
-
 def degrees_to_centideg(angles_deg: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Convert angles in degrees to int16 centidegrees, rounding and saturating.
 
