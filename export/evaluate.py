@@ -54,10 +54,12 @@ the metrics are over valid targets only.  A recording without any valid label is
 import csv
 import logging
 import tempfile
+import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from edge.errors import UserError
 from edge.features import FeatureSpec
@@ -68,7 +70,9 @@ from export.backends import (
     RecordingRef,
     Run,
     Task,
+    TaskResult,
     TaskStore,
+    load_recordings,
     make_backend,
     run_tasks,
 )
@@ -447,6 +451,43 @@ def build_tasks(protocol, refs, kinds, folds, cfg, recentre, pairs=(), cross_kin
     return tasks
 
 
+def run_task(task):
+    """Run one task: read its recordings, train and predict with the protocol's functions
+    (the work the backends are handed: :func:`export.backends.run_tasks`).
+
+    Torch runs with one thread (restored after), so the numbers do not depend on where the
+    task runs.
+
+    Returns
+    -------
+    TaskResult
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the same numbers in-process, in a pool and on a cluster
+    t0 = time.perf_counter()
+    try:
+        recs = load_recordings(task.recordings)
+        cfg = TrainConfig(**task.config)
+        kinds = [] if task.kind == MEAN_MODEL else [task.kind]
+        if task.protocol == "intra":
+            y, pred = intra_fold(recs[0], task.kind, task.fold - 1, task.folds, cfg,
+                                 recentre=task.recentre)
+            preds = {task.kind: pred}
+        elif task.protocol == "loso":
+            y, preds = leave_one_subject_out(recs, task.test, kinds, cfg,
+                                             recentre=task.recentre)
+        elif task.protocol == "cross-session":
+            y, preds = cross_session(recs[0], recs[1], kinds, cfg, task.adapt_s,
+                                     recentre=task.recentre)
+        else:
+            raise ValueError(f"unknown protocol {task.protocol!r}")
+    finally:
+        torch.set_num_threads(threads)
+    return TaskResult(np.ascontiguousarray(y),
+                      {k: np.ascontiguousarray(preds[k]) for k in task.outputs},
+                      time.perf_counter() - t0)
+
+
 def _rows(tasks, run, protocol):
     """``(name, subject, metrics or (failed, total))`` per model and subject, in task order.
 
@@ -538,7 +579,7 @@ def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=No
     store = TaskStore(out_dir / STORE_DIR)
     run = Run()
     try:
-        run_tasks(tasks, store, runner, progress, run)
+        run_tasks(run_task, tasks, store, runner, progress, run)
     except KeyboardInterrupt:
         path = out_dir / PARTIAL
         _write_partial(path, tasks, run, descs[0]["joints"])

@@ -1,6 +1,7 @@
 """Where the tasks of an evaluation run: this process, a local process pool, or Ray.
 
-:func:`run_tasks` is the one driver: it loads what the task store
+:func:`run_tasks` is the one driver: given the work function of the tasks (the caller's:
+this package never imports the domain that uses it), it loads what the task store
 (:mod:`export.backends.store`, ``OUT/tasks/``) already holds ("reused"), runs the rest on the
 chosen backend (:mod:`export.backends.local`, :mod:`export.backends.ray_backend`), stores each
 result the moment it arrives, and prints one progress line per finished task through
@@ -21,6 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from edge.errors import UserError
+from export.backends.local import LocalBackend
+from export.backends.ray_backend import RayBackend
 from export.backends.store import STORE_DIR, TaskStore
 from export.backends.tasks import (
     ADAPTED,
@@ -30,12 +33,12 @@ from export.backends.tasks import (
     TaskFailure,
     TaskResult,
     file_sha256,
-    run_task,
+    load_recordings,
 )
 
 __all__ = ["ADAPTED", "BACKENDS", "MEAN_MODEL", "STORE_DIR", "RecordingRef", "Run", "Task",
-           "TaskFailure", "TaskResult", "TaskStore", "file_sha256", "make_backend",
-           "run_task", "run_tasks"]
+           "TaskFailure", "TaskResult", "TaskStore", "file_sha256", "load_recordings",
+           "make_backend", "run_tasks"]
 
 BACKENDS = ("local", "ray")
 
@@ -50,14 +53,10 @@ def make_backend(name, workers=None, address=None):
         if address is not None:
             raise UserError("--address is the Ray cluster to join; it needs --backend ray "
                             "(or leave out --address)")
-        from export.backends.local import LocalBackend
-
         return LocalBackend(workers)
     if address is not None and workers is not None:
         raise UserError("--workers sizes a local Ray instance; with --address the cluster's "
                         "CPUs decide: leave out --workers")
-    from export.backends.ray_backend import RayBackend
-
     return RayBackend(workers, address)
 
 
@@ -88,11 +87,15 @@ def _scores(task, result):
     return text
 
 
-def run_tasks(tasks, store, backend, progress=None, run=None):
-    """Run ``tasks`` that ``store`` does not hold on ``backend``, storing each as it finishes.
+def run_tasks(work, tasks, store, backend, progress=None, run=None):
+    """Run ``work`` on the ``tasks`` that ``store`` does not hold, on ``backend``, storing
+    each result as it finishes.
 
     Parameters
     ----------
+    work : callable
+        ``work(task) -> TaskResult``, a module-level function (it is pickled by reference
+        to reach a worker process or a Ray node), e.g. :func:`export.evaluate.run_task`.
     tasks : list of Task
     store : TaskStore
     backend : object from :func:`make_backend`
@@ -120,7 +123,7 @@ def run_tasks(tasks, store, backend, progress=None, run=None):
     if not todo:
         say(f"{total} tasks: {run.reused} already done (reused), 0 to run")
         return run
-    with backend, contextlib.closing(backend.run(todo)) as outcomes:
+    with backend, contextlib.closing(backend.run(work, todo)) as outcomes:
         say(f"{total} tasks: {run.reused} already done (reused), {len(todo)} to run on "
             f"{backend.where(len(todo))}")
         t0 = time.monotonic()

@@ -77,18 +77,18 @@ class LocalBackend:
         n = self.sized(n_tasks)
         return f"local ({n} worker{'s' if n > 1 else ', in this process'})"
 
-    def run(self, tasks):
-        """Yield ``(task, TaskResult or TaskFailure)`` as each task finishes."""
+    def run(self, work, tasks):
+        """Yield ``(task, TaskResult or TaskFailure)`` of ``work(task)`` as each task finishes."""
         workers = self.sized(len(tasks))
         if workers == 1:
             for task in tasks:
-                yield task, call_task(task)
+                yield task, call_task(work, task)
             return
         pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_init_worker, initargs=(os.getpid(),))
         finished = False
         try:
-            futures = {pool.submit(call_task, t): t for t in tasks}
+            futures = {pool.submit(call_task, work, t): t for t in tasks}
             for future in as_completed(futures):
                 yield futures[future], _outcome(future)
             finished = True

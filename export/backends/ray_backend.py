@@ -109,11 +109,11 @@ class RayBackend:
             what = "the Ray instance of this process"
         return f"ray ({what}, {self.cpus} CPUs)"
 
-    def run(self, tasks):
-        """Yield ``(task, TaskResult or TaskFailure)`` as each task completes."""
+    def run(self, work, tasks):
+        """Yield ``(task, TaskResult or TaskFailure)`` of ``work(task)`` as each task completes."""
         ray = self.ray
         remote = ray.remote(num_cpus=1)(call_task)
-        refs = {remote.remote(t): t for t in tasks}
+        refs = {remote.remote(work, t): t for t in tasks}
         pending = list(refs)
         try:
             while pending:

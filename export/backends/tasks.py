@@ -1,5 +1,5 @@
-"""Evaluation tasks: small picklable descriptions of the units of an evaluation, and the one
-function that runs a task wherever it is sent.
+"""Evaluation tasks: small picklable descriptions of the units of an evaluation, and the
+wrapper that runs one wherever it is sent.
 
 A task is one (tested recording, fold, model kind):
 
@@ -17,13 +17,19 @@ The mean predictor (the training mean of each joint) is a task kind of its own, 
 cheap task per (subject, fold), stored and reported like the others, so a failed model task
 never takes the floor with it.
 
+What a task *does* is not this module's: the caller hands the backends its work function
+(``work(task) -> TaskResult``, a module-level function so that it pickles by reference;
+the evaluation's is :func:`export.evaluate.run_task`), and :func:`call_task` runs it where
+the task was sent.  This module imports nothing of the domain that uses it.
+
 A task names its data by path (:class:`RecordingRef`: the files, their sha256 and the rule
-that makes one recording of them) and :func:`run_task` reads them itself.  On a cluster the
-data directory must therefore be at the SAME PATH on every node; a task whose files are
-missing or whose bytes differ from the sha256 the driver took fails with a message saying so
-(it is never run on other data).  :func:`run_task` seeds itself from its description and runs
-torch with one thread (restored after), so its numbers do not depend on where it runs: the
-same task gives the same arrays in the driver, in a local worker process or on a Ray node.
+that makes one recording of them) and the work function reads them itself
+(:func:`load_recordings`).  On a cluster the data directory must therefore be at the SAME
+PATH on every node; a task whose files are missing or whose bytes differ from the sha256 the
+driver took fails with a message saying so (it is never run on other data).  The work
+function seeds itself from the task's description, so its numbers do not depend on where it
+runs: the same task gives the same arrays in the driver, in a local worker process or on a
+Ray node.
 
 :attr:`Task.key` is the sha256 of everything the result depends on: the data files' content
 hashes (in order) and composition rule, the protocol, tested index, fold and folds, the kind,
@@ -36,7 +42,6 @@ training code without a new version, evaluate into a fresh ``--out`` (or delete 
 import hashlib
 import json
 import logging
-import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +50,8 @@ import numpy as np
 
 from edge import __version__
 from edge.errors import UserError
+from edge.recordings import read_recording
+from export.emg2pose import COMPOSE_RULE, compose_session
 
 log = logging.getLogger(__name__)
 
@@ -111,13 +118,9 @@ class RecordingRef:
         """The recording (files checked against their hashes first)."""
         self.check()
         if self.rule == FILE_RULE:
-            from edge.recordings import read_recording
-
             (path,) = self.files
             rec = read_recording(path)
         else:
-            from export.emg2pose import COMPOSE_RULE, compose_session
-
             if self.rule != COMPOSE_RULE:
                 raise ValueError(f"unknown recording rule {self.rule!r}")
             rec = compose_session(self.files, self.context, name=self.name)
@@ -223,49 +226,11 @@ def load_recordings(refs):
     return recs
 
 
-def run_task(task):
-    """Run one task: read its recordings, train and predict with the protocol's functions.
-
-    Returns
-    -------
-    TaskResult
-    """
-    import torch
-
-    from export import evaluate
-    from export.train import TrainConfig
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the same numbers in-process, in a pool and on a cluster
-    t0 = time.perf_counter()
-    try:
-        recs = load_recordings(task.recordings)
-        cfg = TrainConfig(**task.config)
-        kinds = [] if task.kind == MEAN_MODEL else [task.kind]
-        if task.protocol == "intra":
-            y, pred = evaluate.intra_fold(recs[0], task.kind, task.fold - 1, task.folds, cfg,
-                                          recentre=task.recentre)
-            preds = {task.kind: pred}
-        elif task.protocol == "loso":
-            y, preds = evaluate.leave_one_subject_out(recs, task.test, kinds, cfg,
-                                                      recentre=task.recentre)
-        elif task.protocol == "cross-session":
-            y, preds = evaluate.cross_session(recs[0], recs[1], kinds, cfg, task.adapt_s,
-                                              recentre=task.recentre)
-        else:
-            raise ValueError(f"unknown protocol {task.protocol!r}")
-    finally:
-        torch.set_num_threads(threads)
-    return TaskResult(np.ascontiguousarray(y),
-                      {k: np.ascontiguousarray(preds[k]) for k in task.outputs},
-                      time.perf_counter() - t0)
-
-
-def call_task(task):
-    """:func:`run_task` with its exception turned into a :class:`TaskFailure` (what the
+def call_task(work, task):
+    """``work(task)`` with its exception turned into a :class:`TaskFailure` (what the
     backends send back: a failed task never stops the others)."""
     try:
-        return run_task(task)
+        return work(task)
     except Exception as exc:  # any failure of one task is reported, the others go on
         text = str(exc) if isinstance(exc, UserError) else f"{type(exc).__name__}: {exc}"
         return TaskFailure(" ".join(text.split()), traceback.format_exc())

@@ -18,7 +18,15 @@ from testkit import user_error
 from edge.errors import UserError
 from edge.recordings import EMG2POSE_JOINT_NAMES, read_recording
 from export import evaluate as evaluate_mod
-from export.backends import RecordingRef, make_backend
+from export.backends import (
+    STORE_DIR,
+    RecordingRef,
+    Task,
+    TaskResult,
+    TaskStore,
+    make_backend,
+    run_tasks,
+)
 from export.backends.ray_backend import RayBackend
 from export.cli import main as export_main
 from export.evaluate import evaluate
@@ -314,6 +322,46 @@ def test_ray_starts_and_stops_a_local_instance_and_leaves_a_cluster_running(monk
 
 
 # --------------------------------------------------------------------------- emg2pose
+
+
+# --------------------------------------------------------------------------- the handed work
+
+
+def _fold_work(task):
+    """A work function of the runner's tests: the fold number as the prediction."""
+    if task.fold == 3:
+        raise UserError("fold 3 cannot be run")
+    return TaskResult(np.zeros((4, 2)), {task.kind: np.full((4, 2), float(task.fold))}, 0.0)
+
+
+def test_the_runner_runs_the_work_it_is_handed_and_stores_it(tmp_path):
+    ref = RecordingRef("r", (), ())
+    tasks = [Task("intra", "trr", (ref,), 0, k, 3, {}) for k in (1, 2, 3)]
+    store = TaskStore(tmp_path / STORE_DIR)
+    run = run_tasks(_fold_work, tasks, store, make_backend("local", 1))
+    assert (run.ran, run.reused) == (3, 0)
+    assert [float(run.results[t.key].preds["trr"][0, 0]) for t in tasks[:2]] == [1.0, 2.0]
+    assert run.failures[tasks[2].key].error == "fold 3 cannot be run"
+    again = run_tasks(_fold_work, tasks[:2], store, make_backend("local", 1))
+    assert (again.ran, again.reused) == (0, 2)  # stored under the same keys
+
+
+def test_the_task_runner_imports_no_domain_module():
+    import ast
+    from pathlib import Path
+
+    import export.backends as backends
+
+    domain = {"export.evaluate", "export.train", "export.predict"}
+    for path in Path(backends.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                names = {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+            elif isinstance(node, ast.Import):
+                names = {a.name for a in node.names}
+            else:
+                continue
+            assert not names & domain, f"{path.name} imports {names & domain}"
 
 
 @pytest.fixture(scope="module")
