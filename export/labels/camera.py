@@ -60,7 +60,7 @@ class Frame:
 def import_cv2():
     """cv2, else a UserError: not installed (the extra) or installed but not loadable."""
     try:
-        import cv2
+        import cv2  # heavy, optional (the record extra): only when a camera is opened
     except ModuleNotFoundError as exc:
         if exc.name != "cv2":
             raise _broken("OpenCV (cv2)", exc) from exc

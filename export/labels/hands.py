@@ -34,6 +34,8 @@ import numpy as np
 from edge.errors import UserError
 from edge.synthetic import JOINT_NAMES
 
+from .camera import _broken, import_cv2
+
 N_LANDMARKS = 21
 PALM_CENTRE = -1  # stands for the palm centre in JOINT_TRIPLETS
 PALM_LANDMARKS = (0, 1, 5, 9, 13, 17)
@@ -96,11 +98,9 @@ def landmarks_to_angles(landmarks):
 
 
 def _import_mediapipe():
-    from .camera import _broken, import_cv2
-
     import_cv2()  # mediapipe imports cv2: report a missing or broken cv2 as such
     try:
-        import mediapipe as mp
+        import mediapipe as mp  # heavy, optional (the record extra): only for a tracker
     except ModuleNotFoundError as exc:
         if exc.name != "mediapipe":
             raise _broken("mediapipe", exc, fix=f"reinstall the tested set: {INSTALL_HINT}"

@@ -5,7 +5,7 @@ Contract
 A session that was killed (SIGKILL, a power cut, a full disk) leaves what it streamed in
 ``SESSION/partial/`` (:mod:`export.labels.stream`).  :func:`recover` reads its chunks back
 into the session's stores and writes the same files a normal end writes
-(:func:`export.labels.record.write_session`: ``recording.fif``, ``landmarks.npz``,
+(:func:`export.labels.session_writer.write_session`: ``recording.fif``, ``landmarks.npz``,
 ``emg_clock.npz``, ``session.json``, synchronised on the same terms), with ``"status":
 "interrupted"`` and a ``recovery`` section in ``session.json`` (where from, the chunks, the
 EMG samples and seconds, the frames recovered).  The partial directory is only read: remove
@@ -17,9 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.cliutil import output_dir
 from edge.errors import UserError
 
-from .record import SESSION_FILES, EmgStore, LabelStore, write_session
+from .session_writer import SESSION_FILES, write_session
+from .stores import EmgStore, LabelStore
 from .stream import PARTIAL_DIR, is_partial, read_chunks, read_meta
 
 log = logging.getLogger(__name__)
@@ -83,8 +85,6 @@ def recover(partial, out, force=False, progress=print):
         ``partial`` is not a partial session or holds no EMG, ``out`` holds a session and
         ``force`` is not given, or the files cannot be written.
     """
-    from edge.cliutil import output_dir
-
     partial = partial_dir(partial)
     out_path = Path(out)
     if out_path.resolve() == partial.resolve() or partial.resolve() in out_path.resolve(

@@ -2,8 +2,8 @@
 
 Contract
 --------
-:class:`SessionStream` copies what the session's stores (:class:`~export.labels.record.EmgStore`,
-:class:`~export.labels.record.LabelStore`) received since the last copy into one *chunk*
+:class:`SessionStream` copies what the session's stores (:class:`~export.labels.stores.EmgStore`,
+:class:`~export.labels.stores.LabelStore`) received since the last copy into one *chunk*
 file every ``every_s`` seconds (1 s), in a thread of its own: the EMG loop never waits for
 the disk; it only appends to its in-memory stores, as before, and a slow disk makes the
 chunks late, never shorter (the stores keep everything until the session's files are

@@ -32,7 +32,7 @@ outside it).
 """
 
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage, signal
@@ -304,8 +304,6 @@ def sync_recording(rec, shift):
 
     The EMG, IMU and the existing annotations keep their times (they are on the EMG clock).
     """
-    from dataclasses import replace
-
     shift = int(shift)
     angles = apply_offset(rec.angles, shift)
     ann = list(rec.annotations)

@@ -416,7 +416,8 @@ def test_a_stalled_viewer_costs_the_loop_no_predictions(loaded):
 def test_record_view_shows_the_camera_hand(tmp_path):
     import numpy as np
 
-    from export.labels.record import PacedAngles, record
+    from export.labels.labelling import PacedAngles
+    from export.labels.record import record
 
     t = np.arange(0, 4.0, 1 / 30)
     angles = 120 + 40 * np.sin(t[:, None] * 3 + np.arange(15))  # moving labels

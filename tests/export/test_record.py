@@ -4,7 +4,7 @@ recorded session, and every way a session ends (SIGINT, a stalled camera, an arm
 drops for good or for a moment).
 
 The tests that need the hand model skip only when mediapipe is not installed; the others use
-stand-ins for the labels (:class:`export.labels.record.PacedAngles`) or the hand model.
+stand-ins for the labels (:class:`export.labels.labelling.PacedAngles`) or the hand model.
 """
 
 import json
@@ -22,15 +22,10 @@ from edge.errors import UserError
 from edge.recordings import bad_mask, read_recording
 from edge.sources import Source
 from edge.sources.recording_file import write_playback_file
-from export.labels.record import (
-    BAD_EMG_GAP,
-    BAD_NO_HAND,
-    BAD_PACKET_LOSS,
-    PacedAngles,
-    fit_clock,
-    record,
-    resample_angles,
-)
+from export.labels.clock import fit_clock
+from export.labels.labelling import PacedAngles
+from export.labels.record import record
+from export.labels.stores import BAD_EMG_GAP, BAD_NO_HAND, BAD_PACKET_LOSS, resample_angles
 
 
 def quiet(_line):

@@ -23,7 +23,8 @@ from edge.recordings import read_recording
 from edge.sources import Source
 from edge.sources.recording_file import write_playback_file
 from export.cli import main
-from export.labels.record import PacedAngles, record
+from export.labels.labelling import PacedAngles
+from export.labels.record import record
 from export.labels.recover import recover
 from export.labels.stream import CHUNK_GLOB, SessionStream
 
@@ -134,8 +135,9 @@ def test_sigkill_of_trr_export_record_loses_at_most_a_few_seconds(tmp_path, caps
 def test_sigkill_of_a_recording_process_keeps_the_streamed_seconds(tmp_path, capsys):
     """The same without the hand model: a process running :func:`record` on the synthetic
     source, killed; the recovery holds every streamed sample."""
-    script = ("import sys\nimport numpy as np\nfrom export.labels.record import PacedAngles, "
-              "record\nt = np.arange(0, 60, 1 / 30)\nrecord(sys.argv[1], minutes=1, "
+    script = ("import sys\nimport numpy as np\nfrom export.labels.labelling import "
+              "PacedAngles\nfrom export.labels.record import record\n"
+              "t = np.arange(0, 60, 1 / 30)\nrecord(sys.argv[1], minutes=1, "
               "source='synthetic', labels=PacedAngles(t, np.full((len(t), 15), 150.0)))\n")
     session = tmp_path / "s"
     partial = session / "partial"

@@ -15,7 +15,7 @@ from edge.cli import main as edge_main
 from edge.errors import UserError
 from export.cli import main as export_main
 from export.labels.camera import CameraError
-from export.labels.record import LabelFrame, PacedAngles
+from export.labels.labelling import LabelFrame, PacedAngles
 from export.predict import predict_angles
 from export.recordings import read_recording, write_recording
 from export.session import run_session

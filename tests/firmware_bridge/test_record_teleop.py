@@ -2,14 +2,15 @@
 hand with the camera's angles through the guard (limits 0-180 deg, the daemon's 360 deg/s),
 holds through a short loss of the hand, goes safe on a longer one and ends in the safe pose.
 
-The camera is a label stand-in (:class:`export.labels.record.PacedAngles`), so the test needs
+The camera is a label stand-in (:class:`export.labels.labelling.PacedAngles`), so the test needs
 no hand model; the hand is a real pseudo-terminal decoded frame by frame.
 """
 
 import numpy as np
 
 from edge.guard import Guard
-from export.labels.record import PacedAngles, record
+from export.labels.labelling import PacedAngles
+from export.labels.record import record
 from firmware_bridge.protocol import MSG_JOINT_TARGETS, MSG_SAFE_POSE
 
 FPS = 30.0
