@@ -3,19 +3,42 @@
 ``run`` reloads its config file and bundle on SIGHUP (``systemctl reload trr-edge``); the
 command-line flags given at start stay applied on every reload (see :mod:`edge.daemon`).
 ``deploy`` puts a bundle in place next to the running one (:mod:`edge.deploy`).
+
+One dialect (:mod:`edge.cliutil`): what a command reads is an option (``--bundle``,
+``--input``), what it writes ``--out`` (deploy's target ``--to``); the int8 model is ``--int8``.
 """
 
 import logging
+import shutil
+import subprocess
 import sys
 
-from edge.cliutil import ArgumentParser, main_for
+from edge.cliutil import (
+    ArgumentParser,
+    add_command,
+    add_force,
+    add_operand,
+    add_tool_options,
+    input_file,
+    int_at_least,
+    main_for,
+    nonnegative_float,
+    output_file,
+    positive_float,
+    rate_hz,
+    save_npz,
+)
+from edge.config import load_config
+from edge.deploy import deploy_bundle
 from edge.errors import UserError
+from edge.validate import validate
 
 PROG = "trr-edge"
 log = logging.getLogger("trr-edge")
 
 
 def _load(bundle_path, quantized=False):
+    # heavy (numpy, scipy, onnxruntime): imported by the commands that load a model
     from edge.bundle import load_bundle
     from edge.model import Model
 
@@ -26,15 +49,14 @@ def _load(bundle_path, quantized=False):
 
 
 def cmd_run(args):
+    # heavy (numpy, scipy, onnxruntime): only the commands that run a model import them
     from edge.bundle import load_bundle
-    from edge.config import load_config
     from edge.daemon import Daemon
     from edge.model import Model
-    from edge.validate import validate
 
     overrides = {"bundle": args.bundle, "source": args.source, "hand": args.hand,
                  "rate_hz": args.rate, "telemetry": args.telemetry,
-                 "duration_s": args.duration}
+                 "duration_s": args.duration, "quantized": args.int8 or None}
     overrides["view"] = args.view  # live view: --view [HOST:]PORT over the config's view:
     overrides["also"] = args.also  # LSL / --also SINK (repeatable) replaces the config's also:
 
@@ -64,14 +86,12 @@ def cmd_run(args):
 
 
 def cmd_replay(args):
+    # heavy (numpy, scipy, onnxruntime): only the commands that run a model import them
     import numpy as np
 
-    from edge.cliutil import input_file, output_file, save_npz
-    from edge.config import load_config
     from edge.monitor import Monitor, SystemProbe
     from edge.pipeline import Pipeline, adapt_options, step_for_rate
     from edge.sources.replay import ReplaySource
-    from edge.validate import validate
 
     out = output_file(args.out, args.force, suffix=".npz")
     input_file(args.input)
@@ -115,9 +135,6 @@ def cmd_replay(args):
 
 def cmd_check(args):
     """Verify a bundle and/or a config with the validation `run` uses (edge.validate)."""
-    from edge.config import load_config
-    from edge.validate import validate
-
     cfg = load_config(args.config) if args.config else None
     bundle_path = args.bundle or (cfg.bundle if cfg is not None else None)
     if not bundle_path:
@@ -139,11 +156,11 @@ def cmd_check(args):
 
 
 def cmd_record_playback(args):
-    from edge.cliutil import input_file, output_file
+    # heavy (numpy; mne for a .fif): only this command writes playback files
     from edge.sources.recording_file import write_playback_file
 
-    out = output_file(args.out, args.force, flag="OUT")
-    input_file(args.input, flag="INPUT")
+    out = output_file(args.out, args.force)
+    input_file(args.input)
     out.parent.mkdir(parents=True, exist_ok=True)
     n = write_playback_file(args.input, out)
     print(f"{n} samples written to {out} (the SDK's file format, armband row layout); "
@@ -151,11 +168,6 @@ def cmd_record_playback(args):
 
 
 def cmd_deploy(args):
-    import shutil
-    import subprocess
-
-    from edge.deploy import deploy_bundle
-
     result = deploy_bundle(args.bundle, args.to, name=args.name)
     print(f"deployed {args.bundle} as {result.bundle_dir}; {result.current} -> "
           f"{result.target}" + (f" (was {result.previous})" if result.previous else ""))
@@ -184,16 +196,6 @@ def cmd_deploy(args):
 
 
 def build_parser():
-    from edge.cliutil import (
-        add_command,
-        add_force,
-        add_tool_options,
-        int_at_least,
-        nonnegative_float,
-        positive_float,
-        rate_hz,
-    )
-
     p = ArgumentParser(prog=PROG, description="TRR Edge device runtime: EMG in, finger "
                        "joint angles out.")
     add_tool_options(p)
@@ -221,6 +223,9 @@ def build_parser():
                    "(default: none)")
     r.add_argument("--duration", type=positive_float,
                    help="stop after this many seconds (default: run until stopped)")
+    r.add_argument("--int8", action="store_true",
+                   help="run the bundle's int8 model (model.int8.onnx) instead of the float "
+                   "one (default: the config's quantized, else the float model)")
     r.add_argument("--summary-every", type=positive_float,
                    help="seconds between summary lines (default: the config's, else 10)")
     r.add_argument("--adapt", type=nonnegative_float, metavar="SECONDS",
@@ -249,7 +254,8 @@ def build_parser():
                     help="samples per chunk pushed through the pipeline")
     rp.add_argument("--config", help="YAML config for the stream options (default: none, "
                     "the built-in settings)")
-    rp.add_argument("--int8", action="store_true", help="use the quantised model")
+    rp.add_argument("--int8", action="store_true",
+                    help="use the bundle's int8 model (model.int8.onnx)")
     rp.add_argument("--adapt", type=nonnegative_float, default=0.0, metavar="SECONDS",
                     help="adapt to the recording's first SECONDS of signal, as the daemon "
                     "does (adapt.rate and adapt.rotation from --config); 0: off")
@@ -270,9 +276,9 @@ def build_parser():
     w = add_command(sub, "record-playback", help="write a recording in the SDK's file format",
                     description="Convert a recording (.fif) to the SDK's file format with "
                     "the armband's row layout, for --source playback:FILE.")
-    w.add_argument("input", metavar="INPUT", help="recording (.fif)")
-    w.add_argument("out", metavar="OUT", help="output file (.csv)")
-    add_force(w, "an existing OUT")
+    add_operand(w, "--input", "INPUT", "recording (.fif)")
+    add_operand(w, "--out", "OUT", "output file (.csv)")
+    add_force(w, "an existing --out")
     w.set_defaults(func=cmd_record_playback)
 
     dp = add_command(sub, "deploy", help="put a bundle in place for the service",
@@ -280,7 +286,7 @@ def build_parser():
                      "verified before it is used), then switch the DIR/current link to it in "
                      "one rename. Existing bundles are never replaced and old ones are kept. "
                      "The service's config names DIR/current; see docs/deploy-pi.md.")
-    dp.add_argument("bundle", metavar="BUNDLE", help="bundle directory to deploy")
+    add_operand(dp, "--bundle", "BUNDLE", "bundle directory to deploy")
     dp.add_argument("--to", required=True, metavar="DIR",
                     help="the device's bundle directory, holding bundles/ and current "
                     "(e.g. /var/lib/trr-edge)")

@@ -9,6 +9,11 @@ The contract every command of ``trr-edge`` and ``trr-export`` keeps:
 - every option has a help text and every default is written one way, ``(default: X)``,
   added by :class:`HelpFormatter` (help texts never spell a default themselves);
 - ``--version`` on the tool, ``-v/--verbose`` before or after the subcommand;
+- one dialect: what a command reads is an option named by what it is (``--input``,
+  ``--bundle``, ``--run``), what it writes is ``--out``; an old spelling (a positional, or
+  ``bundle --quantize int8``) works for one release with one deprecation line on stderr, and
+  the old and the new spelling together are a usage error (exit 2); ``--help`` shows only the
+  new one (:func:`add_operand`, :func:`add_old_flag`);
 - outputs are checked before the work starts: an existing output is never replaced without
   ``--force``, an output file must not be an existing directory (nor a directory an existing
   file), and missing parent directories are created (for files and directories alike, as
@@ -16,6 +21,7 @@ The contract every command of ``trr-edge`` and ``trr-export`` keeps:
 """
 
 import argparse
+import contextlib
 import logging
 import math
 import sys
@@ -74,11 +80,106 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("formatter_class", HelpFormatter)
+        self._old_forms = []  # OldForm of add_operand / add_old_flag, in argument order
         super().__init__(*args, **kwargs)
 
     def error(self, message):
         self.print_usage(sys.stderr)
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        namespace, rest = super().parse_known_args(args, namespace)
+        if self._old_forms:
+            self._take_old_forms(namespace)
+        return namespace, rest
+
+    def _take_old_forms(self, ns):
+        """Move each old spelling's value to its option; one deprecation line for them all."""
+        cmd = self.prog.partition(" ")[2]
+        old, new, missing = [], [], []
+        for form in self._old_forms:
+            value = getattr(ns, form.hidden)
+            delattr(ns, form.hidden)
+            given = getattr(ns, form.dest)
+            if value is not None:
+                if given not in (None, False):
+                    write = form.new if form.flag_form else " ".join(
+                        f.new for f in self._old_forms if not f.flag_form)
+                    what = (repr(form.old_text(value)) if form.flag_form else
+                            f"the positional {value!r}")
+                    self.error(f"{form.flag} given twice (as {form.flag} and as {what}); "
+                               f"write '{cmd} {write}'")
+                setattr(ns, form.dest, form.value(value))
+                old.append(form.old_text(value) if form.flag_form else form.metavar)
+                new.append(form.new)
+            elif form.required and given is None:
+                missing.append(form.flag)
+        if missing:
+            self.error(f"the following arguments are required: {', '.join(missing)}")
+        if old:
+            print(f"{self.prog.partition(' ')[0]}: '{cmd} {' '.join(old)}' is deprecated; "
+                  f"write '{cmd} {' '.join(new)}'", file=sys.stderr)
+
+    def format_usage(self):
+        with self._operands_required():
+            return super().format_usage()
+
+    def format_help(self):
+        with self._operands_required():
+            return super().format_help()
+
+    @contextlib.contextmanager
+    def _operands_required(self):
+        # argparse must not require an operand's option itself (its old positional may stand
+        # in for it), but the usage shows it as what it is: required
+        dests = {f.dest for f in self._old_forms if f.required}
+        shown = [a for a in self._actions if a.option_strings and a.dest in dests]
+        for a in shown:
+            a.required = True
+        try:
+            yield
+        finally:
+            for a in shown:
+                a.required = False
+
+
+class OldForm:
+    """An old spelling of an option: its hidden argument and what it stands for."""
+
+    def __init__(self, hidden, dest, flag, metavar, required, flag_form, value):
+        self.hidden, self.dest, self.flag, self.metavar = hidden, dest, flag, metavar
+        self.required, self.flag_form, self.value = required, flag_form, value
+        self.new = f"{flag} {metavar}" if metavar else flag
+
+    def old_text(self, value):
+        return f"{self.flag_form} {value}" if self.flag_form else value
+
+
+def add_operand(parser, flag, metavar, help, required=True):
+    """``flag METAVAR``: what a command reads (or writes), once a positional ``METAVAR``.
+
+    The positional keeps working for one release (one deprecation line on stderr naming the
+    new form) and is not shown in ``--help``; both at once exit 2.  Operands are added in the
+    order of the old positionals.
+    """
+    dest = flag.lstrip("-").replace("-", "_")
+    parser.add_argument(flag, metavar=metavar, dest=dest, help=help)
+    hidden = f"_old_{dest}"
+    parser.add_argument(hidden, nargs="?", help=argparse.SUPPRESS)
+    parser._old_forms.append(OldForm(hidden, dest, flag, metavar, required, None, str))
+
+
+def add_old_flag(parser, old_flag, new_flag, choices):
+    """``old_flag CHOICE``, hidden, standing for the store-true ``new_flag`` for one release.
+
+    E.g. ``bundle --quantize int8`` for ``bundle --int8``: one deprecation line on stderr, both
+    at once exit 2.
+    """
+    dest = new_flag.lstrip("-").replace("-", "_")
+    hidden = f"_old_{old_flag.lstrip('-').replace('-', '_')}"
+    parser.add_argument(old_flag, choices=choices, dest=hidden, help=argparse.SUPPRESS)
+    parser._old_forms.append(OldForm(hidden, dest, new_flag, None, False, old_flag,
+                                     lambda _value: True))
 
 
 def add_tool_options(parser):

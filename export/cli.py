@@ -2,7 +2,9 @@
 label-video, sync, record, session, recover).
 
 Every command that writes checks its outputs before the work starts and replaces nothing
-without ``--force`` (see :mod:`edge.cliutil` for the shared rules).
+without ``--force`` (see :mod:`edge.cliutil` for the shared rules).  One dialect with
+``trr-edge``: what a command reads is an option (``--data``, ``--run``, ``--bundle``,
+``--input``), what it writes ``--out``; the int8 model is ``--int8``.
 """
 
 import argparse
@@ -12,6 +14,8 @@ from edge.cliutil import (
     ArgumentParser,
     add_command,
     add_force,
+    add_old_flag,
+    add_operand,
     add_tool_options,
     input_file,
     int_at_least,
@@ -110,7 +114,7 @@ def cmd_train(args):
 def cmd_bundle(args):
     from export.bundle_writer import write_bundle
 
-    write_bundle(args.run, args.out, quantize=args.quantize, progress=print,
+    write_bundle(args.run, args.out, quantize="int8" if args.int8 else None, progress=print,
                  overwrite=args.force)
 
 
@@ -219,7 +223,7 @@ def cmd_label_video(args):
     from export.labels.video import label_video, save_labels
 
     out = output_file(args.out, args.force, suffix=".npz")
-    labels = label_video(input_file(args.video, flag="VIDEO"), progress=print)
+    labels = label_video(input_file(args.input), progress=print)
     save_labels(out, labels)
     print(f"{len(labels.t)} frames ({labels.t[-1]:.1f} s): hand in "
           f"{int(labels.detected.sum())} ({labels.share_detected:.0%}); angles written to {out}")
@@ -233,7 +237,7 @@ def cmd_sync(args):
     from export.labels.sync import BAD_SYNC, estimate_offset, sync_recording
     from export.recordings import read_recording, write_recording
 
-    src = input_file(args.input, flag="IN")
+    src = input_file(args.input)
     out = output_file(args.out, args.force, suffix=".fif")
     report_path = (output_file(args.report, args.force, flag="--report", suffix=".json")
                    if args.report else None)
@@ -290,7 +294,7 @@ def cmd_record(args):
 def cmd_recover(args):
     from export.labels.recover import recover
 
-    recover(args.partial, args.out, force=args.force, progress=print)
+    recover(args.input, args.out, force=args.force, progress=print)
     return 0
 
 
@@ -394,10 +398,11 @@ def build_parser():
     b = add_command(sub, "bundle", help="freeze a run into a device bundle",
                     description="Export a run to ONNX, check it against PyTorch, and write "
                     "a bundle directory with its pipeline spec and sha256 manifest.")
-    b.add_argument("run", help="run directory from 'trr-export train'")
+    add_operand(b, "--run", "RUN", "run directory from 'trr-export train'")
     b.add_argument("--out", required=True, help="bundle directory to write")
-    b.add_argument("--quantize", choices=["int8"],
-                   help="also write a dynamically quantised model (default: none)")
+    b.add_argument("--int8", action="store_true",
+                   help="also write the int8 model (model.int8.onnx, dynamically quantised)")
+    add_old_flag(b, "--quantize", "--int8", choices=["int8"])
     add_force(b, "an existing bundle in --out")
     b.set_defaults(func=cmd_bundle)
 
@@ -413,7 +418,8 @@ def build_parser():
     pr.add_argument("--step", type=int, default=None,
                     help="samples between predictions, a divisor of the bundle's hop "
                     "(default: the hop)")
-    pr.add_argument("--int8", action="store_true", help="use the bundle's quantised model")
+    pr.add_argument("--int8", action="store_true",
+                    help="use the bundle's int8 model (model.int8.onnx)")
     pr.add_argument("--adapt", type=nonnegative_float, default=0.0, metavar="SECONDS",
                     help="adapt to the recording's first SECONDS as the device does (runs "
                     "the device's streaming path, as 'trr-edge replay --adapt'); 0: off, "
@@ -488,7 +494,7 @@ def build_parser():
                      "frame times), 'angles' (n x 15 interior angles in degrees, bundle "
                      "joint order, NaN where no hand) and 'detected' (n, bool). Needs the "
                      "record extra: pip install 'trr-edge[record]'.")
-    lv.add_argument("video", help="video file (e.g. .mp4, .avi, .gif)")
+    add_operand(lv, "--input", "VIDEO", "video file (e.g. .mp4, .avi, .gif)")
     lv.add_argument("--out", required=True, help="output file, must end in .npz")
     add_force(lv, "an existing --out")
     lv.set_defaults(func=cmd_label_video)
@@ -501,7 +507,7 @@ def build_parser():
                      "with no source hold the nearest label and are annotated BAD_sync. "
                      "When the correlation is weak or the quarters disagree, nothing is shifted "
                      "and the report says why. See docs/sync.md.")
-    sy.add_argument("input", metavar="IN", help="recording (.fif)")
+    add_operand(sy, "--input", "IN", "recording (.fif)")
     sy.add_argument("--out", required=True, help="output recording, must end in .fif")
     sy.add_argument("--report", help="also write the estimate as JSON (offset_ms, segments "
                     "with offset_ms and correlation per quarter) to this .json file "
@@ -556,9 +562,8 @@ def build_parser():
                      "landmarks.npz, emg_clock.npz, session.json), with status 'interrupted' "
                      "and what was recovered in session.json. PARTIAL_DIR is only read. See "
                      "docs/record.md.")
-    rv.add_argument("partial", metavar="PARTIAL_DIR",
-                    help="the partial/ directory of the session (or the session directory "
-                    "holding it)")
+    add_operand(rv, "--input", "PARTIAL_DIR", "the partial/ directory of the session (or the "
+                "session directory holding it)")
     rv.add_argument("--out", required=True, help="session directory to write (it may be "
                     "the one holding PARTIAL_DIR)")
     add_force(rv, "existing session files in --out")
