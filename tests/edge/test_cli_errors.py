@@ -92,10 +92,12 @@ def test_replay_counts_skipped_windows_over_the_whole_run(tiny_bundle, tmp_path,
 def test_record_playback_keeps_an_existing_output(tiny_bundle, tmp_path, capsys):
     out = tmp_path / "s.csv"
     out.write_text("keep")
-    fails(capsys, ["record-playback", str(tiny_bundle / "data" / "Subject_01.fif"), str(out)],
+    fails(capsys, ["record-playback", "--input", str(tiny_bundle / "data" / "Subject_01.fif"),
+                   "--out", str(out)],
           "exists", "--force")
     assert out.read_text() == "keep"
-    fails(capsys, ["record-playback", str(tiny_bundle / "data"), str(tmp_path / "t.csv")],
+    fails(capsys, ["record-playback", "--input", str(tiny_bundle / "data"), "--out",
+                   str(tmp_path / "t.csv")],
           "is a directory")
 
 

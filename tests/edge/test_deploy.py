@@ -195,7 +195,7 @@ def test_a_symlinked_source_bundle_is_deployed_by_its_content(bundle, tmp_path):
 
 def test_cli_deploy_prints_the_switch_and_the_reload_command(bundle, tmp_path, capsys):
     dev = tmp_path / "dev"
-    assert edge_main(["deploy", str(bundle), "--to", str(dev), "--name", "v1"]) == 0
+    assert edge_main(["deploy", "--bundle", str(bundle), "--to", str(dev), "--name", "v1"]) == 0
     out = capsys.readouterr().out
     assert f"{dev / 'current'} -> bundles/v1" in out
     assert "sudo systemctl reload trr-edge" in out
@@ -204,7 +204,7 @@ def test_cli_deploy_prints_the_switch_and_the_reload_command(bundle, tmp_path, c
 def test_cli_deploy_reload_without_systemctl_prints_the_command(bundle, tmp_path, capsys,
                                                                 monkeypatch):
     monkeypatch.setattr(shutil, "which", lambda _name: None)
-    assert edge_main(["deploy", str(bundle), "--to", str(tmp_path), "--name", "v1",
+    assert edge_main(["deploy", "--bundle", str(bundle), "--to", str(tmp_path), "--name", "v1",
                       "--reload"]) == 0
     out = capsys.readouterr().out
     assert "systemctl is not available here: run 'systemctl reload trr-edge'" in out
@@ -218,8 +218,8 @@ def test_cli_deploy_reload_failure_is_one_line(bundle, tmp_path, capsys, monkeyp
                                     "Unit trr-edge.service not loaded.' >&2\nexit 5\n")
     (fake / "systemctl").chmod(0o755)
     monkeypatch.setenv("PATH", f"{fake}:{os.environ['PATH']}")
-    assert edge_main(["deploy", str(bundle), "--to", str(tmp_path / "dev"), "--name", "v1",
-                      "--reload"]) == 1
+    assert edge_main(["deploy", "--bundle", str(bundle), "--to", str(tmp_path / "dev"),
+                      "--name", "v1", "--reload"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "the bundle is deployed but 'systemctl reload trr-edge' failed" \
         in err[0] and "Unit trr-edge.service not loaded" in err[0]
@@ -228,7 +228,7 @@ def test_cli_deploy_reload_failure_is_one_line(bundle, tmp_path, capsys, monkeyp
 
 def test_cli_deploy_bad_bundle_one_line_rc_1(bundle, tmp_path, capsys):
     bad = corrupt(bundle, tmp_path / "bad")
-    assert edge_main(["deploy", str(bad), "--to", str(tmp_path / "dev")]) == 1
+    assert edge_main(["deploy", "--bundle", str(bad), "--to", str(tmp_path / "dev")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("trr-edge: error: ") and "sha256" in err[0]
     assert not (tmp_path / "dev").exists()

@@ -380,7 +380,8 @@ def test_sighup_to_trr_edge_run_swaps_and_keeps_the_start_flags(bundles, tmp_pat
         assert first.startswith('{"t": 599'), first + p.stderr.read() if p.poll() else first
         lines.append(first)
         deployed = subprocess.run([sys.executable, "-m", "edge.cli", "deploy",
-                                   str(bundles["b"]), "--to", str(dev), "--name", "second"],
+                                   "--bundle", str(bundles["b"]), "--to", str(dev),
+                                   "--name", "second"],
                                   capture_output=True, text=True, timeout=60)
         assert deployed.returncode == 0, deployed.stderr
         conf.write_text(f"bundle: {dev / 'current'}\nrate_hz: 10\ntelemetry: {tele_b}\n")

@@ -198,11 +198,12 @@ def test_bundle_is_refused(trained, tmp_path, capsys):
         write_bundle(run, tmp_path / "bundle")
     assert "trr, trr-simplified, mlp-cmts" in str(err.value)
     assert not (tmp_path / "bundle").exists()
-    line = user_error(export_main, capsys, ["bundle", str(run), "--out", str(tmp_path / "b")],
+    line = user_error(export_main, capsys,
+                      ["bundle", "--run", str(run), "--out", str(tmp_path / "b")],
                       "vemg2pose", "covariance-feature models")
     assert "raw EMG windows" in line
     env = save_run(trained["crnn-envelope"], tmp_path / "env", ["S1"], TrainConfig(epochs=2))
-    user_error(export_main, capsys, ["bundle", str(env), "--out", str(tmp_path / "b")],
+    user_error(export_main, capsys, ["bundle", "--run", str(env), "--out", str(tmp_path / "b")],
                "crnn-envelope", "EMG envelope windows")
     assert not (tmp_path / "b").exists()
     assert json.loads((run / "run.json").read_text())["kind"] == "vemg2pose"

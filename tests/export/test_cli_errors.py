@@ -117,10 +117,11 @@ def test_train_out_is_checked_before_training(tiny_bundle, tmp_path, capsys):
 def test_bundle_out_file_and_existing_bundle(tiny_bundle, tmp_path, capsys):
     f = tmp_path / "file"
     f.write_text("x")
-    fails(capsys, ["bundle", str(tiny_bundle / "run"), "--out", str(f)], "is a file",
+    fails(capsys, ["bundle", "--run", str(tiny_bundle / "run"), "--out", str(f)], "is a file",
           "a bundle is a directory")
     manifest = (tiny_bundle / "bundle" / "manifest.json").read_text()
-    fails(capsys, ["bundle", str(tiny_bundle / "run"), "--out", str(tiny_bundle / "bundle")],
+    fails(capsys, ["bundle", "--run", str(tiny_bundle / "run"), "--out",
+                   str(tiny_bundle / "bundle")],
           "already holds a bundle", "--force")
     assert (tiny_bundle / "bundle" / "manifest.json").read_text() == manifest
 

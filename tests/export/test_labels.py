@@ -401,7 +401,7 @@ def fails(capsys, args, *words):
 @needs_model
 def test_label_video_writes_the_npz(tmp_path, capsys):
     out = tmp_path / "sub" / "angles.npz"
-    assert export_main(["label-video", str(GIF), "--out", str(out)]) == 0
+    assert export_main(["label-video", "--input", str(GIF), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "80 frames" in printed and "hand in" in printed
     with np.load(out) as z:
@@ -410,12 +410,13 @@ def test_label_video_writes_the_npz(tmp_path, capsys):
         assert z["detected"].shape == (80,) and z["detected"].dtype == bool
         assert np.isnan(z["angles"][~z["detected"]]).all()
         assert f"({z['detected'].mean():.0%})" in printed
-    fails(capsys, ["label-video", str(GIF), "--out", str(out)], "exists", "--force")
-    assert export_main(["label-video", str(GIF), "--out", str(out), "--force"]) == 0
+    fails(capsys, ["label-video", "--input", str(GIF), "--out", str(out)], "exists", "--force")
+    assert export_main(["label-video", "--input", str(GIF), "--out", str(out), "--force"]) == 0
 
 
 def test_label_video_missing_video(tmp_path, capsys):
-    fails(capsys, ["label-video", str(tmp_path / "none.mp4"), "--out", str(tmp_path / "a.npz")],
+    fails(capsys, ["label-video", "--input", str(tmp_path / "none.mp4"), "--out",
+                   str(tmp_path / "a.npz")],
           "none.mp4", "does not exist", "check the path")
 
 
@@ -423,9 +424,10 @@ def test_label_video_refuses_an_existing_out_before_any_work(tmp_path, capsys, m
     out = tmp_path / "a.npz"
     out.write_bytes(b"keep")
     monkeypatch.setitem(sys.modules, "cv2", None)  # the check must come before any import
-    fails(capsys, ["label-video", str(GIF), "--out", str(out)], "exists", "--force")
+    fails(capsys, ["label-video", "--input", str(GIF), "--out", str(out)], "exists", "--force")
     assert out.read_bytes() == b"keep"
-    fails(capsys, ["label-video", str(GIF), "--out", str(tmp_path / "a.txt")], "a.txt.npz")
+    fails(capsys, ["label-video", "--input", str(GIF), "--out", str(tmp_path / "a.txt")],
+          "a.txt.npz")
 
 
 @pytest.mark.parametrize("missing", ["cv2", "mediapipe"])
@@ -434,7 +436,7 @@ def test_label_video_without_the_record_extra(tmp_path, capsys, monkeypatch, mis
     has_cv2 = importlib.util.find_spec("cv2") is not None
     named = "mediapipe" if missing == "mediapipe" and has_cv2 else "OpenCV (cv2)"
     monkeypatch.setitem(sys.modules, missing, None)
-    fails(capsys, ["label-video", str(GIF), "--out", str(tmp_path / "a.npz")],
+    fails(capsys, ["label-video", "--input", str(GIF), "--out", str(tmp_path / "a.npz")],
           f"needs {named}", "not installed", "pip install 'trr-edge[record]'")
     assert not (tmp_path / "a.npz").exists()
 
@@ -446,7 +448,7 @@ def test_a_broken_cv2_says_what_to_install(tmp_path, capsys, monkeypatch):
         "raise ImportError('libGL.so.1: cannot open shared object file')\n")
     monkeypatch.delitem(sys.modules, "cv2", raising=False)
     monkeypatch.syspath_prepend(str(fake.parent))
-    fails(capsys, ["label-video", str(GIF), "--out", str(tmp_path / "a.npz")],
+    fails(capsys, ["label-video", "--input", str(GIF), "--out", str(tmp_path / "a.npz")],
           "installed but cannot be imported", "libGL.so.1", "apt-get install libgl1",
           "opencv-python-headless")
 
@@ -455,6 +457,6 @@ def test_a_broken_cv2_says_what_to_install(tmp_path, capsys, monkeypatch):
 def test_label_video_unreadable_video(tmp_path, capsys):
     bad = tmp_path / "bad.mp4"
     bad.write_text("not a video\n")
-    fails(capsys, ["label-video", str(bad), "--out", str(tmp_path / "a.npz")],
+    fails(capsys, ["label-video", "--input", str(bad), "--out", str(tmp_path / "a.npz")],
           "bad.mp4", "cannot read", "as a video", "complete video file")
     assert not (tmp_path / "a.npz").exists()

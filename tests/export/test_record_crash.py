@@ -82,7 +82,7 @@ def kill_and_recover(proc, partial, landed, out, capsys):
     proc.kill()
     proc.wait(timeout=30)
     streamed = on_disk(partial)
-    assert main(["recover", str(partial), "--out", str(out)]) == 0
+    assert main(["recover", "--input", str(partial), "--out", str(out)]) == 0
     capsys.readouterr()
     doc = json.loads((out / "session.json").read_text())
     lost = t_kill - (doc["clock"]["start_monotonic"] + doc["duration_s"])
@@ -370,22 +370,23 @@ def test_a_session_with_no_emg_is_not_complete_on_the_command_line(tmp_path, cap
 def test_recover_refuses_what_it_cannot_recover(tmp_path, capsys):
     plain = tmp_path / "plain"
     plain.mkdir()
-    user_error(main, capsys, ["recover", str(plain), "--out", str(tmp_path / "o")],
+    user_error(main, capsys, ["recover", "--input", str(plain), "--out", str(tmp_path / "o")],
                "not a partial session")
-    user_error(main, capsys, ["recover", str(tmp_path / "nope"), "--out", str(tmp_path / "o")],
+    user_error(main, capsys,
+               ["recover", "--input", str(tmp_path / "nope"), "--out", str(tmp_path / "o")],
                "does not exist")
     bad = tmp_path / "bad" / "partial"
     bad.mkdir(parents=True)
     (bad / "meta.json").write_text("not json")
-    user_error(main, capsys, ["recover", str(bad), "--out", str(tmp_path / "o")],
+    user_error(main, capsys, ["recover", "--input", str(bad), "--out", str(tmp_path / "o")],
                "cannot be read")
     empty = tmp_path / "empty"
     (empty / "partial").mkdir(parents=True)
     (empty / "partial" / "meta.json").write_text(json.dumps(
         {"format": 1, "fs": 500.0, "n_channels": 8}))
-    user_error(main, capsys, ["recover", str(empty / "partial"), "--out",
+    user_error(main, capsys, ["recover", "--input", str(empty / "partial"), "--out",
                               str(tmp_path / "o")], "holds no EMG sample")
-    user_error(main, capsys, ["recover", str(empty / "partial"), "--out",
+    user_error(main, capsys, ["recover", "--input", str(empty / "partial"), "--out",
                               str(empty / "partial" / "x")], "inside the partial session")
 
 
@@ -397,11 +398,11 @@ def test_recover_needs_force_over_a_session_and_may_write_beside_its_input(tmp_p
     record(s, minutes=1 / 60, source="synthetic", labels=flat_labels(60), progress=quiet,
            install_signals=False)
     before = (s / "session.json").read_text()
-    line = user_error(main, capsys, ["recover", str(s / "partial"), "--out", str(s)],
+    line = user_error(main, capsys, ["recover", "--input", str(s / "partial"), "--out", str(s)],
                       "--force")
     assert "session.json" in line and (s / "session.json").read_text() == before
     # the session directory itself names its partial/; with --force it is rewritten
-    assert main(["recover", str(s), "--out", str(s), "--force"]) == 0
+    assert main(["recover", "--input", str(s), "--out", str(s), "--force"]) == 0
     assert "recovered" in capsys.readouterr().out
     assert json.loads((s / "session.json").read_text())["status"] == "interrupted"
     assert (s / "partial" / "meta.json").exists()

@@ -151,7 +151,7 @@ def test_too_short_and_bad_input():
 
 
 def test_cli_default_threshold_is_the_module_constant():
-    args = build_parser().parse_args(["sync", "a.fif", "--out", "b.fif"])
+    args = build_parser().parse_args(["sync", "--input", "a.fif", "--out", "b.fif"])
     assert args.min_correlation == MIN_CORRELATION
 
 
@@ -163,7 +163,8 @@ def fif(recs, tmp_path_factory):
 
 def test_cli_writes_shifted_recording_and_report(fif, tmp_path, capsys):
     out, rep = tmp_path / "out.fif", tmp_path / "sub" / "sync.json"
-    assert export_main(["sync", str(fif[250]), "--out", str(out), "--report", str(rep)]) == 0
+    assert export_main(["sync", "--input", str(fif[250]), "--out", str(out), "--report",
+                        str(rep)]) == 0
     assert "labels lag the EMG by" in capsys.readouterr().out
     doc = json.loads(rep.read_text())
     assert doc["applied"] is True
@@ -176,11 +177,11 @@ def test_cli_writes_shifted_recording_and_report(fif, tmp_path, capsys):
     assert dst.annotations[-1][2] == BAD_SYNC
     assert dst.annotations[-1][0] == pytest.approx((src.n_times - shift) / src.fs, abs=1e-3)
     # an existing output is not replaced without --force, the report neither
-    fails(capsys, ["sync", str(fif[250]), "--out", str(out)], "exists", "--force")
-    fails(capsys, ["sync", str(fif[250]), "--out", str(tmp_path / "new.fif"), "--report",
+    fails(capsys, ["sync", "--input", str(fif[250]), "--out", str(out)], "exists", "--force")
+    fails(capsys, ["sync", "--input", str(fif[250]), "--out", str(tmp_path / "new.fif"), "--report",
                    str(rep)], "--report", "exists", "--force")
     assert not (tmp_path / "new.fif").exists()
-    assert export_main(["sync", str(fif[250]), "--out", str(out), "--report", str(rep),
+    assert export_main(["sync", "--input", str(fif[250]), "--out", str(out), "--report", str(rep),
                         "--force"]) == 0
 
 
@@ -190,7 +191,7 @@ def test_cli_weak_writes_unshifted(recs, tmp_path, capsys):
                               fs=recs[0].fs)
     src = write_recording(mixed, tmp_path / "mixed.fif")
     out, rep = tmp_path / "out.fif", tmp_path / "sync.json"
-    assert export_main(["sync", str(src), "--out", str(out), "--report", str(rep)]) == 0
+    assert export_main(["sync", "--input", str(src), "--out", str(out), "--report", str(rep)]) == 0
     assert "NOT synchronised (weak)" in capsys.readouterr().out
     doc = json.loads(rep.read_text())
     assert doc["applied"] is False and doc["applied_shift"] == 0 and doc["reason"]
@@ -200,14 +201,14 @@ def test_cli_weak_writes_unshifted(recs, tmp_path, capsys):
 
 
 def test_cli_user_errors(fif, tmp_path, capsys):
-    fails(capsys, ["sync", str(tmp_path / "nope.fif"), "--out", str(tmp_path / "o.fif")],
-          "IN", "does not exist")
-    fails(capsys, ["sync", str(fif[0]), "--out", str(fif[0]), "--force"], "is the input")
-    fails(capsys, ["sync", str(fif[0]), "--out", str(tmp_path / "o.txt")],
+    fails(capsys, ["sync", "--input", str(tmp_path / "nope.fif"), "--out", str(tmp_path / "o.fif")],
+          "--input", "does not exist")
+    fails(capsys, ["sync", "--input", str(fif[0]), "--out", str(fif[0]), "--force"], "is the input")
+    fails(capsys, ["sync", "--input", str(fif[0]), "--out", str(tmp_path / "o.txt")],
           "the output is a .fif file")
-    fails(capsys, ["sync", str(fif[0]), "--out", str(tmp_path / "o.fif"),
+    fails(capsys, ["sync", "--input", str(fif[0]), "--out", str(tmp_path / "o.fif"),
                    "--min-correlation", "1.5"], "--min-correlation", "(0, 1]")
     short = write_recording(make_recording(minutes=0.5), tmp_path / "short.fif")
-    fails(capsys, ["sync", str(short), "--out", str(tmp_path / "o.fif")], "30.0 s long",
+    fails(capsys, ["sync", "--input", str(short), "--out", str(tmp_path / "o.fif")], "30.0 s long",
           "record longer")
     assert not (tmp_path / "o.fif").exists()

@@ -35,8 +35,8 @@ def workdir(tmp_path_factory):
             "--epochs", "2", "--seed", "1")
     assert r.returncode == 0, r.stderr
     assert "epoch   1/2" in r.stdout and "val" in r.stdout
-    r = cli("export.cli", "bundle", str(d / "run"), "--out", str(d / "bundle"),
-            "--quantize", "int8")
+    r = cli("export.cli", "bundle", "--run", str(d / "run"), "--out", str(d / "bundle"),
+            "--int8")
     assert r.returncode == 0, r.stderr
     assert "linear_before_reset=1" in r.stdout and "parity" in r.stdout
     return d
@@ -217,7 +217,7 @@ def test_metrics():
 
 @pytest.mark.parametrize("args,msg", [
     (["train", "--data", "{tmp}/none", "--out", "{tmp}/r"], "does not exist"),
-    (["bundle", "{tmp}", "--out", "{tmp}/b"], "not a training run"),
+    (["bundle", "--run", "{tmp}", "--out", "{tmp}/b"], "not a training run"),
     (["train", "--data", "{data}", "--subjects", "Subject_07", "--out", "{tmp}/r"],
      "no recording for Subject_07"),
     (["predict", "--bundle", "{tmp}", "--input", "{data}/Subject_01.fif", "--out", "{tmp}/p.npz"],

@@ -19,7 +19,7 @@
 #   - the project as a wheel, built from the working tree's files (tracked and untracked, not
 #     ignored), so entry points and console scripts exist as on a Pi; the device's
 #     dependencies (the wheel's own requirements, the hand extra, mne) as aarch64 wheels;
-#   - on the host: a demo bundle (re-written with --quantize int8), a synthetic FIF
+#   - on the host: a demo bundle (re-written with --int8), a synthetic FIF
 #     recording, its playback CSV, x86 replays (the FIF also with --int8);
 #   - in the emulated Python: every module of edge and firmware_bridge, trr-edge --version,
 #     check, replay of the FIF and of the CSV, run on the playback source (the MindRove SDK's
@@ -308,14 +308,14 @@ install_project() {
 
 host_bundle() {
     "$HOST_BIN/trr-export" demo --dir "$RUN/demo" --minutes 1 --epochs 5 --seconds 1
-    "$HOST_BIN/trr-export" bundle "$RUN/demo/run" --out "$BUNDLE" --quantize int8 --force \
+    "$HOST_BIN/trr-export" bundle --run "$RUN/demo/run" --out "$BUNDLE" --int8 --force \
         | tee "$RUN/bundle.out"
     grep '^int8: ' "$RUN/bundle.out" | sed 's/^int8: //; s/, validation MAE.*//' >"$NOTE"
 }
 
 host_recording() {
     "$HOST_BIN/trr-export" synth --out "$RUN/rec" --minutes 0.5 --seed 7
-    "$HOST_BIN/trr-edge" record-playback "$FIF" "$CSV"
+    "$HOST_BIN/trr-edge" record-playback --input "$FIF" --out "$CSV"
 }
 
 host_replays() {
@@ -392,7 +392,7 @@ step "project wheel (pip wheel --no-deps)" \
 step "aarch64 wheels of the device dependencies" \
     "could not download the aarch64 wheels: $NET and the package index" get_deps
 step "project wheel into the aarch64 site" "" install_project
-step "x86: demo bundle with int8 (trr-export demo, bundle --quantize int8)" "" host_bundle
+step "x86: demo bundle with int8 (trr-export demo, bundle --int8)" "" host_bundle
 step "x86: recording and its playback CSV" "" host_recording
 step "x86: replay of the FIF and of the CSV, the FIF with --int8" "" host_replays
 step "aarch64: import every edge and firmware_bridge module" "" guest_imports
