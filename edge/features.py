@@ -910,21 +910,14 @@ class StreamingFeatures:
         the same switch).
         """
         cov, bank, spec = self._cov, self._filters, self.spec
-        n, c = self.step, spec.n_channels
+        n = self.step
         if cov.block != n or not 0 < n <= bank.block_max:
             return None
         ad = self.adaptation
         adapted_window, zscored = self._adapted_window, self._zscored
-        bank._pinned.add(n)  # its buffers stay: they are bound here
-        block = bank._block(n)
-        mats, bufs, states, _ = block
-        scale = bank._scale
-        ins = [buf[:, :c, :n] for buf in bufs]  # a chunk's samples go here ...
-        rows = [buf[:, :c] for buf in bufs]  # ... next to the state the last chunk left
-        outs = [buf[:, :, :n] for buf in bufs]  # the bands and the constant row
-        outs_t = [o.transpose(0, 2, 1) for o in outs]
-        ring, n_blocks, window_cov = cov._ring, cov.n_blocks, cov._window
-        min_seen = spec.window - n  # from here on every block completes a window
+        filter_block, commit = bank.block_step(n)
+        ends_window, push_block = cov.next_block_ends_window, cov.push_block
+        window_cov = cov.window_covariance
         tangent = self._tangent.apply
         row = [None, None]  # self._vectors and its first row as (n_bands, n_tangent)
         invsqrt = self.state.reference_invsqrt
@@ -935,10 +928,9 @@ class StreamingFeatures:
         sat2 = None if self.saturation is None else self.saturation ** 2
         errstate, isfinite = np.errstate, math.isfinite
         low, high = np.minimum.reduce, np.maximum.reduce
-        multiply, matmul = np.multiply, np.matmul
 
         def fast(x):
-            if cov._fill or cov.n_seen < min_seen:
+            if not ends_window():
                 return False
             vectors = self._vectors
             if vectors is not row[0]:  # (re)allocated by _grow
@@ -950,22 +942,12 @@ class StreamingFeatures:
                 squares = flat @ flat  # as in _clean: below sat² no sample reaches sat
                 if not (isfinite(squares) if sat2 is None else squares < sat2):
                     return False
-                i = block[3]
-                if bank._live is not states[i]:
-                    bank._move_state(states[i])
-                multiply(x, scale, out=ins[i])  # every band's input, scaled
-                matmul(rows[i], mats, out=rows[1 - i])
-                y = outs[1 - i]
+                y, y_t = filter_block(x)
                 if check and not (-bound <= low(y, axis=None) and high(y, axis=None) <= bound):
-                    return False  # the state the chunk came with is still in place
-                bank._live = states[1 - i]
-                block[3] = 1 - i
+                    return False  # not committed: the state the chunk came with stays
+                commit()
                 self._chunk_bad = _NO_BAD
-                h = cov._head
-                matmul(y, outs_t[1 - i], out=ring[h])
-                cov._head = (h + 1) % n_blocks
-                cov.n_seen += n
-                end = cov.n_seen - 1
+                end = push_block(y, y_t)
                 self._ends[0] = end
                 self._valid[0] = end - first_end > self.last_bad + settle
                 self._count = 1

@@ -150,7 +150,13 @@ class BlockCovariance:
         self._covs = np.zeros((g, c, c))
         self._covs_diag = self._covs.reshape(g, c * c)[:, :: c + 1]
         self._work = {}
-        self._window = self._make_window()
+        #: ``window_covariance() -> covs``: the OAS covariance of the window that ended at
+        #: the last sample pushed, shape ``(n_groups, n_channels, n_channels)``, an internal
+        #: buffer valid until the next push (a closure over the buffers: the steady state
+        #: runs it every step, so its lookups are done once). Only right after a window
+        #: ended (:meth:`push` calls it then; after :meth:`push_block`, when
+        #: :meth:`next_block_ends_window` said so).
+        self.window_covariance = self._make_window()
         self.reset()
 
     def reset(self):
@@ -184,6 +190,36 @@ class BlockCovariance:
         since = (self.n_seen - 1 - first_end) % self.step
         return self.step - since
 
+    def next_block_ends_window(self):
+        """True when the sums stand at a block boundary and the next ``block`` samples
+        complete a window (the usual chunk of the steady state, for :meth:`push_block`)."""
+        return self._fill == 0 and self.samples_to_next_end() == self.block
+
+    def push_block(self, x, x_t):
+        """Accumulate exactly one block at a block boundary; no callback.
+
+        The fast form of :meth:`push` for a chunk of ``block`` samples when no block is
+        being filled (:meth:`next_block_ends_window` tells the caller whether a window ends
+        with it; :attr:`window_covariance` then gives its covariance).
+
+        Parameters
+        ----------
+        x : ndarray, shape (n_groups, n_channels + 1, block)
+            Laid out as for :meth:`push`, :attr:`unit` in the last row.
+        x_t : ndarray, shape (n_groups, block, n_channels + 1)
+            ``x.transpose(0, 2, 1)`` (a view the caller keeps).
+
+        Returns
+        -------
+        end : int
+            Index of the block's last sample (since reset).
+        """
+        h = self._head
+        np.matmul(x, x_t, out=self._ring[h])
+        self._head = (h + 1) % self.n_blocks
+        self.n_seen += self.block
+        return self.n_seen - 1
+
     def push(self, x, on_window):
         """Accumulate a chunk and call ``on_window(end, covs)`` for every window it completes.
 
@@ -210,7 +246,7 @@ class BlockCovariance:
             self.n_seen += n
             end = self.n_seen - 1
             if end >= window - 1 and (end - window + 1) % step == 0:
-                on_window(end, self._window_cov())
+                on_window(end, self.window_covariance())
             return
         pos = 0
         while pos < n:
@@ -233,7 +269,7 @@ class BlockCovariance:
                 self._fill = 0
                 end = self.n_seen - 1
                 if end >= window - 1 and (end - window + 1) % step == 0:
-                    on_window(end, self._window_cov())
+                    on_window(end, self.window_covariance())
 
     @property
     def empirical(self):
@@ -245,9 +281,6 @@ class BlockCovariance:
             np.divide(self._centred, self.window, out=self._emp)
             self._emp_end = self.n_seen
         return self._emp
-
-    def _window_cov(self):
-        return self._window()
 
     def _make_window(self):
         """The window's OAS covariance from the ring: a closure over the buffers (the steady

@@ -71,7 +71,7 @@ def design_bandpass(low_hz, high_hz, fs, order=4):
         raise ValueError(
             f"band ({low_hz}, {high_hz}) Hz must satisfy 0 < low < high < fs/2 = {fs / 2}"
         )
-    from scipy import signal
+    from scipy import signal  # heavy: scipy.signal only where a filter is designed
 
     sos = signal.butter(order, [low_hz, high_hz], btype="bandpass", fs=fs, output="sos")
     return check_stable(sos, f"band-pass {low_hz}-{high_hz} Hz")
@@ -165,7 +165,7 @@ def design_notch(freq_hz, width_hz, fs):
         raise ValueError(f"notch at {freq_hz} Hz must lie in (0, fs/2 = {fs / 2})")
     if width_hz <= 0:
         raise ValueError(f"notch width must be positive, got {width_hz}")
-    from scipy import signal
+    from scipy import signal  # heavy: scipy.signal only where a filter is designed
 
     b, a = signal.iirnotch(freq_hz, freq_hz / width_hz, fs=fs)
     return check_stable(signal.tf2sos(b, a), f"notch {freq_hz} Hz")
@@ -184,7 +184,7 @@ def causal_filter(sos, x):
     y : ndarray, shape (..., n_times)
         A new array; ``x`` is not modified.
     """
-    from scipy import signal
+    from scipy import signal  # heavy: scipy.signal only for the batch form
 
     return signal.sosfilt(sos, x, axis=-1)
 
@@ -314,7 +314,7 @@ class SosFilter:
                 out[...] = x
             _sosfilt_kernel(self.sos, out, self._zi)
             return out
-        from scipy import signal
+        from scipy import signal  # heavy: only where sosfilt's kernel is not usable
 
         y, zf = signal.sosfilt(self.sos, x, axis=-1, zi=self._zi)
         self._zi[...] = zf
@@ -334,7 +334,7 @@ def _run_cascade(sos, x, zi):
     if FAST_KERNEL:
         _sosfilt_kernel(sos, x, zi)
         return
-    from scipy import signal
+    from scipy import signal  # heavy: only where sosfilt's kernel is not usable
 
     y, zf = signal.sosfilt(sos, x, axis=-1, zi=np.moveaxis(zi, 1, 0))
     x[...] = y
@@ -460,6 +460,61 @@ class FilterBank:
                 buf[:, c] = self.last_row
             got = self._blocks[n] = [mats, bufs, [buf[:, :c, n:] for buf in bufs], 0]
         return got
+
+    def block_step(self, n):
+        """The matrix form for chunks of exactly ``n`` samples, split into two steps.
+
+        For a caller that runs one chunk length over and over (the steady state of the
+        streaming features) and may refuse a chunk's output: the block of length ``n`` is
+        built and pinned (it stays through cache clears), and every lookup is done here,
+        once.
+
+        Parameters
+        ----------
+        n : int
+            Chunk length, ``0 < n <= block_max``.
+
+        Returns
+        -------
+        run : callable
+            ``run(x) -> (y, y_t)`` filters the chunk ``x``, shape (n_channels, n), with
+            the same operations as :meth:`process`: ``y`` is its output, shape
+            ``(n_bands, n_channels + 1, n)`` (the layout of :meth:`process`), ``y_t`` the
+            transposed view of ``y``, both internal buffers valid until the next chunk.
+            The state after the chunk is held aside: until ``commit()`` the bank's state
+            is still the one the chunk came with, so a refused chunk can go through
+            :meth:`process` as if ``run`` had not been called.
+        commit : callable
+            ``commit()`` makes the state after the last ``run`` the bank's state (call it
+            once per accepted chunk, before the next chunk).
+        """
+        n, c = int(n), self.n_channels
+        if not 0 < n <= self.block_max:
+            raise ValueError(f"block_step needs 0 < n <= block_max ({self.block_max}), got {n}")
+        self._pinned.add(n)  # its buffers stay: they are bound below
+        block = self._block(n)
+        mats, bufs, states, _ = block
+        scale = self._scale
+        ins = [buf[:, :c, :n] for buf in bufs]  # a chunk's samples go here ...
+        rows = [buf[:, :c] for buf in bufs]  # ... next to the state the last chunk left
+        outs = [buf[:, :, :n] for buf in bufs]  # the bands and the constant row
+        outs_t = [o.transpose(0, 2, 1) for o in outs]
+        multiply, matmul = np.multiply, np.matmul
+
+        def run(x):
+            i = block[3]
+            if self._live is not states[i]:
+                self._move_state(states[i])
+            multiply(x, scale, out=ins[i])  # every band's input, scaled
+            matmul(rows[i], mats, out=rows[1 - i])
+            return outs[1 - i], outs_t[1 - i]
+
+        def commit():
+            i = block[3]
+            self._live = states[1 - i]
+            block[3] = 1 - i
+
+        return run, commit
 
     def gains(self, n=None):
         """Per band, the sum of the absolute impulse response of its chain (the largest

@@ -33,6 +33,7 @@ def _eigh_gufunc():
     where the decomposition fails it gives NaN instead of raising, which the callers check.
     """
     try:
+        # numpy's private module: it may be missing or change, and then eigh is used
         from numpy.linalg import _umath_linalg
 
         kernel = _umath_linalg.eigh_lo
@@ -153,6 +154,16 @@ class TangentMap:
     Parameters
     ----------
     n_groups, n_channels : int
+
+    Attributes
+    ----------
+    apply : callable
+        ``apply(covs, ref_invsqrt, out) -> finite``: what :meth:`__call__` computes, as a
+        closure over the buffers for a caller that maps a window every step (its lookups
+        are done once); returns whether the numbers were all finite instead of setting
+        :attr:`finite`.
+    finite : bool
+        Whether the last :meth:`__call__`'s numbers were all finite.
     """
 
     def __init__(self, n_groups, n_channels):
@@ -169,8 +180,8 @@ class TangentMap:
         self._vals_flat = self._vals.reshape(-1)
         self._ones = np.ones(g * c)
         self._vecs = np.zeros((g, c, c))
-        #: Whether the last call's numbers were all finite (its eigenvalues were: numpy's
-        #: kernel gives NaN eigenvalues and vectors together where it fails).
+        # the last call's eigenvalues were finite (numpy's kernel gives NaN eigenvalues and
+        # vectors together where it fails)
         self.finite = True
         self.apply = self._make_apply()
 
