@@ -29,20 +29,22 @@ import numpy as np
 
 from edge.adapt import Adaptation
 from edge.errors import UserError
-from edge.features import SequenceBuffer, StreamingFeatures
+from edge.features import MIN_LIVE_STEP, SequenceBuffer, StreamingFeatures
 
 log = logging.getLogger(__name__)
 
 
 def step_for_rate(spec, rate_hz):
-    """Samples between predictions for an output rate; it must divide the hop.
+    """Samples between predictions for an output rate: a whole number of samples that the
+    step rule allows for a live rate (:meth:`~edge.features.spec.FeatureSpec.allows_step`
+    with ``minimum`` :data:`~edge.features.spec.MIN_LIVE_STEP`: it divides the hop and is
+    at least 10 samples).
 
     At 500 Hz with a hop of 50: 10 Hz (every 50 samples), 20 Hz (25) or 50 Hz (10).
     """
     step = spec.fs / float(rate_hz)
-    allowed = [d for d in range(spec.hop, 0, -1) if spec.hop % d == 0 and d >= 10]
-    if abs(step - round(step)) > 1e-9 or int(round(step)) not in allowed:
-        rates = ", ".join(f"{spec.fs / d:g}" for d in allowed)
+    if abs(step - round(step)) > 1e-9 or not spec.allows_step(int(round(step)), MIN_LIVE_STEP):
+        rates = ", ".join(f"{spec.fs / d:g}" for d in spec.allowed_steps(MIN_LIVE_STEP))
         raise UserError(f"rate {rate_hz:g} Hz is not available: a prediction every "
                         f"{step:g} samples must divide the hop ({spec.hop}); use one of "
                         f"{rates} Hz")

@@ -29,9 +29,11 @@ PLOT_JOINTS = ("Index_PIP", "Middle_PIP", "Thumb_MCP")
 
 
 def check_step(spec, step):
-    """Raise :class:`UserError` unless ``step`` (or None, the hop) divides the hop."""
-    if step is not None and (step <= 0 or spec.hop % step):
-        allowed = ", ".join(str(d) for d in range(spec.hop, 0, -1) if spec.hop % d == 0)
+    """Raise :class:`UserError` unless ``step`` (or None, the hop) divides the hop (the step
+    rule, :meth:`~edge.features.spec.FeatureSpec.allows_step`, with no floor: offline any
+    divisor works)."""
+    if step is not None and not spec.allows_step(step):
+        allowed = ", ".join(str(d) for d in spec.allowed_steps())
         raise UserError(f"--step {step}: a step must divide the bundle's hop ({spec.hop} "
                         f"samples); use one of {allowed}")
 
