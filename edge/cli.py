@@ -224,7 +224,7 @@ def build_parser():
                    help="stop after this many seconds (default: run until stopped)")
     r.add_argument("--int8", action="store_true",
                    help="run the bundle's int8 model (model.int8.onnx) instead of the float "
-                   "one (default: the config's quantized, else the float model)")
+                   "one (default: the config's int8, else the float model)")
     r.add_argument("--summary-every", type=positive_float,
                    help="seconds between summary lines (default: the config's, else 10)")
     r.add_argument("--adapt", type=nonnegative_float, metavar="SECONDS",

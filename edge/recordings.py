@@ -182,7 +182,7 @@ def _import_mne():
         raise UserError(
             "reading or writing FIF recordings needs mne: pip install mne (or "
             "'trr-edge[export]'); on the device, convert the recording on the workstation with "
-            "'trr-edge record-playback REC.fif OUT.csv' and use the CSV instead"
+            "'trr-edge record-playback --input REC.fif --out OUT.csv' and use the CSV instead"
         ) from exc
     mne.set_log_level("ERROR")
     return mne

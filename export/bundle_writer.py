@@ -5,7 +5,7 @@ The export is checked, not trusted: every GRU node must carry
 something else), and ONNX Runtime must reproduce PyTorch on the run's real
 validation sequences to 1e-4 degrees.  Either failure aborts the export.
 
-The int8 model (``--quantize int8``) is quantised as :data:`INT8_SCHEME` says, chosen so
+The int8 model (``--int8``) is quantised as :data:`INT8_SCHEME` says, chosen so
 that the integer kernels of every CPU the device may have compute the same products (no
 saturating 16-bit sums on x86 without VNNI, see ``docs/bundle.md``); the manifest records
 its difference from the float model on the validation sequences, with the platform it was

@@ -20,7 +20,7 @@ rate_hz: 10
 telemetry: null
 
 # Run the bundle's int8 model instead of the float one (if the bundle has one).
-quantized: false
+int8: false
 
 log_level: info
 

@@ -49,7 +49,7 @@ class Bundle:
             if self.int8_path is None:
                 raise BundleError(
                     f"bundle {self.path} has no quantised model; rebuild it with "
-                    "'trr-export bundle RUN --quantize int8' or run the float model"
+                    "'trr-export bundle --run RUN --int8' or run the float model"
                 )
             return self.int8_path
         return self.model_path

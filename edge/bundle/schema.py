@@ -45,8 +45,8 @@ ZSCORE_MODES = ("pooled", "per-subject")
 _HASHED_IN_MEMORY = (PIPELINE, MODEL, MODEL_INT8)
 _MAX_ONNX_DEPTH = 64
 _HEX = frozenset("0123456789abcdef")
-_REBUILD = "re-export it with 'trr-export bundle RUN --out DIR'"
-_REBUILD_INT8 = "re-export it with 'trr-export bundle RUN --out DIR --quantize int8'"
+_REBUILD = "re-export it with 'trr-export bundle --run RUN --out DIR'"
+_REBUILD_INT8 = "re-export it with 'trr-export bundle --run RUN --out DIR --int8'"
 
 
 class BundleError(UserError):

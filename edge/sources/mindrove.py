@@ -91,7 +91,7 @@ class MindroveSource(Source):
         if playback_file is not None:
             if not os.path.isfile(playback_file):
                 raise UserError(f"playback file {playback_file} does not exist; write one with "
-                                "'trr-edge record-playback REC.fif OUT.csv'")
+                                "'trr-edge record-playback --input REC.fif --out OUT.csv'")
             self.name = "playback"
             self.no_data_hint = (f"the SDK's playback board delivered nothing from "
                                  f"{playback_file}; check that it is a file written by "
@@ -239,7 +239,7 @@ class MindroveSource(Source):
 
 
 #: Where a missing playback file comes from (said when it does not exist).
-WRITE_ONE = "write one with 'trr-edge record-playback REC.fif OUT.csv'"
+WRITE_ONE = "write one with 'trr-edge record-playback --input REC.fif --out OUT.csv'"
 
 
 @dataclass

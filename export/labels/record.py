@@ -231,7 +231,7 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     info["source_dropped"] = int(getattr(src, "dropped", 0))
     info["targets"] = teleop.targets if teleop is not None else None
     partial = Path(out) / PARTIAL_DIR
-    then = (f"run 'trr-export recover {partial} --out DIR' to write the session from what "
+    then = (f"run 'trr-export recover --input {partial} --out DIR' to write the session from what "
             "reached the disk")
     summary = write_session(out, store, lstore, info, status, message, progress, then=then)
     stream.remove()  # the session's files hold everything it streamed

@@ -64,8 +64,8 @@ def check_session_dir(out, force):
     partial = out / PARTIAL_DIR
     if not force and partial.exists():
         raise UserError(f"--out {out} holds {PARTIAL_DIR}/, the data of a session that did not "
-                        f"end: recover it first ('trr-export recover {partial} --out DIR'), or "
-                        "pass --force to replace it, or choose another --out")
+                        f"end: recover it first ('trr-export recover --input {partial} --out "
+                        "DIR'), or pass --force to replace it, or choose another --out")
     return out
 
 

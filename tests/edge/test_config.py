@@ -107,3 +107,21 @@ def test_empty_file_is_the_defaults_and_a_device_is_not_read(tmp_path):
     assert load_config(write(tmp_path, "")).rate_hz == 10.0
     with pytest.raises(UserError, match="not a regular file"):
         load_config("/dev/zero")  # would never end if it were read
+
+
+def test_the_old_key_quantized_is_read_as_int8_with_one_warning(tmp_path, caplog):
+    path = tmp_path / "old.yaml"
+    path.write_text("quantized: true\n")
+    with caplog.at_level("WARNING", logger="edge.config"):
+        cfg = load_config(path)
+    assert cfg.int8 is True
+    said = [r.getMessage() for r in caplog.records if "deprecated" in r.getMessage()]
+    assert said == [f"config {path}: config key 'quantized' is deprecated; write 'int8: true'"]
+    caplog.clear()
+    path.write_text("int8: true\n")
+    with caplog.at_level("WARNING", logger="edge.config"):
+        assert load_config(path).int8 is True
+    assert not [r for r in caplog.records if "deprecated" in r.getMessage()]
+    path.write_text("int8: true\nquantized: false\n")
+    with pytest.raises(UserError, match="'quantized' and 'int8' are the same key; keep 'int8'"):
+        load_config(path)

@@ -32,7 +32,7 @@ CASES_PER_SEED = 2600
 SEEDS = (1, 2, 3, 4)  # 10 400 cases in all
 
 SCHEMA_KEYS = (
-    "bundle source hand rate_hz telemetry duration_s quantized log_level "
+    "bundle source hand rate_hz telemetry duration_s int8 log_level "
     "mindrove.ip_address mindrove.ip_port mindrove.timeout_s mindrove.buffer_samples "
     "mindrove.package_modulo mindrove.poll_ms synthetic.seed synthetic.subject "
     "synthetic.chunk_ms replay.realtime replay.chunk stream.stall_ms stream.saturation_uv "

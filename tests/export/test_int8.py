@@ -153,7 +153,7 @@ def test_malformed_int8_metadata_is_a_one_line_error(bundle_copy, capsys, edit, 
     with pytest.raises(BundleError, match=key.replace("[", r"\[").replace("]", r"\]")):
         load_bundle(bundle_copy)
     user_error(edge_main, capsys, ["check", "--bundle", str(bundle_copy)], key,
-               "--quantize int8")
+               "--out DIR --int8")
 
 
 def test_cpu_isa_reads_x86_flags_and_arm_features(tmp_path):

@@ -255,7 +255,7 @@ def recorded_int8(manifest_path):
     deltas = int8_deltas(manifest, manifest_path)
     if not deltas:
         raise CheckFailed(f"{manifest_path} records no int8 difference: write the bundle with "
-                          "'trr-export bundle RUN --quantize int8'")
+                          "'trr-export bundle --run RUN --int8'")
     return [f"bundle records {d.describe()} ({d.n_sequences} validation sequences, ONNX "
             f"Runtime {d.onnxruntime or '?'})" for d in deltas]
 
