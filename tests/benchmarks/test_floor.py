@@ -11,7 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.floor import feature_flops, floor_estimate, load_before, main, model_flops
+from benchmarks.floor import (
+    check_tree,
+    feature_flops,
+    floor_estimate,
+    load_before,
+    main,
+    model_flops,
+)
+from edge.errors import UserError
 from edge.features import FeatureSpec
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -92,6 +100,42 @@ def test_an_older_tree_imports_under_its_own_name(tmp_path):
     import edge.errors
 
     assert not hasattr(edge.errors, "WHERE")  # the current package is untouched
+
+
+def test_a_tree_with_the_features_as_a_package_is_accepted(tmp_path):
+    module_tree, package_tree = tmp_path / "module", tmp_path / "package"
+    (module_tree / "edge").mkdir(parents=True)
+    (module_tree / "edge" / "features.py").write_text("")
+    (package_tree / "edge" / "features").mkdir(parents=True)
+    (package_tree / "edge" / "features" / "__init__.py").write_text("")
+    assert check_tree(module_tree) == module_tree
+    assert check_tree(package_tree) == package_tree
+    (tmp_path / "empty" / "edge" / "features").mkdir(parents=True)  # a directory, no package
+    with pytest.raises(UserError, match="edge/features.py"):
+        check_tree(tmp_path / "empty")
+
+
+def test_an_older_tree_with_a_features_package_imports_under_its_own_name(tmp_path):
+    pkg = tmp_path / "edge"
+    (pkg / "features").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "core.py").write_text("WHERE = 'old core'\n")
+    (pkg / "features" / "__init__.py").write_text(
+        "from edge.features.stream import StreamingFeatures\nfrom .spec import HOP\n")
+    (pkg / "features" / "spec.py").write_text("HOP = 50\n")
+    (pkg / "features" / "stream.py").write_text(
+        "from edge.core import WHERE\nfrom edge.features.spec import HOP\n\n\n"
+        "class StreamingFeatures:\n    where, hop = WHERE, HOP\n")
+    old = load_before(tmp_path, alias="edge_old_package_test")
+    import importlib
+
+    features = importlib.import_module(f"{old.__name__}.features")
+    assert features.StreamingFeatures.where == "old core" and features.HOP == 50
+    assert features.StreamingFeatures.__module__ == "edge_old_package_test.features.stream"
+    assert features.__file__ == str(pkg / "features" / "__init__.py")
+    import edge.features
+
+    assert edge.features.__file__ != features.__file__  # the current package is untouched
 
 
 def small_spec():
