@@ -126,7 +126,7 @@ class AuthorsLoop:
         self._setup(state)
 
     def _setup(self, state):
-        try:
+        try:  # optional: the bench extra; only the authors' loop needs pyriemann
             from pyriemann.estimation import Covariances
             from pyriemann.tangentspace import TangentSpace
         except ImportError as exc:

@@ -27,6 +27,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from benchmarks.authors_loop import AuthorsLoop, AuthorsTDFLoop
 from edge.bundle import Bundle
 from edge.core.filters import SosFilter
 from edge.features import FeatureSpec, fit_state
@@ -106,8 +107,6 @@ class Row:
 
     def authors_loop(self, monitor=None):
         """The authors' stateless loop on the same features and model (needs pyriemann)."""
-        from benchmarks.authors_loop import AuthorsLoop, AuthorsTDFLoop
-
         if not self.has_authors_loop:
             raise SkipRow(f"{self.name}: the authors' loop has no CRNN or vemg2pose "
                           "re-implementation")
@@ -263,7 +262,7 @@ class ModelFile(SimpleNamespace):
 
 def _export_random(arch, n_features, spec, n_joints, path, seed):
     """Export a randomly initialised network of the row's architecture to ONNX."""
-    try:
+    try:  # optional: torch and onnx (the export extra), only for random-weight rows
         import torch
 
         from export import nets

@@ -64,6 +64,7 @@ def pm(s):
 
 
 def _pyplot():
+    # optional: the bench extra; without it the plots are skipped and the rest is written
     import matplotlib
 
     matplotlib.use("Agg")

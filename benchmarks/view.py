@@ -21,6 +21,7 @@ in ``--out``; an existing one is kept unless ``--force``.
 import json
 import logging
 import os
+import platform
 import socket
 import subprocess
 import sys
@@ -28,8 +29,14 @@ import threading
 import time
 
 import numpy as np
+import psutil
 
+from edge.bundle import load_bundle
 from edge.cliutil import ArgumentParser, main_for, output_dir, positive_float, rate_hz
+from edge.config import load_config
+from edge.daemon import Daemon
+from edge.model import Model
+from edge.sources.synthetic import SyntheticSource
 
 PROG = "python -m benchmarks.view"
 CASES = ("none", "reader", "stalled")
@@ -68,12 +75,6 @@ def _pct(values):
 
 def run_case(bundle, model, case, seconds, rate):
     """One run of the daemon with ``case``'s viewer; its figures."""
-    import psutil
-
-    from edge.config import load_config
-    from edge.daemon import Daemon
-    from edge.sources.synthetic import SyntheticSource
-
     port = free_port()
     cfg = load_config(None, {"rate_hz": rate,
                              "view": None if case == "none" else f"127.0.0.1:{port}"})
@@ -158,9 +159,6 @@ def report(results):
 
 
 def benchmark(args):
-    from edge.bundle import load_bundle
-    from edge.model import Model
-
     out = output_dir(args.out, args.force, FILES)
     bundle = load_bundle(args.bundle)
     model = Model(bundle)
@@ -172,8 +170,6 @@ def benchmark(args):
                   f"{r['push_ms']['p50'] or 0:.3f} ms p99 {r['push_ms']['p99'] or 0:.3f} ms  "
                   f"cpu {r['cpu_percent']:.1f} %")
             runs.append(r)
-    import platform
-
     results = {"args": {"bundle": str(args.bundle), "seconds": args.seconds,
                         "rate": args.rate, "repeat": args.repeat},
                "host": f"{platform.machine()}, {os.cpu_count()} CPUs, Python "

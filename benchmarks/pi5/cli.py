@@ -17,12 +17,12 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks import report
 from benchmarks.measure import have_module, machine_info, source_state, write_csv
 from benchmarks.models import ROWS, build_rows, bundle_kind
 from benchmarks.pi5.daemon import MIN_DAEMON_S, bench_daemon
 from benchmarks.pi5.per_sample import WARMUP, per_sample, profile_features, recording_for
 from benchmarks.pi5.sustained import sustained
+from benchmarks.report import PAPER_PI5, markdown, speedups, temperature_png
 from edge.bundle import load_bundle
 from edge.cliutil import ArgumentParser, run, setup_logging
 from edge.errors import UserError
@@ -109,7 +109,7 @@ def bench_row(row, emg, args, results, with_authors, plots, out):
                                 f"{fitted} fitted on the synthetic recording")
     if auth is not None:
         results["authors_loop"][row.name] = auth
-        sp = results["speedup"][row.name] = report.speedups(ours, auth)
+        sp = results["speedup"][row.name] = speedups(ours, auth)
         log.info("[%s] features: ours %.3f ms, authors' loop %.2f ms (x%.0f); inference "
                  "%.3f ms", row.name, ours["feature_ms"]["mean"], auth["feature_ms"]["mean"],
                  sp["features"], ours["inference_ms"]["mean"])
@@ -126,7 +126,7 @@ def bench_row(row, emg, args, results, with_authors, plots, out):
         write_csv(out / f"sustained_{row.name}_{key}.csv", runs[key])
         results["sustained"].setdefault(row.name, {})[key] = summary
     if plots:
-        report.temperature_png(runs, row.name, out / f"temperature_{row.name}.png")
+        temperature_png(runs, row.name, out / f"temperature_{row.name}.png")
 
 
 def benchmark(args):
@@ -164,7 +164,7 @@ def benchmark(args):
                    "models": args.models, "seed": args.seed, "warmup_predictions": WARMUP,
                    "hop": bundle.spec.hop, "fs": bundle.spec.fs},
         "models": {}, "authors_loop": {}, "speedup": {}, "sustained": {}, "daemon": {},
-        "profile": {}, "paper_pi5": report.PAPER_PI5, "skipped": skipped, "notes": [],
+        "profile": {}, "paper_pi5": PAPER_PI5, "skipped": skipped, "notes": [],
     }
     log.info("synthetic recording for %d predictions (seed %d)", args.samples, args.seed)
     emg = recording_for(args.samples, bundle.spec.hop, args.seed)
@@ -177,7 +177,7 @@ def benchmark(args):
             bench_daemon(args.bundle, daemon_s, work, results, plots, out)
     results["machine"]["load_average_end"] = list(os.getloadavg())
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-    (out / "report.md").write_text(report.markdown(results))
+    (out / "report.md").write_text(markdown(results))
     log.info("wrote %s and %s", out / "results.json", out / "report.md")
     return 0
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import psutil
 
-from benchmarks import report
 from benchmarks.measure import status_mb, summarize, write_csv
+from benchmarks.report import latency_png
 from edge.errors import UserError
 from edge.sources.synthetic import SyntheticSource
 
@@ -123,4 +123,4 @@ def bench_daemon(bundle_path, seconds, work, results, plots, out):
                  d["total_ms"]["p99"] or 0, d["peak_rss_mb"] or 0,
                  d["cpu_percent_steady"] or 0)
     if plots:
-        report.latency_png(results["daemon"], out)
+        latency_png(results["daemon"], out)
