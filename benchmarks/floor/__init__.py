@@ -55,7 +55,7 @@ alias), :mod:`~benchmarks.floor.report` (``report.md``) and :mod:`~benchmarks.fl
 command and the order of the phases).  This package re-exports their public names.
 """
 
-from benchmarks.floor.before import check_tree, load_before
+from benchmarks.floor.before import before_features, check_tree, load_before
 from benchmarks.floor.cli import benchmark, build_parser, main
 from benchmarks.floor.daemon import paced_pipeline_cpu, run_daemon, source_alone_cpu
 from benchmarks.floor.features import features_phase, profile_phase
@@ -64,7 +64,7 @@ from benchmarks.floor.inference import inference_phase, int8_cost, session_varia
 from benchmarks.floor.report import markdown
 
 __all__ = [
-    "benchmark", "build_parser", "check_tree", "feature_flops", "features_phase",
+    "before_features", "benchmark", "build_parser", "check_tree", "feature_flops", "features_phase",
     "floor_estimate", "flop_rate", "inference_phase", "int8_cost", "load_before", "main",
     "markdown", "model_flops", "paced_pipeline_cpu", "profile_phase", "run_daemon",
     "session_variants", "source_alone_cpu",

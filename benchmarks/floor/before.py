@@ -71,12 +71,13 @@ def load_before(tree, alias=ALIAS):
     return importlib.import_module(alias)
 
 
-def old_module(tree, name):
-    """The older tree's module ``edge.<name>`` (e.g. ``"sources.synthetic"``)."""
-    return importlib.import_module(f"{load_before(tree).__name__}.{name}")
+def old_module(tree, name, alias=ALIAS):
+    """The older tree's module ``edge.<name>`` (e.g. ``"sources.synthetic"``) as
+    ``alias.<name>``."""
+    return importlib.import_module(f"{load_before(tree, alias).__name__}.{name}")
 
 
-def before_features(tree, bundle_path, hop):
+def before_features(tree, bundle_path, hop, alias=ALIAS):
     """The older tree's streaming features on ``bundle_path``, loaded by its own code.
 
     Set up as the daemon of that tree sets its own up: one new window every ``hop`` samples,
@@ -87,9 +88,9 @@ def before_features(tree, bundle_path, hop):
     StreamingFeatures
         The older tree's class; ``push(chunk)`` is what the benchmark times.
     """
-    old_bundle = old_module(tree, "bundle").load_bundle(bundle_path)
-    old_config = old_module(tree, "config").Config()
-    old_features = old_module(tree, "features")
+    old_bundle = old_module(tree, "bundle", alias).load_bundle(bundle_path)
+    old_config = old_module(tree, "config", alias).Config()
+    old_features = old_module(tree, "features", alias)
     return old_features.StreamingFeatures(
         old_bundle.spec, old_bundle.state, step=hop, invalid="skip",
         saturation=old_config.stream.saturation_uv, settle=old_config.stream.settle_samples)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from benchmarks.floor import (
+    before_features,
     check_tree,
     feature_flops,
     floor_estimate,
@@ -19,8 +20,12 @@ from benchmarks.floor import (
     main,
     model_flops,
 )
+from benchmarks.floor.features import our_features
+from edge.bundle import load_bundle
 from edge.errors import UserError
 from edge.features import FeatureSpec
+from edge.model import Model
+from edge.synthetic import synthetic_recording
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -136,6 +141,20 @@ def test_an_older_tree_with_a_features_package_imports_under_its_own_name(tmp_pa
     import edge.features
 
     assert edge.features.__file__ != features.__file__  # the current package is untouched
+
+
+def test_this_tree_runs_as_a_before_tree(tiny_bundle):
+    # whichever layout edge/features has here, the --before path loads it and steps as ours
+    bundle = load_bundle(tiny_bundle / "bundle")
+    hop = bundle.spec.hop
+    before = before_features(check_tree(ROOT), tiny_bundle / "bundle", hop,
+                             alias="edge_this_tree_test")
+    assert type(before).__module__.startswith("edge_this_tree_test.features")
+    ours = our_features(bundle, Model(bundle), hop)
+    emg = synthetic_recording(seed=3, subject=1, minutes=0.1)[0]
+    made = [(before.push(emg[:, i : i + hop]), ours.push(emg[:, i : i + hop]))
+            for i in range(0, 40 * hop, hop)]
+    assert [b for b, _ in made] == [o for _, o in made] and sum(o for _, o in made) > 0
 
 
 def small_spec():
