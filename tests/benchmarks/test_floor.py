@@ -11,8 +11,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.floor import feature_flops, floor_estimate, load_before, main, model_flops
+from benchmarks.floor import (
+    before_features,
+    check_tree,
+    feature_flops,
+    floor_estimate,
+    load_before,
+    main,
+    model_flops,
+)
+from benchmarks.floor.features import our_features
+from edge.bundle import load_bundle
+from edge.errors import UserError
 from edge.features import FeatureSpec
+from edge.model import Model
+from edge.synthetic import synthetic_recording
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -92,6 +105,56 @@ def test_an_older_tree_imports_under_its_own_name(tmp_path):
     import edge.errors
 
     assert not hasattr(edge.errors, "WHERE")  # the current package is untouched
+
+
+def test_a_tree_with_the_features_as_a_package_is_accepted(tmp_path):
+    module_tree, package_tree = tmp_path / "module", tmp_path / "package"
+    (module_tree / "edge").mkdir(parents=True)
+    (module_tree / "edge" / "features.py").write_text("")
+    (package_tree / "edge" / "features").mkdir(parents=True)
+    (package_tree / "edge" / "features" / "__init__.py").write_text("")
+    assert check_tree(module_tree) == module_tree
+    assert check_tree(package_tree) == package_tree
+    (tmp_path / "empty" / "edge" / "features").mkdir(parents=True)  # a directory, no package
+    with pytest.raises(UserError, match="edge/features.py"):
+        check_tree(tmp_path / "empty")
+
+
+def test_an_older_tree_with_a_features_package_imports_under_its_own_name(tmp_path):
+    pkg = tmp_path / "edge"
+    (pkg / "features").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "core.py").write_text("WHERE = 'old core'\n")
+    (pkg / "features" / "__init__.py").write_text(
+        "from edge.features.stream import StreamingFeatures\nfrom .spec import HOP\n")
+    (pkg / "features" / "spec.py").write_text("HOP = 50\n")
+    (pkg / "features" / "stream.py").write_text(
+        "from edge.core import WHERE\nfrom edge.features.spec import HOP\n\n\n"
+        "class StreamingFeatures:\n    where, hop = WHERE, HOP\n")
+    old = load_before(tmp_path, alias="edge_old_package_test")
+    import importlib
+
+    features = importlib.import_module(f"{old.__name__}.features")
+    assert features.StreamingFeatures.where == "old core" and features.HOP == 50
+    assert features.StreamingFeatures.__module__ == "edge_old_package_test.features.stream"
+    assert features.__file__ == str(pkg / "features" / "__init__.py")
+    import edge.features
+
+    assert edge.features.__file__ != features.__file__  # the current package is untouched
+
+
+def test_this_tree_runs_as_a_before_tree(tiny_bundle):
+    # whichever layout edge/features has here, the --before path loads it and steps as ours
+    bundle = load_bundle(tiny_bundle / "bundle")
+    hop = bundle.spec.hop
+    before = before_features(check_tree(ROOT), tiny_bundle / "bundle", hop,
+                             alias="edge_this_tree_test")
+    assert type(before).__module__.startswith("edge_this_tree_test.features")
+    ours = our_features(bundle, Model(bundle), hop)
+    emg = synthetic_recording(seed=3, subject=1, minutes=0.1)[0]
+    made = [(before.push(emg[:, i : i + hop]), ours.push(emg[:, i : i + hop]))
+            for i in range(0, 40 * hop, hop)]
+    assert [b for b, _ in made] == [o for _, o in made] and sum(o for _, o in made) > 0
 
 
 def small_spec():
