@@ -65,6 +65,7 @@ from edge.core.tangent import (
     tangent_vectors,
     upper_coefficients,
 )
+from edge.features.state import FeatureState
 
 log = logging.getLogger(__name__)
 
@@ -217,8 +218,6 @@ class Adaptation:
     def adapted_state(self):
         """The session's state (z-score and reference) as a FeatureState, or None before the
         switch; in the device's channel order, without the rotation."""
-        from edge.features import FeatureState
-
         if not self.adapted:
             return None
         mean = np.asarray(self.state.mean) + np.asarray(self.state.std) * self._zmean

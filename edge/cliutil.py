@@ -26,8 +26,10 @@ import logging
 import math
 import sys
 import textwrap
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
+import edge
 from edge.errors import UserError
 
 # optional imports -> the extra that installs them (pyproject.toml)
@@ -45,14 +47,10 @@ OPTIONAL_PACKAGES = {
 
 def package_version():
     """The installed package's version (importlib.metadata), else the source tree's."""
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version("trr-edge")
     except PackageNotFoundError:  # running from a source tree that is not installed
-        from edge import __version__
-
-        return __version__
+        return edge.__version__
 
 
 class HelpFormatter(argparse.HelpFormatter):

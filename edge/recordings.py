@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.cliutil import input_file
 from edge.errors import UserError
 from edge.joints import EMG2POSE_JOINT_NAMES
 from edge.synthetic import ANGLE_NAMES, EMG_NAMES, IMU_NAMES, JOINT_NAMES
@@ -190,8 +191,6 @@ def _import_mne():
 
 def check_recording_path(path):
     """Raise :class:`UserError` unless ``path`` is an existing file (saying what it is)."""
-    from edge.cliutil import input_file
-
     path = input_file(path, flag="recording")
     if not path.is_file():
         raise UserError(f"recording {path} is not a regular file; give a .fif or SDK .csv file")

@@ -158,6 +158,8 @@ def leap_factory(argument: str, bundle: Any = None, config: Any = None) -> HandS
     _set_stale(options, config)
     if mapping is not None:
         options["mapping"] = mapping
+    # the drivers load only when a hand of their kind is built: the runtime imports this
+    # module at every start (its endpoint kinds), with no hand or another one
     from .leap import LeapHandError
 
     try:
@@ -203,14 +205,14 @@ def parse_sink_spec(spec: str, **options: Any) -> HandSink:
         raise _spec_error(spec, "missing 'KIND:' prefix")
     if kind == "serial":
         port, baud = _split_port_baud(spec, rest)
-        from .serial_hand import SerialHandSink
+        from .serial_hand import SerialHandSink  # a driver loads when built (see leap_factory)
 
         if baud is not None:
             options["baud"] = baud
         return SerialHandSink(port, **options)
     if kind == "leap":
         port, baud = _split_port_baud(spec, rest)
-        from .leap import LeapHandSink
+        from .leap import LeapHandSink  # a driver loads when built (see leap_factory)
 
         if baud is not None:
             options["baud"] = baud

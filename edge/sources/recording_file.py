@@ -5,6 +5,7 @@ import time
 import numpy as np
 
 from edge.errors import UserError
+from edge.sources.replay import read_emg
 
 
 def write_playback_file(recording, out, start_time=None):
@@ -23,8 +24,6 @@ def write_playback_file(recording, out, start_time=None):
     if isinstance(recording, np.ndarray):
         emg, fs = recording, 500.0
     else:
-        from edge.sources.replay import read_emg
-
         emg, fs = read_emg(recording)
     bid = BoardIds.MINDROVE_WIFI_BOARD
     if fs != BoardShim.get_sampling_rate(bid):

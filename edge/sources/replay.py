@@ -15,6 +15,7 @@ import numpy as np
 from edge.endpoints.contract import Source
 from edge.endpoints.kind import Kind, section_of
 from edge.errors import UserError
+from edge.recordings import check_recording_path, read_recording
 from edge.schema import Range
 
 EMG_ROWS = slice(0, 8)
@@ -27,12 +28,8 @@ SDK_SUFFIXES = (".csv", ".tsv", ".txt")
 def read_emg(path):
     """EMG ``(n_channels, n_times)`` in µV and fs of a recording (EMG-FK ``.fif``, emg2pose
     ``.h5``/``.hdf5``, read by content) or an SDK ``.csv`` file."""
-    from edge.recordings import check_recording_path
-
     path = check_recording_path(path)
     if path.suffix.lower() in RECORDING_SUFFIXES:
-        from edge.recordings import read_recording
-
         rec = read_recording(path)
         return rec.emg, rec.fs
     if path.suffix.lower() in SDK_SUFFIXES:

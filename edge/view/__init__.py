@@ -23,6 +23,7 @@ def start_view(address, daemon, where=""):
     edge.errors.UserError
         A bad address, or one that cannot be bound (the port in use, ...).
     """
+    # the server's modules (http.server, threads) load only when a view is asked for
     from edge.view.server import ViewServer
     from edge.view.state import DaemonState
 
