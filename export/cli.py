@@ -40,6 +40,8 @@ def _deprecated_subjects(_text):
 
 
 def cmd_synth(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     from export.synth import synthetic_names, write_synthetic
 
     output_dir(args.out, args.force, synthetic_names(args.count, args.donned))
@@ -53,7 +55,10 @@ def _subjects(text):
 
 
 def cmd_train(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     from export.recordings import list_recordings, read_recording
+    from export.synth import split_donned
     from export.train import (
         TrainConfig,
         TrainingInterrupted,
@@ -69,8 +74,6 @@ def cmd_train(args):
             raise UserError(f"--bands {args.bands} chooses the TRR kind {bands}; with --model "
                             f"{args.model} leave out --bands")
         bands = args.model
-    from export.synth import split_donned
-
     files = split_donned(list_recordings(args.data, _subjects(args.subjects)),
                          _subjects(args.subjects))
     parts, rates, names = [], set(), None
@@ -112,6 +115,8 @@ def cmd_train(args):
 
 
 def cmd_bundle(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     from export.bundle_writer import write_bundle
 
     write_bundle(args.run, args.out, quantize="int8" if args.int8 else None, progress=print,
@@ -119,6 +124,8 @@ def cmd_bundle(args):
 
 
 def cmd_predict(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     import logging
 
     from edge.bundle import load_bundle
@@ -131,7 +138,7 @@ def cmd_predict(args):
         predict_angles,
         score_prediction,
     )
-    from export.recordings import read_recording
+    from export.recordings import read_recording  # with the others above
 
     out = output_file(args.out, args.force, suffix=".npz")
     plot = output_file(args.plot, args.force, flag="--plot", suffix=".png") if args.plot \
@@ -177,6 +184,8 @@ def _print_summary(summary):
 
 
 def cmd_evaluate(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     from export.evaluate import EvaluationIncomplete, evaluate
     from export.train import TrainConfig
 
@@ -198,6 +207,8 @@ def cmd_evaluate(args):
 
 
 def cmd_demo(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     from pathlib import Path
 
     from edge.bundle import MANIFEST
@@ -220,6 +231,8 @@ def cmd_demo(args):
 
 
 def cmd_label_video(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     from export.labels.video import label_video, save_labels
 
     out = output_file(args.out, args.force, suffix=".npz")
@@ -230,6 +243,8 @@ def cmd_label_video(args):
 
 
 def cmd_sync(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     import json
     import logging
     from pathlib import Path
@@ -274,6 +289,8 @@ def cmd_sync(args):
 
 
 def cmd_record(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     from export.labels.record import check_session_dir, record
 
     check_session_dir(args.out, args.force)
@@ -292,6 +309,8 @@ def cmd_record(args):
 
 
 def cmd_recover(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     from export.labels.recover import recover
 
     recover(args.input, args.out, force=args.force, progress=print)
@@ -299,6 +318,8 @@ def cmd_recover(args):
 
 
 def cmd_session(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
     from export.session import run_session
 
     outcome = run_session(args.out, minutes=args.minutes, holdout=args.holdout,

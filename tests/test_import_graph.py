@@ -1,0 +1,81 @@
+"""The layout's import rules, read from the source (``tests/importgraph.py``):
+
+- no import circle between the project's modules, counting imports inside functions;
+- an import of the project's own modules inside a function says why, in a comment on its line
+  or the line above (it keeps a start-up light, or ``--help`` fast);
+- the device's runtime (``edge``) imports neither the workstation nor the hand bridge.
+"""
+
+import ast
+
+from importgraph import ROOT, cycles, import_graph, one_cycle, project_modules
+
+
+def test_no_module_imports_itself_round_a_circle():
+    graph = import_graph()
+    found = [" -> ".join(one_cycle(graph, c)) for c in cycles(graph)]
+    assert not found, "import circles: " + "; ".join(found)
+
+
+def test_the_circle_check_finds_a_circle_through_a_function_local_import(tmp_path):
+    pkg = tmp_path / "edge"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from edge.b import x\n")
+    (pkg / "b.py").write_text("def f():\n    from edge import a\n    return a\n")
+    (pkg / "c.py").write_text("import edge.a\n")
+    graph = import_graph(tmp_path, ("edge",))
+    assert graph["edge.b"] == {"edge.a": "local"}
+    assert cycles(graph) == [["edge.a", "edge.b"]]
+
+
+def _local_project_imports(path, modules):
+    """``(line, statement)`` of each import of a project module inside a function of ``path``
+    with no comment on its line, nor on the line above it or above its block of imports."""
+    text = path.read_text(encoding="utf-8")
+    lines = text.splitlines()
+    tree = ast.parse(text)
+    bare = []
+    for fn in ast.walk(tree):
+        if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for node in ast.walk(fn):
+            if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "")
+                                                     .split(".")[0] in ROOTS):
+                pass
+            elif isinstance(node, ast.Import) and any(a.name.split(".")[0] in ROOTS
+                                                      for a in node.names):
+                pass
+            else:
+                continue
+            # the statement, the imports right above it (one block) and the line above those
+            start = node.lineno - 1
+            top = start
+            while top and (lines[top - 1].strip().startswith(("from ", "import "))
+                           or not lines[top - 1].strip()):
+                top -= 1
+            near = lines[max(top - 1, 0):node.end_lineno]
+            if not any("#" in line for line in near):
+                bare.append((node.lineno, lines[start].strip()))
+    return bare
+
+
+ROOTS = ("edge", "export", "firmware_bridge", "benchmarks")
+
+
+def test_every_function_local_import_of_the_project_says_why():
+    modules = project_modules()
+    bare = []
+    for name, path in sorted(modules.items()):
+        for line, stmt in _local_project_imports(path, modules):
+            bare.append(f"{path.relative_to(ROOT)}:{line}: {stmt}")
+    assert not bare, ("imports inside functions with no reason given (move them to the top, "
+                      "or say in a comment why they wait):\n" + "\n".join(bare))
+
+
+def test_the_device_runtime_imports_neither_the_workstation_nor_the_hand_bridge():
+    graph = import_graph()
+    wrong = sorted(f"{v} -> {w}" for v, arrows in graph.items() if v.split(".")[0] == "edge"
+                   for w in arrows if w.split(".")[0] in ("export", "firmware_bridge",
+                                                          "benchmarks"))
+    assert not wrong, wrong
