@@ -66,7 +66,7 @@ ROOTS = ("edge", "export", "firmware_bridge", "benchmarks")
 def test_every_function_local_import_of_the_project_says_why():
     modules = project_modules()
     bare = []
-    for name, path in sorted(modules.items()):
+    for path in sorted(modules.values()):
         for line, stmt in _local_project_imports(path, modules):
             bare.append(f"{path.relative_to(ROOT)}:{line}: {stmt}")
     assert not bare, ("imports inside functions with no reason given (move them to the top, "
@@ -79,3 +79,25 @@ def test_the_device_runtime_imports_neither_the_workstation_nor_the_hand_bridge(
                    for w in arrows if w.split(".")[0] in ("export", "firmware_bridge",
                                                           "benchmarks"))
     assert not wrong, wrong
+
+
+def test_every_endpoint_module_imports_first():
+    """The registry imports every kind's module and the kinds import the contract: whichever
+    of them a program imports first, the import completes (a package's ``__init__`` that loads
+    the registry must not meet a half-initialised kind)."""
+    import subprocess
+    import sys
+
+    names = sorted(m for m in project_modules() if m.split(".")[:2] in (
+        ["edge", "endpoints"], ["edge", "sources"], ["edge", "sinks"], ["edge", "view"],
+        ["edge", "config"], ["edge", "validate"]) or m == "firmware_bridge.sink")
+    assert "edge.endpoints.registry" in names and "edge.sources.lsl" in names
+    code = ("import subprocess, sys\n"
+            f"for m in {names!r}:\n"
+            "    r = subprocess.run([sys.executable, '-c', 'import ' + m], capture_output=True,"
+            " text=True)\n"
+            "    if r.returncode:\n"
+            "        print(m, r.stderr.strip().splitlines()[-1])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, timeout=300)
+    assert out.returncode == 0 and not out.stdout.strip(), out.stdout + out.stderr
