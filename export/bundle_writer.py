@@ -40,7 +40,8 @@ from edge.features import FeatureState
 from edge.model import Model, int8_difference
 from edge.rawemg import INPUTS as RAW_INPUTS
 from export import nets
-from export.train import COVARIANCE_KINDS, FEATURE_NAMES, MODEL_KINDS, load_run
+from export.kinds import COVARIANCE_KINDS, FEATURE_NAMES, MODEL_KINDS
+from export.train import load_run
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +79,7 @@ def check_gru_nodes(path):
     -------
     n_gru : int
     """
-    import onnx
+    import onnx  # optional: only the writer's checks need the onnx package
 
     model = onnx.load(str(path))
     n = 0
@@ -105,8 +106,8 @@ def parity(session_model, module, x):
 
 
 def package_versions():
-    import onnx
-    import onnxruntime
+    import onnx  # optional: only the writer's checks need the onnx package
+    import onnxruntime  # light, but only the manifest's versions need it here
 
     return {"trr-edge": __version__, "python": platform.python_version(),
             "numpy": np.__version__, "torch": torch.__version__, "onnx": onnx.__version__,
@@ -134,7 +135,7 @@ def quantize_int8(src, dst, scheme=None):
         :data:`INT8_SCHEME` unless given (``weight_type`` ``QInt8`` or ``QUInt8``,
         ``reduce_range``, ``per_channel``, ``op_types``).
     """
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization import QuantType, quantize_dynamic  # heavy: int8 only
 
     scheme = INT8_SCHEME if scheme is None else scheme
     # the quantiser logs every tensor at INFO on the root logger

@@ -10,12 +10,13 @@ import sys
 from pathlib import Path
 
 from edge.bundle import MANIFEST
+from export.recordings import read_recording
+from export.synth import write_synthetic
 
 
 def make_demo_bundle(root, minutes=3.0, epochs=25, progress=print):
+    # heavy: torch only when the demo bundle is made (an existing one runs without it)
     from export.bundle_writer import write_bundle
-    from export.recordings import read_recording
-    from export.synth import write_synthetic
     from export.train import TrainConfig, save_run, train_model
 
     root = Path(root)

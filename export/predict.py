@@ -8,7 +8,7 @@ one implementation), so ``predict --adapt S`` and ``replay --adapt S`` give the 
 windows the device skips (bad samples, artifacts) then give no prediction.  When the
 recording has recorded angles,
 :func:`score_prediction` compares them at each prediction's target sample with the metrics of
-the evaluation (:func:`export.evaluate.metrics`: MAE in degrees, NMSE = MSE over the variance
+the evaluation (:func:`export.metrics.metrics`: MAE in degrees, NMSE = MSE over the variance
 of the recorded angle, per joint), leaving out the targets without a valid label
 (:meth:`edge.recordings.Recording.bad_mask`: ``BAD_*`` spans and NaN angles).
 :func:`plot_prediction` draws predicted against recorded angles over time, the bad spans
@@ -20,10 +20,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.bundle import load_bundle
+from edge.config import RANGES, AdaptConfig, StreamConfig
 from edge.errors import UserError
 from edge.features import batch_features, make_sequences
 from edge.model import Model
+from edge.pipeline import Pipeline
 from edge.recordings import BAD_PREFIX, read_recording
+from export.metrics import metrics
 
 PLOT_JOINTS = ("Index_PIP", "Middle_PIP", "Thumb_MCP")
 
@@ -37,8 +40,6 @@ def check_step(spec, step):
 
 
 def _check_option(key, value, flag):
-    from edge.config import RANGES
-
     rng = RANGES[key]
     if not (np.isfinite(value) and rng.contains(value)):
         raise UserError(f"{flag} {value:g}: must be {rng.describe()} (the config key {key}); "
@@ -50,9 +51,6 @@ def streaming_angles(bundle, rec, step=None, quantized=False, adapt_s=0.0, adapt
     """The device path over a whole recording: ``(t, angles)`` of every prediction the
     daemon's :class:`~edge.pipeline.Pipeline` makes (no guard), with the default stream
     options (saturation, settle) of the daemon's config."""
-    from edge.config import StreamConfig
-    from edge.pipeline import Pipeline
-
     stream = StreamConfig()
     ts, raws = [], []
     pipe = Pipeline(bundle, Model(bundle, quantized=quantized), step,
@@ -84,8 +82,6 @@ def predict_angles(bundle, rec, step=None, quantized=False, adapt_s=0.0, potato_
 
     Returns ``(t, angles)`` as :func:`predict_recording`.
     """
-    from edge.config import AdaptConfig
-
     defaults = AdaptConfig()
     adapt_rate = defaults.rate if adapt_rate is None else adapt_rate
     adapt_rotation = defaults.rotation if adapt_rotation is None else adapt_rotation
@@ -183,8 +179,6 @@ def score_prediction(rec, t, angles, joint_names):
         None when no target has a valid label (every one in a ``BAD_*`` span or on a NaN
         angle, e.g. a recording without labels): there is nothing to compare.
     """
-    from export.evaluate import metrics  # the evaluation's metrics, one definition
-
     check_joints(joint_names, rec)
     ok = ~rec.bad_mask()[t]
     if not ok.any():
@@ -212,10 +206,10 @@ def _bad_spans(mask):
 
 def prediction_figure(rec, t, angles, joint_names, joints=PLOT_JOINTS):
     """The matplotlib figure of :func:`plot_prediction` (Agg; the caller closes it)."""
-    import matplotlib
+    import matplotlib  # heavy: only a plot needs matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # heavy: after the backend is chosen
 
     idx = [list(joint_names).index(j) for j in joints]
     seconds = np.arange(rec.n_times) / rec.fs
@@ -247,7 +241,7 @@ def plot_prediction(path, rec, t, angles, joint_names, joints=PLOT_JOINTS):
     The samples without a valid label (:meth:`~edge.recordings.Recording.bad_mask`) are
     shaded and their recorded values left out.  matplotlib draws off screen (Agg).
     """
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # heavy: only a plot needs matplotlib
 
     fig = prediction_figure(rec, t, angles, joint_names, joints)
     try:

@@ -26,7 +26,14 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+from edge.bundle import load_bundle
 from edge.errors import UserError
+from edge.model import Model
+from export.bundle_writer import check_bundle_out, write_bundle
+from export.labels.record import check_session_dir, record
+from export.predict import predict_angles, score_prediction
+from export.recordings import read_recording
+from export.train import TrainConfig, check_run_dir, save_run, train_model
 
 log = logging.getLogger(__name__)
 
@@ -46,10 +53,6 @@ class SessionOutcome:
 
 def _check_outputs(out, force):
     """Every location the session writes, checked up front."""
-    from export.bundle_writer import check_bundle_out
-    from export.labels.record import check_session_dir
-    from export.train import check_run_dir
-
     out = check_session_dir(out, force)
     check_run_dir(out / "run", force)
     check_bundle_out(out / "bundle", force)
@@ -58,8 +61,6 @@ def _check_outputs(out, force):
 
 def heldout_score(bundle, rec, cut):
     """Score of the bundle's predictions whose windows all lie at or after sample ``cut``."""
-    from export.predict import predict_angles, score_prediction
-
     t, angles = predict_angles(bundle, rec)
     keep = t - bundle.spec.context + 1 >= cut
     if not keep.any():
@@ -91,13 +92,6 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     -------
     SessionOutcome
     """
-    from edge.bundle import load_bundle
-    from edge.model import Model
-    from export.bundle_writer import write_bundle
-    from export.labels.record import record
-    from export.recordings import read_recording
-    from export.train import TrainConfig, save_run, train_model
-
     if not 0 < holdout <= 0.5:
         raise UserError(f"--holdout {holdout:g} must be a share of the recording in (0, 0.5], "
                         "e.g. 0.2 for the last fifth")

@@ -17,11 +17,11 @@ from testkit import user_error
 
 from edge.errors import UserError
 from edge.recordings import EMG2POSE_JOINT_NAMES, read_recording
-from export import evaluate as evaluate_mod
 from export.backends import RecordingRef, make_backend
 from export.backends.ray_backend import RayBackend
 from export.cli import main as export_main
 from export.evaluate import evaluate
+from export.evaluation import protocols as evaluate_mod
 from export.synth import write_synthetic
 from export.train import TrainConfig, fit_network
 

@@ -1,0 +1,111 @@
+"""Train TRR (and the baselines) on features from the one batch feature core.
+
+The recipe of the paper: Huber loss (delta 1) on standardised angles, Adam
+(lr 2e-4, clip-norm 1), batch 256 (512 for the MLPs), early stopping with
+patience 20 restoring the best weights, learning rate halved after 5 epochs
+without improvement (down to 1e-6), validation on a contiguous random block
+of 10 % of the training sequences.  Deterministic for a seed.
+
+Labels: a training part is ``(emg, angles)`` or ``(emg, angles, bad)`` with ``bad`` the
+boolean mask over samples of :meth:`edge.recordings.Recording.bad_mask` (``BAD_*``
+annotations).  A sequence whose target sample (the last sample of its newest window) is bad
+or has a NaN angle is left out of training, validation, the angle standardisation and the
+joint limits.  Sequences whose older windows overlap a bad span are kept: the spans mark
+labels that are not valid, the EMG there is, and the model only ever learns the label at the
+target sample.  The feature state (z-score, references) is fitted on all the EMG.
+
+Re-centring (``recentre=True``, the default; ``trr-export train --recentre off`` for the old
+behaviour): each training recording is z-scored with its own statistics and its windows'
+tangent vectors are taken at its own Riemannian mean (:func:`edge.features.fit_recentred`),
+so every recording's mean maps to the identity and a re-donned armband (rotated ring, new
+contact gains) lands in the same tangent space once the device has re-centred on it.  Parts
+of one recording share one re-centring (``groups``).  The state a bundle stores is the pooled
+state of all the training EMG (the own state for one recording) with ``recentred=True`` and
+the artifact-potato statistics of the training windows.  TDF models have no reference:
+re-centring does not apply to them.
+
+Augmentation (``augment="rotate"``, off by default): every training sequence is added again
+with each window's covariance conjugated by the cyclic channel permutations of +1 and -1
+electrode, ``P C P^T`` (tangent vectors at the same reference), the same label.  The copies
+join the training set only, never the validation block.
+
+Raw-EMG baselines (``crnn-raw``, ``crnn-envelope``, ``vemg2pose``): the input of a sequence is
+the last ``spec.context`` samples (1.2 s) of the z-scored, causally preprocessed EMG (or of its
+envelope) up to the target sample, shape ``(context, n_channels)``, from
+:mod:`edge.rawemg`; the ends, the labels, the masking, the loss, the validation block and early
+stopping are the covariance kinds' (the same ends for the same recording and rate, so every
+kind is scored on the same targets).  The z-score is fitted on all the training EMG (per
+subject with ``zscore="per-subject"``); re-centring and the rotation augmentation do not apply.
+They run on the workstation only: a bundle holds covariance-feature models.  Batch size and
+learning rate default per architecture (:data:`ARCH_DEFAULTS`: the paper's 512 and 2e-4 for
+the CRNN, 64 and 1e-3 for vemg2pose); a ``TrainConfig`` that sets them wins.  Their sequences
+take 600 x context x channels x 4 bytes per minute of recording (11.5 MB at 500 Hz x 8 ch,
+92 MB at 2 kHz x 16 ch); prediction builds them batch by batch.
+
+The parts (each imports its siblings directly; this package re-exports their names, so
+``from export.train import train_model`` keeps working):
+
+:mod:`export.train.config`
+    :class:`TrainConfig`, the per-architecture defaults, the augmentations (no torch);
+:mod:`export.train.sequences`
+    :class:`FeatureMaker` (fitting the feature state) and the labelled sequences;
+:mod:`export.train.loop`
+    the training loop, :func:`fit_network`, and the validation block;
+:mod:`export.train.model`
+    :func:`train_model` and its result, :class:`Trained`;
+:mod:`export.train.runs`
+    a run on disk: :func:`save_run`, :func:`load_run`, :func:`check_run_dir`.
+"""
+
+from export.kinds import COVARIANCE_KINDS, FEATURE_NAMES, MODEL_KINDS
+from export.train.config import (
+    ARCH_DEFAULTS,
+    AUGMENTS,
+    TrainConfig,
+    augment_refusal,
+    training_settings,
+)
+from export.train.loop import (
+    TrainingInterrupted,
+    contiguous_validation,
+    fit_network,
+    seed_everything,
+)
+from export.train.model import (
+    LIMIT_MARGIN_DEG,
+    MIN_SEQUENCES,
+    PREDICT_BATCH,
+    Trained,
+    build_net,
+    recording_shape,
+    train_model,
+)
+from export.train.runs import (
+    CHECKPOINT,
+    RUN_FILE,
+    RUN_FILES,
+    VALIDATION,
+    check_run_dir,
+    load_run,
+    raw_input_dict,
+    save_run,
+)
+from export.train.sequences import (
+    ROTATION_SHIFTS,
+    FeatureMaker,
+    Sequences,
+    labelled_sequences,
+    rotated_training_sequences,
+    split_part,
+    valid_targets,
+)
+
+__all__ = [
+    "ARCH_DEFAULTS", "AUGMENTS", "CHECKPOINT", "COVARIANCE_KINDS", "FEATURE_NAMES",
+    "LIMIT_MARGIN_DEG", "MIN_SEQUENCES", "MODEL_KINDS", "PREDICT_BATCH", "ROTATION_SHIFTS",
+    "RUN_FILE", "RUN_FILES", "VALIDATION", "FeatureMaker", "Sequences", "TrainConfig",
+    "Trained", "TrainingInterrupted", "augment_refusal", "build_net", "check_run_dir",
+    "contiguous_validation", "fit_network", "labelled_sequences", "load_run",
+    "raw_input_dict", "recording_shape", "rotated_training_sequences", "save_run",
+    "seed_everything", "split_part", "train_model", "training_settings", "valid_targets",
+]
