@@ -195,7 +195,7 @@ def labelled_sequences(maker, parts, training=False):
         ends, x = maker.sequences(emg, maker.training_state(i) if training else None)
         ok = valid_targets(ang, ends, bad)
         left_out += int((~ok).sum())
-        # no copy when every target is valid: raw-EMG sequences are large (:mod:`export.train`)
+        # no copy when every target is valid: raw-EMG sequences are large (see export.train)
         xs.append(x if ok.all() else x[ok])
         ys.append(ang[:, ends[ok]].T)
         which.append(np.full(int(ok.sum()), i))
