@@ -12,9 +12,9 @@
 5. predict the whole recording with the bundle and score only the held-out part (predictions
    whose every window lies after the cut), in degrees: what the person should expect from EMG
    alone;
-6. with ``deploy``: put the bundle in the device's bundle directory (:func:`edge.deploy.
-   deploy_bundle`: a new directory, then an atomic switch of ``current``) and say how to make
-   the running daemon take it (``systemctl reload trr-edge``).
+6. with ``deploy``: put the bundle in the device's bundle directory
+   (:func:`edge.bundle.deploy.deploy_bundle`: a new directory, then an atomic switch of
+   ``current``) and say how to make the running daemon take it (``systemctl reload trr-edge``).
 
 Every output location is checked before the recording starts, so an hour of work is never
 refused at the end; nothing is replaced without ``force``. A recording that ended early
@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from edge.bundle import load_bundle
+from edge.bundle.deploy import deploy_bundle
 from edge.errors import UserError
 from edge.model import Model
 from export.bundle_writer import check_bundle_out, write_bundle
@@ -48,7 +49,7 @@ class SessionOutcome:
     out: Path
     bundle: Path = None
     heldout: object = None  # export.predict.Score over the held-out part, or None
-    deployed: object = None  # edge.deploy.Deployed, or None
+    deployed: object = None  # edge.bundle.deploy.Deployed, or None
 
 
 def _check_outputs(out, force):
@@ -142,8 +143,6 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
                  + score.summary())
     deployed = None
     if deploy is not None:
-        from edge.bundle.deploy import deploy_bundle
-
         deployed = deploy_bundle(out / "bundle", deploy)
         progress(f"deployed to {deployed.bundle_dir}; {deployed.current} -> {deployed.target}. "
                  "A running daemon takes it with: sudo systemctl reload trr-edge")

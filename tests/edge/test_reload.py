@@ -1,8 +1,9 @@
 """Reload on SIGHUP: a new bundle swapped in behind the safe pose, a bad one refused.
 
 Two real bundles (the session's tiny one and a second trained with another seed), a real
-``current`` link switched by :func:`edge.deploy.deploy_bundle`, the daemon in a thread (with a
-recording sink and telemetry) or ``trr-edge run`` as a subprocess (``--hand stdout``, SIGHUP).
+``current`` link switched by :func:`edge.bundle.deploy.deploy_bundle`, the daemon in a thread
+(with a recording sink and telemetry) or ``trr-edge run`` as a subprocess (``--hand stdout``,
+SIGHUP).
 The angles after a swap are compared with an offline run of the new bundle over the samples
 the daemon read after the swap, so a prediction that mixed windows of both sides, or came
 from the old model, would not match.
