@@ -18,7 +18,8 @@ from edge.cli import main as edge_main
 from edge.recordings import read_recording
 from export.cli import build_parser as export_parser
 from export.cli import main as export_main
-from export.labels.record import PacedAngles, record
+from export.labels.labelling import PacedAngles
+from export.labels.record import record
 from export.labels.stream import SessionStream
 from export.recordings import write_recording
 from export.synth import make_recording
