@@ -5,13 +5,16 @@ use, so that neither imports the other: :func:`summarize` (the summary every tim
 reported as), :func:`hop_chunks` (a recording as an endless stream of hops), the cProfile
 table (:func:`profile_top`), :func:`machine_info` and :func:`source_state` (what every
 ``results.json`` records about where it was measured), the load average, a process's memory
-from ``/proc``, CSV rows, and whether an optional module is installed.  Imports nothing of
-the project.
+from ``/proc``, CSV rows, whether an optional module is installed, and the commands' common
+end (:func:`write_results`, :func:`bench_main`).  Imports nothing of the project but the
+command-line plumbing (:mod:`edge.cliutil`).
 """
 
 import csv
 import importlib.util
 import io
+import json
+import logging
 import os
 import platform
 import pstats
@@ -21,6 +24,10 @@ from pathlib import Path
 
 import numpy as np
 import psutil
+
+from edge.cliutil import run, setup_logging
+
+log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -185,3 +192,22 @@ def source_state():
     commit = git("rev-parse", "HEAD")
     changed = git("status", "--porcelain", "--", "edge")
     return {"commit": commit, "edge_modified": None if changed is None else bool(changed)}
+
+
+def write_results(out, results, markdown):
+    """``results.json`` and ``report.md`` (from ``markdown(results)``) in ``out``, with the
+    load average at the end of the run in ``results["machine"]``."""
+    results["machine"]["load_average_end"] = list(os.getloadavg())
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    (out / "report.md").write_text(markdown(results))
+    log.info("wrote %s and %s", out / "results.json", out / "report.md")
+
+
+def bench_main(build_parser, benchmark, prog, argv=None):
+    """A benchmark command: parse, log quietly unless ``-v``, run; the exit code (1 and one
+    line for a user error)."""
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    if not args.verbose:
+        logging.getLogger("edge").setLevel(logging.WARNING)
+    return run(benchmark, args, prog)

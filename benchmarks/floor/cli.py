@@ -9,9 +9,7 @@ module's: :mod:`~benchmarks.floor.features`, :mod:`~benchmarks.floor.inference`,
 """
 
 import argparse
-import json
 import logging
-import os
 import sys
 import tempfile
 import time
@@ -35,15 +33,13 @@ from benchmarks.floor.flops import (
 )
 from benchmarks.floor.inference import DEVICE_MODEL, find_int8, inference_phase
 from benchmarks.floor.report import markdown
-from benchmarks.measure import have_module, machine_info, source_state
+from benchmarks.measure import bench_main, have_module, machine_info, source_state, write_results
 from edge.bundle import load_bundle
 from edge.cliutil import (
     ArgumentParser,
     int_at_least,
     output_dir,
     positive_float,
-    run,
-    setup_logging,
 )
 from edge.errors import UserError
 from edge.model import Model
@@ -196,17 +192,10 @@ def benchmark(args):
                 "inference_ms": results["inference"]["variants"][DEVICE_MODEL]["p50"]}
     fl["estimate"] = floor_estimate(fl["features"], fl["model"], rates, measured)
     results["floor"] = fl
-    results["machine"]["load_average_end"] = list(os.getloadavg())
-    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-    (out / "report.md").write_text(markdown(results))
-    log.info("wrote %s and %s", out / "results.json", out / "report.md")
+    write_results(out, results, markdown)
     return 0
 
 
 def main(argv=None):
     """Run the command; the exit code (1 and one line for a user error)."""
-    args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    if not args.verbose:
-        logging.getLogger("edge").setLevel(logging.WARNING)
-    return run(benchmark, args, PROG)
+    return bench_main(build_parser, benchmark, PROG, argv)

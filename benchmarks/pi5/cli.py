@@ -9,22 +9,27 @@ and :func:`main`.  What each phase measures is its own module's:
 """
 
 import argparse
-import json
 import logging
-import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.measure import have_module, machine_info, source_state, write_csv
+from benchmarks.measure import (
+    bench_main,
+    have_module,
+    machine_info,
+    source_state,
+    write_csv,
+    write_results,
+)
 from benchmarks.models import ROWS, build_rows, bundle_kind
 from benchmarks.pi5.daemon import MIN_DAEMON_S, bench_daemon
 from benchmarks.pi5.per_sample import WARMUP, per_sample, profile_features, recording_for
 from benchmarks.pi5.sustained import sustained
 from benchmarks.report import PAPER_PI5, markdown, speedups, temperature_png
 from edge.bundle import load_bundle
-from edge.cliutil import ArgumentParser, run, setup_logging
+from edge.cliutil import ArgumentParser
 from edge.errors import UserError
 from edge.monitor import SystemProbe
 
@@ -175,18 +180,11 @@ def benchmark(args):
             bench_row(row, emg, args, results, with_authors, plots, out)
         if not args.no_daemon:
             bench_daemon(args.bundle, daemon_s, work, results, plots, out)
-    results["machine"]["load_average_end"] = list(os.getloadavg())
-    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-    (out / "report.md").write_text(markdown(results))
-    log.info("wrote %s and %s", out / "results.json", out / "report.md")
+    write_results(out, results, markdown)
     return 0
 
 
 def main(argv=None):
     """Run the command; the exit code (1 and one line for a user error)."""
-    args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    if not args.verbose:
-        logging.getLogger("edge").setLevel(logging.WARNING)
-    return run(benchmark, args, PROG)
+    return bench_main(build_parser, benchmark, PROG, argv)
 

@@ -174,17 +174,8 @@ class FrameReader(FrameStream):
 
     Attributes
     ----------
-    frames_ok : int
-        Messages decoded.
-    bad_frames : int
-        Frames rejected, all kinds together.
-    errors : dict of str to int
-        Rejected frames per kind: ``cobs``, ``short``, ``crc``, ``version``, ``type``,
-        ``length``, ``overflow``.
-    seq_gaps : int
-        Messages whose sequence number was not the previous one + 1 (mod 65536).
-    last_error : FrameError or None
-        The most recent rejection.
+    frames_ok, bad_frames, errors, seq_gaps, last_error
+        The counters of :class:`~firmware_bridge.protocol.framing.FrameStream`.
     """
 
     def __init__(

@@ -278,7 +278,7 @@ def test_a_full_disk_ends_the_session_with_one_line_and_the_stream_kept(tmp_path
     text = str(exc.value)
     assert "\n" not in text
     assert f"the disk holding {out} is full" in text and "needed there" in text
-    assert f"trr-export recover {out / 'partial'}" in text
+    assert f"trr-export recover --input {out / 'partial'}" in text
     assert not (out / "session.json").exists()
     assert not any(p.name.startswith(".writing") for p in out.iterdir())
     check_recoverable(out / "partial", emg, tmp_path)
