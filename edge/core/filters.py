@@ -6,169 +6,22 @@ recording from zero state; the streaming forms (:class:`SosFilter`, one cascade,
 :class:`FilterBank`, a shared cascade followed by parallel band cascades) carry the filter
 state across chunks, so chunked filtering equals one-shot filtering sample for sample.
 
-Importing this module does not import ``scipy.signal`` (a few hundred modules and tens of
-MB that the device does not need): the designs and the batch form import it when they run,
-and the streaming forms call the compiled kernel behind ``sosfilt``, loaded on its own.
+The designs are :mod:`edge.core.design`'s (re-exported here) and the compiled kernel
+:mod:`edge.core.kernel`'s. Importing this module does not import ``scipy.signal`` (a few
+hundred modules and tens of MB that the device does not need): the designs and the batch form
+import it when they run, and the streaming forms call the compiled kernel behind ``sosfilt``,
+loaded on its own.
 """
-
-import importlib.machinery
-import importlib.util
-import os
-import sys
 
 import numpy as np
 
-# A pole this close to the unit circle is treated as unstable: float64 SOS
-# sections beyond it ring for minutes and amplify rounding.
-_STABILITY_MARGIN = 1e-6
-
-
-def check_stable(sos, name="filter"):
-    """Raise ValueError unless every pole of ``sos`` lies inside the unit circle.
-
-    Parameters
-    ----------
-    sos : ndarray, shape (n_sections, 6)
-        Second-order sections ``[b0, b1, b2, a0, a1, a2]``.
-    name : str
-        Used in the error message.
-    """
-    sos = np.asarray(sos, dtype=float)
-    if sos.ndim != 2 or sos.shape[1] != 6:
-        raise ValueError(f"{name}: SOS must have shape (n_sections, 6), got {sos.shape}")
-    if not np.all(np.isfinite(sos)):
-        raise ValueError(f"{name}: SOS coefficients contain NaN or inf")
-    if np.any(sos[:, 3] == 0):
-        raise ValueError(f"{name}: a0 of every section must be non-zero")
-    for k, sec in enumerate(sos):
-        poles = np.roots(sec[3:] / sec[3])
-        radius = np.max(np.abs(poles)) if poles.size else 0.0
-        if radius >= 1.0 - _STABILITY_MARGIN:
-            raise ValueError(
-                f"{name}: section {k} has a pole at radius {radius:.9f} (>= 1): the filter "
-                "is unstable; lower the order or widen the band"
-            )
-    return sos
-
-
-def design_bandpass(low_hz, high_hz, fs, order=4):
-    """Butterworth band-pass, causal, as SOS.
-
-    Parameters
-    ----------
-    low_hz, high_hz : float
-        Pass band edges in Hz, ``0 < low_hz < high_hz < fs / 2``.
-    fs : float
-        Sampling rate in Hz.
-    order : int
-        Butterworth order (the band-pass has ``2 * order`` poles).
-
-    Returns
-    -------
-    sos : ndarray, shape (order, 6)
-    """
-    if not 0 < low_hz < high_hz < fs / 2:
-        raise ValueError(
-            f"band ({low_hz}, {high_hz}) Hz must satisfy 0 < low < high < fs/2 = {fs / 2}"
-        )
-    from scipy import signal  # heavy: scipy.signal only where a filter is designed
-
-    sos = signal.butter(order, [low_hz, high_hz], btype="bandpass", fs=fs, output="sos")
-    return check_stable(sos, f"band-pass {low_hz}-{high_hz} Hz")
-
-
-def butter_sos(order, cutoff, fs, btype="lowpass"):
-    """Digital Butterworth low-pass or band-pass as SOS, in numpy alone.
-
-    The design of ``scipy.signal.butter(order, cutoff, btype, fs=fs, output="sos")``: the
-    analog prototype's poles, scaled (low-pass) or transformed (band-pass) at pre-warped edges,
-    the bilinear transform, then second-order sections from the conjugate pole pairs, those
-    nearest the unit circle last, each with the remaining zeros nearest to it, the gain in the
-    first.  The coefficients equal scipy's to rounding, except for odd low-pass orders, where
-    the zeros are spread over the sections differently (the same filter: the tests compare
-    outputs).  For code that must not import ``scipy.signal`` (the synthetic source runs
-    inside the daemon).
-
-    Parameters
-    ----------
-    order : int
-        At least 1.
-    cutoff : float or (float, float)
-        Hz; a pair for ``btype="bandpass"``; ``0 < cutoff < fs / 2``.
-    fs : float
-    btype : {"lowpass", "bandpass"}
-
-    Returns
-    -------
-    sos : ndarray, shape (n_sections, 6)
-    """
-    order, fs = int(order), float(fs)
-    if order < 1:
-        raise ValueError(f"order must be >= 1, got {order}")
-    edges = np.atleast_1d(np.asarray(cutoff, dtype=float))
-    want = {"lowpass": 1, "bandpass": 2}.get(btype)
-    if want is None:
-        raise ValueError(f"btype must be 'lowpass' or 'bandpass', got {btype!r}")
-    if edges.size != want or not np.all((edges > 0) & (edges < fs / 2)) or \
-            (want == 2 and edges[0] >= edges[1]):
-        raise ValueError(f"{btype} edges {edges.tolist()} Hz must be {want} increasing value(s) "
-                         f"in (0, fs/2 = {fs / 2})")
-    fs2 = 2.0 * fs
-    warped = fs2 * np.tan(np.pi * edges / fs)  # analog edges (rad/s) after pre-warping
-    proto = -np.exp(1j * np.pi * np.arange(-order + 1, order, 2) / (2 * order))
-    if want == 1:
-        poles, zeros, gain = proto * warped[0], np.zeros(0), warped[0] ** order
-    else:
-        bw, w0 = warped[1] - warped[0], np.sqrt(warped[0] * warped[1])
-        lp = proto * bw / 2
-        root = np.sqrt(lp**2 - w0**2)
-        poles, zeros, gain = np.concatenate([lp + root, lp - root]), np.zeros(order), bw**order
-    # bilinear transform; the analog zeros at infinity land at z = -1
-    gain = gain * np.real(np.prod(fs2 - zeros) / np.prod(fs2 - poles))
-    zd = np.concatenate([(fs2 + zeros) / (fs2 - zeros), -np.ones(poles.size - zeros.size)])
-    pd = (fs2 + poles) / (fs2 - poles)
-    return _zpk_to_sos(np.real(zd), pd, gain)
-
-
-def _zpk_to_sos(zeros, poles, gain):
-    """Second-order sections from real ``zeros`` and conjugate-symmetric ``poles``: one pole
-    pair (or a lone real pole) per section, those nearest the unit circle last, each paired
-    with the remaining zeros nearest to it; the gain in the first section."""
-    upper = poles[poles.imag > 1e-12]
-    real = np.sort(np.real(poles[np.abs(poles.imag) <= 1e-12]))
-    groups = [np.array([p, np.conj(p)]) for p in upper]
-    groups += [real[i : i + 2] for i in range(0, real.size, 2)]
-    groups.sort(key=lambda g: -np.max(np.abs(g)))  # nearest the unit circle first
-    left = list(zeros)
-    sections = []
-    for g in groups:
-        take = min(g.size, len(left))
-        chosen = sorted(left, key=lambda z: np.min(np.abs(g - z)))[:take]
-        for z in chosen:
-            left.remove(z)
-        b = np.real(np.poly(chosen)) if chosen else np.ones(1)
-        a = np.real(np.poly(g))
-        sections.append(np.concatenate([np.pad(b, (0, 3 - b.size)), np.pad(a, (0, 3 - a.size))]))
-    sos = np.array(sections[::-1])
-    sos[0, :3] *= gain
-    return sos
-
-
-def design_notch(freq_hz, width_hz, fs):
-    """Second-order IIR notch at ``freq_hz`` with -3 dB width ``width_hz``, as SOS.
-
-    Returns
-    -------
-    sos : ndarray, shape (1, 6)
-    """
-    if not 0 < freq_hz < fs / 2:
-        raise ValueError(f"notch at {freq_hz} Hz must lie in (0, fs/2 = {fs / 2})")
-    if width_hz <= 0:
-        raise ValueError(f"notch width must be positive, got {width_hz}")
-    from scipy import signal  # heavy: scipy.signal only where a filter is designed
-
-    b, a = signal.iirnotch(freq_hz, freq_hz / width_hz, fs=fs)
-    return check_stable(signal.tf2sos(b, a), f"notch {freq_hz} Hz")
+from edge.core.design import (  # noqa: F401 - the designs, by their older place too
+    butter_sos,
+    check_stable,
+    design_bandpass,
+    design_notch,
+)
+from edge.core.kernel import FAST_KERNEL, _sosfilt_kernel  # noqa: F401 - tests patch these here
 
 
 def causal_filter(sos, x):
@@ -187,81 +40,6 @@ def causal_filter(sos, x):
     from scipy import signal  # heavy: scipy.signal only for the batch form
 
     return signal.sosfilt(sos, x, axis=-1)
-
-
-def _load_kernel():
-    """scipy's compiled ``_sosfilt(sos, x, zi)`` (in place, ``zi`` as (n_signals, n_sections,
-    2)), or None.
-
-    Importing ``scipy.signal._sosfilt`` the usual way runs ``scipy.signal/__init__`` first,
-    which imports all of ``scipy.signal`` (with ``scipy.stats``, ``interpolate``,
-    ``optimize``...); the extension module itself needs only numpy, so it is loaded from its
-    file under its own name (and shared with ``scipy.signal`` if that is imported later).
-    """
-    name = "scipy.signal._sosfilt"
-    try:
-        module = sys.modules.get(name)
-        if module is None:
-            spec = importlib.util.find_spec("scipy")
-            if spec is None or not spec.submodule_search_locations:
-                return None
-            folder = os.path.join(next(iter(spec.submodule_search_locations)), "signal")
-            for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-                path = os.path.join(folder, "_sosfilt" + suffix)
-                if os.path.isfile(path):
-                    break
-            else:
-                return None
-            loader = importlib.machinery.ExtensionFileLoader(name, path)
-            module = importlib.util.module_from_spec(
-                importlib.util.spec_from_file_location(name, path, loader=loader))
-            loader.exec_module(module)
-            sys.modules[name] = module
-        return module._sosfilt
-    except Exception:  # noqa: BLE001 - any failure means: use the public function
-        return None
-
-
-_sosfilt_kernel = _load_kernel()
-
-
-def _reference_sosfilt(sos, x, zi):
-    """The recursion of ``sosfilt`` (transposed direct form II, a0 = 1) in numpy, vectorised
-    over signals: what the compiled kernel must compute. ``x`` and ``zi`` are updated in
-    place (``zi`` as (n_signals, n_sections, 2))."""
-    for n in range(x.shape[1]):
-        cur = x[:, n].copy()
-        for s, (b0, b1, b2, _a0, a1, a2) in enumerate(sos):
-            new = b0 * cur + zi[:, s, 0]
-            zi[:, s, 0] = b1 * cur - a1 * new + zi[:, s, 1]
-            zi[:, s, 1] = b2 * cur - a2 * new
-            cur = new
-        x[:, n] = cur
-
-
-def _kernel_is_sosfilt():
-    """Use the compiled kernel only if it computes the ``sosfilt`` recursion (state layout,
-    in place) here; checked against :func:`_reference_sosfilt` without importing
-    ``scipy.signal`` (the tests also check it bit for bit against ``sosfilt`` itself)."""
-    if _sosfilt_kernel is None:
-        return False
-    try:
-        # a 15-150 Hz band-pass at 500 Hz (order 2), rounded: no design (scipy.signal) needed
-        sos = np.array([[0.33068255, 0.6613651, 0.33068255, 1.0, 0.30916771, 0.2275924],
-                        [1.0, -2.0, 1.0, 1.0, -1.73526003, 0.77072873]])
-        x = np.random.default_rng(0).standard_normal((3, 24))
-        zi = np.random.default_rng(1).standard_normal((3, sos.shape[0], 2))
-        want, want_zi = x.copy(), zi.copy()
-        _reference_sosfilt(sos, want, want_zi)
-        got, got_zi = x.copy(), zi.copy()
-        _sosfilt_kernel(sos, got, got_zi)
-        return bool(np.allclose(got, want, rtol=1e-12, atol=1e-12) and
-                    np.allclose(got_zi, want_zi, rtol=1e-12, atol=1e-12))
-    except Exception:  # noqa: BLE001 - any failure means: use the public function
-        return False
-
-
-FAST_KERNEL = _kernel_is_sosfilt()
 
 
 class SosFilter:
