@@ -45,7 +45,7 @@ from edge.schema import (
     where_prefix,
 )
 
-__all__ = ["CHOICES", "Config", "MAX_BYTES", "MAX_DEPTH", "RANGES", "Range", "check_config",
+__all__ = ["CHOICES", "Config", "MAX_BYTES", "MAX_DEPTH", "RANGES", "check_config",
            "check_values", "iter_values", "load_config", "parse_config_bytes"]
 
 log = logging.getLogger(__name__)
@@ -105,6 +105,9 @@ TOP_LEVEL = (("bundle", str | None, None), ("source", str, "synthetic"),
 #: The daemon's own sections.
 SECTIONS = (("stream", StreamConfig), ("guard", GuardConfig), ("monitor", MonitorConfig),
             ("adapt", AdaptConfig), ("potato", PotatoConfig))
+
+
+registry.reserve([name for name, _, _ in TOP_LEVEL] + [name for name, _ in SECTIONS])
 
 
 def _fields():
@@ -225,7 +228,7 @@ def check_config(cfg, where=None, source=True, hand=True, bundle=None):
 
     :func:`check_values`, the telemetry file's directory, every endpoint string parsed by its
     kind's grammar (``source``/``hand`` False: the caller supplies its own object), and each
-    sink kind's own check (:meth:`edge.endpoints.kind.Kind.check`: built, never opened), with
+    kind's own check (:meth:`edge.endpoints.kind.Kind.check`: built, never opened), with
     ``bundle`` when given.
 
     Raises
@@ -239,17 +242,19 @@ def check_config(cfg, where=None, source=True, hand=True, bundle=None):
     try:
         if source:
             found.source = registry.parse(cfg.source, "source")
+            registry.check(found.source, cfg, bundle, "source")
         _check_telemetry(cfg.telemetry, where)
         for kind in registry.keyed_kinds():
             endpoint = kind.parse_value(getattr(cfg, kind.key), where)
             if endpoint is not None:
+                registry.check(endpoint, cfg, bundle, "service")
                 found.services.append(endpoint)
         if hand:
             found.hand = registry.parse(cfg.hand, "hand")
-            found.hand.kind.check(found.hand, cfg, bundle, "hand")
+            registry.check(found.hand, cfg, bundle, "hand")
         found.also = [registry.parse(text, "observer") for text in cfg.also or ()]
         for endpoint in found.also:
-            endpoint.kind.check(endpoint, cfg, bundle, "observer")
+            registry.check(endpoint, cfg, bundle, "observer")
     except UserError as exc:
         raise again(where, exc) from exc
     return found

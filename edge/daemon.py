@@ -147,17 +147,17 @@ class Daemon:
         found = validate(cfg, bundle, source=source is None, hand=sink is None)
         self.cfg, self.bundle, self.model = cfg, bundle, model
         self.source = source if source is not None else \
-            found.source.kind.open(found.source, cfg, bundle, "source")
+            registry.open_endpoint(found.source, cfg, bundle, "source")
         # a source that learns its shape when it runs (LSL) checks it then
         self.source.expect(bundle.spec.fs, bundle.spec.n_channels, bundle.check_source)
         bundle.check_source(self.source.fs, self.source.n_channels)
         self.step = step_for_rate(bundle.spec, cfg.rate_hz)
-        inner = sink if sink is not None else found.hand.kind.open(found.hand, cfg, bundle,
-                                                                     "hand")
+        inner = sink if sink is not None else \
+            registry.open_endpoint(found.hand, cfg, bundle, "hand")
         retry = cfg.stream.reconnect_min_s, cfg.stream.reconnect_max_s
         self.sink = ResilientSink(inner, *retry)
         # observers beside the hand (also: docs/lsl.md), each isolated from it
-        self.observers = Observers([e.kind.open(e, cfg, bundle, "observer")
+        self.observers = Observers([registry.open_endpoint(e, cfg, bundle, "observer")
                                     for e in found.also], *retry)
         # sinks that stamp each prediction with its newest sample's time (LSL) share a clock
         self.sample_clock = None

@@ -19,7 +19,7 @@ What it checks:
   ``int8`` against its files, ``guard.safe_pose`` against its joint count, the source's
   sampling rate and channel count where the source kind fixes them (synthetic, the armband,
   its playback board: 8 channels at 500 Hz; a replayed file is checked when run opens it);
-- each sink kind's own check (:meth:`edge.endpoints.kind.Kind.check`), with the bundle when
+- each kind's own check (:meth:`edge.endpoints.kind.Kind.check`), with the bundle when
   there is one: a hand plug-in's options and mapping, its joint order; no port is opened and
   no thread is started.
 

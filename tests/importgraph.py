@@ -3,7 +3,10 @@
 Every ``import`` statement counts, at the top of a module or inside a function, except those
 under ``if TYPE_CHECKING:``.  ``from a.b import c`` is an arrow to ``a.b.c`` when that is a
 module of the project, else to ``a.b``; relative imports are resolved against the importing
-module.  Imports of other distributions are left out.
+module.  Imports of other distributions are left out.  Importing ``a.b.c`` runs ``a/b/__init__``
+first, so every module also has an arrow to its package (``"parent"``); a package's arrows down
+to its own modules (its re-exports) are not followed round a circle, so a circle is a package
+whose ``__init__`` reaches, through another module, back into itself.
 """
 
 import ast
@@ -89,13 +92,22 @@ def import_graph(root=ROOT, packages=PACKAGES):
                 if target != name:
                     if arrows.get(target) != "top":
                         arrows[target] = "local" if local else "top"
+        parent = name.rpartition(".")[0]
+        if parent in modules and parent not in arrows:
+            arrows[parent] = "parent"
     return graph
+
+
+def _followed(graph):
+    """The arrows a circle may use: all but a package's arrows down into itself."""
+    return {v: [w for w in arrows if not w.startswith(v + ".")] for v, arrows in graph.items()}
 
 
 def cycles(graph):
     """The strongly connected components of more than one module (Tarjan), each sorted."""
     index, low, on, stack, out = {}, {}, set(), [], []
     counter = [0]
+    graph = _followed(graph)
 
     def visit(v):
         index[v] = low[v] = counter[0]
@@ -127,6 +139,7 @@ def cycles(graph):
 
 def one_cycle(graph, component):
     """A shortest closed path through the first module of ``component`` (for messages)."""
+    graph = _followed(graph)
     start = component[0]
     members = set(component)
     paths = {start: [start]}
@@ -146,7 +159,9 @@ def package_arrows(graph):
     """``{(from package, to package): count}`` between the top-level packages."""
     counts = {}
     for v, arrows in graph.items():
-        for w in arrows:
+        for w, how in arrows.items():
+            if how == "parent":
+                continue
             a, b = v.split(".")[0], w.split(".")[0]
             if a != b:
                 counts[(a, b)] = counts.get((a, b), 0) + 1

@@ -25,8 +25,24 @@ def test_the_circle_check_finds_a_circle_through_a_function_local_import(tmp_pat
     (pkg / "b.py").write_text("def f():\n    from edge import a\n    return a\n")
     (pkg / "c.py").write_text("import edge.a\n")
     graph = import_graph(tmp_path, ("edge",))
-    assert graph["edge.b"] == {"edge.a": "local"}
+    assert graph["edge.b"] == {"edge.a": "local", "edge": "parent"}
     assert cycles(graph) == [["edge.a", "edge.b"]]
+
+
+def test_the_circle_check_finds_a_package_that_reaches_back_into_itself(tmp_path):
+    """A package ``__init__`` importing a registry that imports the package's own modules:
+    the registry runs while the package is half-initialised."""
+    edge = tmp_path / "edge"
+    (edge / "kinds").mkdir(parents=True)
+    (edge / "__init__.py").write_text("")
+    (edge / "registry.py").write_text("from edge.kinds import one\n")
+    (edge / "kinds" / "__init__.py").write_text("from edge import registry\n")
+    (edge / "kinds" / "one.py").write_text("X = 1\n")
+    graph = import_graph(tmp_path, ("edge",))
+    assert cycles(graph) == [["edge.kinds", "edge.kinds.one", "edge.registry"]]
+    # re-exports alone (a package importing its own parts) are no circle
+    (edge / "kinds" / "__init__.py").write_text("from edge.kinds.one import X\n")
+    assert cycles(import_graph(tmp_path, ("edge",))) == []
 
 
 def _local_project_imports(path, modules):
@@ -98,6 +114,12 @@ def test_every_endpoint_module_imports_first():
             " text=True)\n"
             "    if r.returncode:\n"
             "        print(m, r.stderr.strip().splitlines()[-1])\n")
+    code += ("r = subprocess.run([sys.executable, '-c', 'from edge.endpoints import registry; "
+             "print(sorted(registry.kinds(\\'hand\\')))'], capture_output=True, text=True)\n"
+             "print('hands', r.stdout.strip(), r.stderr.strip())\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=ROOT, timeout=300)
-    assert out.returncode == 0 and not out.stdout.strip(), out.stdout + out.stderr
+    lines = out.stdout.strip().splitlines()
+    assert out.returncode == 0 and len(lines) == 1, out.stdout + out.stderr
+    # every hand is registered, and no plug-in was left out on the way
+    assert lines[0] == "hands ['leap', 'lsl', 'none', 'serial', 'stdout']", lines[0]

@@ -128,22 +128,14 @@ class Sink(Protocol):
 
 
 class BaseSink:
-    """The defaults of the optional parts of the sink contract, for sinks to inherit."""
+    """The defaults of the optional parts of the sink contract, for sinks to inherit (the four
+    methods of :class:`Sink` are each sink's own)."""
 
     #: True for a sink that wants :class:`edge.sinks.clock.SampleClock` (LSL stamps).
     needs_sample_clock = False
 
-    def open(self):
-        pass
-
-    def write(self, t, angles):
-        pass
-
-    def safe_pose(self):
-        pass
-
-    def close(self):
-        pass
+    # open, write, safe_pose and close have no default: a hand that does not say how it goes
+    # to its safe pose must fail loudly, not do nothing
 
     def hand_state(self):
         """What the hand last said about itself (``docs/protocol.md``); ``{}``: nothing."""
@@ -210,8 +202,9 @@ class NullSink(CountingSink):
 
     Parameters
     ----------
-    n_joints : int
-        The angles each write must hold (the bundle's joint count; 15 for a hand).
+    n_joints : int, optional
+        The angles each write must hold (``--hand none`` gives the bundle's joint count);
+        None: as many as the first write holds.
 
     Attributes
     ----------
@@ -221,10 +214,10 @@ class NullSink(CountingSink):
 
     name = "none"
 
-    def __init__(self, n_joints=N_JOINTS):
+    def __init__(self, n_joints=None):
         super().__init__(("frames_sent", "targets_sent", "safe_poses_sent", "write_errors",
                           "reopens"))
-        self.n_joints = int(n_joints)
+        self.n_joints = None if n_joints is None else int(n_joints)
         self.last_angles_deg = None  # guarded by _stats_lock
         self._open = False
 
@@ -234,6 +227,8 @@ class NullSink(CountingSink):
 
     def write(self, t, angles):
         """Record ``angles`` after :func:`check_angles`."""
+        if self.n_joints is None:
+            self.n_joints = int(np.size(angles))
         a = check_angles(angles, self.n_joints)
         with self._stats_lock:
             if self.last_angles_deg is None:

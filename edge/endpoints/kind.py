@@ -75,8 +75,9 @@ class Kind:
     key : str or None
         A top-level config key that selects this kind with its value (the view's ``view``),
         instead of a spec string; :attr:`key_type` is its annotation, None its default (off).
-    restart_only : bool
-        Its section (and key) need a restart to change (a reload keeps the running values).
+
+    An endpoint is opened once: a reload keeps the running values of its section and key
+    (they need a restart).
     """
 
     name = ""
@@ -89,7 +90,6 @@ class Kind:
     choices = {}
     key = None
     key_type = None
-    restart_only = True
 
     # ------------------------------------------------------------------ grammar
     def parse(self, text, arg, sep, role):
@@ -101,6 +101,7 @@ class Kind:
         Raises
         ------
         UserError
+            (A ``ValueError`` is turned into one, naming the string.)
         """
         if sep:
             raise UserError(f"{ROLE_WORDS[role]} {text!r}: {self.name} takes no argument; "

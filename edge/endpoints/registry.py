@@ -13,6 +13,7 @@ Everything that reads an endpoint string asks here: the config (its sections and
 a broken extra package never stops the daemon.
 """
 
+import dataclasses
 import logging
 from importlib.metadata import entry_points
 
@@ -37,6 +38,7 @@ BUILTIN = (*_synthetic.KINDS, *_mindrove.KINDS, *_replay.KINDS, *_lsl_source.KIN
            *_basic_sinks.KINDS, *_lsl_sink.KINDS, *_view.KINDS)
 
 _KINDS = None  # every Kind, once loaded
+_RESERVED = set()  # config names that are not the kinds' (the daemon's own keys and sections)
 
 
 class LegacyHandKind(Kind):
@@ -72,8 +74,9 @@ def _plugins():
         try:
             obj = ep.load()
         except Exception as exc:  # noqa: BLE001 - any failure of a plug-in leaves it out
-            log.warning("endpoint plug-in %s (%s) failed to load (%s: %s); it is left out",
-                        ep.name, ep.value, type(exc).__name__, exc)
+            log.warning("endpoint plug-in %s (%s) failed to load (%s: %s); it is left out (a "
+                        "kind's module imports edge.endpoints and edge.schema, never "
+                        "edge.config)", ep.name, ep.value, type(exc).__name__, exc)
             continue
         items = obj if isinstance(obj, (tuple, list)) else (obj,)
         for kind in items:
@@ -86,16 +89,51 @@ def _plugins():
     return found
 
 
+def _clash(kind, table):
+    """Why a plug-in's kind cannot join ``table``, or None."""
+    if any(k.name == kind.name and set(k.roles) & set(kind.roles) for k in table):
+        return "its name is one already registered for that role"
+    if kind.section is not None:
+        if not (isinstance(kind.section, str) and kind.section.isidentifier()) or \
+                not dataclasses.is_dataclass(kind.settings):
+            return "its config section needs a name and a dataclass of settings"
+        if kind.section in _RESERVED or any(
+                kind.section in (k.section, k.key) and kind.settings is not k.settings
+                for k in table):
+            return f"its config section {kind.section!r} is a name already in use"
+    if kind.key is not None and (kind.key in _RESERVED or any(
+            kind.key in (k.section, k.key) for k in table)):
+        return f"its config key {kind.key!r} is a name already in use"
+    return None
+
+
+def reserve(names):
+    """The config's own names (top-level keys and sections): no plug-in kind may take one; a
+    kind already loaded that does is left out with a warning."""
+    global _KINDS
+    _RESERVED.update(names)
+    if _KINDS is not None:
+        builtin = set(map(id, BUILTIN))
+        keep = []
+        for kind in _KINDS:
+            why = None if id(kind) in builtin else _clash(kind, keep)
+            if why:
+                log.warning("endpoint plug-in kind %r is left out: %s", kind.name, why)
+            else:
+                keep.append(kind)
+        _KINDS = keep
+
+
 def all_kinds():
-    """Every registered kind, built-ins first, then the plug-ins; a plug-in that would share a
-    name and a role with a kind already there is left out with a warning."""
+    """Every registered kind, built-ins first, then the plug-ins; a plug-in whose name (for
+    its roles), config section or key is taken is left out with a warning."""
     global _KINDS
     if _KINDS is None:
         table = list(BUILTIN)
         for kind in _plugins():
-            if any(k.name == kind.name and set(k.roles) & set(kind.roles) for k in table):
-                log.warning("endpoint plug-in kind %r has the name of one already registered; "
-                            "it is left out", kind.name)
+            why = _clash(kind, table)
+            if why:
+                log.warning("endpoint plug-in kind %r is left out: %s", kind.name, why)
                 continue
             table.append(kind)
         for ep in entry_points(group=LEGACY_SINK_GROUP):
@@ -109,12 +147,6 @@ def kinds(role):
     """``{name: Kind}`` of the kinds that may serve ``role`` (sources and sinks are separate
     name spaces: ``lsl`` is a source and a sink)."""
     return {k.name: k for k in all_kinds() if role in k.roles}
-
-
-def reset():
-    """Forget the loaded kinds (the next call looks the entry points up again)."""
-    global _KINDS
-    _KINDS = None
 
 
 def forms(role, joiner=" or "):
@@ -160,7 +192,29 @@ def parse(text, role):
         if role == "source":
             raise UserError(f"unknown source {text!r}; use {forms(role)}")
         raise UserError(f"unknown {word} {text!r}; use one of {forms(role, ', ')}")
-    return Endpoint(kind, text, kind.parse(text, arg, sep, role))
+    endpoint = Endpoint(kind, text)
+    return Endpoint(kind, text, _as_user_error(endpoint, role,
+                                               lambda: kind.parse(text, arg, sep, role)))
+
+
+def _as_user_error(endpoint, role, call):
+    try:
+        return call()
+    except ValueError as exc:  # a kind's own refusal (a bad argument), said as a user error
+        raise UserError(f"{ROLE_WORDS[role]} {endpoint.text!r} cannot be used: {exc}") from exc
+
+
+def check(endpoint, config, bundle, role):
+    """The kind's :meth:`~edge.endpoints.kind.Kind.check` of ``endpoint``; a ``ValueError``
+    of the kind's becomes a :class:`UserError` naming the string."""
+    _as_user_error(endpoint, role, lambda: endpoint.kind.check(endpoint, config, bundle, role))
+
+
+def open_endpoint(endpoint, config, bundle, role):
+    """The kind's :meth:`~edge.endpoints.kind.Kind.open` of ``endpoint`` (built, not
+    started), with the errors of :func:`check`."""
+    return _as_user_error(endpoint, role,
+                          lambda: endpoint.kind.open(endpoint, config, bundle, role))
 
 
 def sections():
@@ -180,11 +234,11 @@ def keyed_kinds():
 
 
 def restart_only_keys():
-    """The config keys of endpoints that a reload does not apply (their sections and keys)."""
+    """The config keys of endpoints, which a reload does not apply: an endpoint is opened once
+    (its sections and keys keep their running values until a restart)."""
     out = []
     for kind in all_kinds():
-        if kind.restart_only:
-            for key in (kind.section, kind.key):
-                if key is not None and key not in out:
-                    out.append(key)
+        for key in (kind.section, kind.key):
+            if key is not None and key not in out:
+                out.append(key)
     return tuple(out)

@@ -19,6 +19,9 @@ class StdoutSink(BaseSink):
         self.stream = stream if stream is not None else sys.stdout
         self.decimals = decimals
 
+    def open(self):
+        pass
+
     def write(self, t, angles):
         self.stream.write(json.dumps({"t": int(t), "angles": [round(float(a), self.decimals)
                                                                for a in angles]}) + "\n")
@@ -28,6 +31,9 @@ class StdoutSink(BaseSink):
         self.stream.write(json.dumps({"event": "safe_pose"}) + "\n")
         self.stream.flush()
 
+    def close(self):
+        pass  # the stream is the caller's
+
 
 class NoneKind(Kind):
     name = form = "none"
@@ -35,7 +41,7 @@ class NoneKind(Kind):
     summary = "no hand: the angles are checked, counted and dropped"
 
     def open(self, endpoint, config, bundle, role):
-        return NullSink(bundle.n_joints) if bundle is not None else NullSink()
+        return NullSink(bundle.n_joints if bundle is not None else None)
 
 
 class StdoutKind(Kind):

@@ -114,7 +114,10 @@ class ResilientSink:
     @property
     def needs_sample_clock(self):
         """True when the wrapped sink stamps predictions with the sample clock."""
-        return bool(getattr(self.sink, "needs_sample_clock", False))
+        needs = getattr(self.sink, "needs_sample_clock", None)
+        if needs is None:  # a sink of another class: one that takes a clock wants it
+            needs = callable(getattr(self.sink, "use_clock", None))
+        return bool(needs)
 
     def use_clock(self, clock):
         """Hand the sample clock to the wrapped sink (see :attr:`needs_sample_clock`)."""

@@ -2,7 +2,7 @@
 
 Contract
 --------
-:func:`record` reads EMG through the daemon's own sources (:func:`edge.sources.open_source`)
+:func:`record` reads EMG through the daemon's own sources (:func:`edge.endpoints.build.open_source`)
 in the calling thread and camera frames (+ MediaPipe) in a thread of their own
 (:mod:`export.labels.labelling`), so labelling never holds up the EMG.  Everything is put on
 one clock, the host's ``time.monotonic()``: each EMG chunk is stamped when it arrives and its
@@ -54,8 +54,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from edge.config import Config
+from edge.endpoints.build import open_source, parse_source
 from edge.errors import UserError
-from edge.sources import open_source, parse_source
 from edge.view.address import parse_view
 from edge.view.server import ViewServer
 

@@ -12,8 +12,9 @@ thread sends the safe pose once no target came for ``guard.safe_after_ms`` (250 
 
 import numpy as np
 
+from edge.endpoints.build import open_sink
 from edge.guard import Guard
-from edge.sinks import ResilientSink, open_sink
+from edge.sinks.resilient import ResilientSink
 
 from .stores import N_JOINTS, SAFE_POSE_DEG
 

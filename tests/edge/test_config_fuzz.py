@@ -11,7 +11,6 @@ built and run once.
 
 import copy
 import dataclasses
-import functools
 import math
 import random
 from pathlib import Path
@@ -61,14 +60,6 @@ TEXT_NUMBERS = [".nan", ".inf", "-.inf", "1e999", "-0", "0x10", "0o7", "1_000", 
 
 
 DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
-
-
-@pytest.fixture(autouse=True)
-def cached_plugins(monkeypatch):
-    """The same hand plug-ins, looked up once: the installed-package scan dominates else."""
-    import edge.sinks
-
-    monkeypatch.setattr(edge.sinks, "plugin_sinks", functools.cache(edge.sinks.plugin_sinks))
 
 
 @pytest.fixture(scope="module")

@@ -14,8 +14,8 @@ pytest.importorskip("h5py")
 pytest.importorskip("torch")
 
 from edge.bundle import load_bundle  # noqa: E402
+from edge.endpoints.build import fixed_shapes  # noqa: E402
 from edge.recordings import EMG2POSE_JOINT_NAMES, read_recording  # noqa: E402
-from edge.sources import FIXED_SHAPES  # noqa: E402
 from export.bundle_writer import write_bundle  # noqa: E402
 from export.emg2pose import synthetic_emg2pose  # noqa: E402
 from export.train import TrainConfig, save_run, train_model  # noqa: E402
@@ -100,4 +100,4 @@ def test_the_fixed_source_shapes_are_the_sdks():
     board = int(sdk.BoardIds.MINDROVE_WIFI_BOARD)
     shape = (float(sdk.BoardShim.get_sampling_rate(board)),
              len(sdk.BoardShim.get_emg_channels(board)))
-    assert FIXED_SHAPES["mindrove"] == shape == FIXED_SHAPES["playback"]
+    assert fixed_shapes()["mindrove"] == shape == fixed_shapes()["playback"]

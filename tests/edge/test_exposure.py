@@ -86,7 +86,7 @@ def emg_outlet(name):
 def test_the_lsl_observer_and_inlet_name_their_exposure(caplog, tiny_bundle):
     from edge.bundle import load_bundle
     from edge.config import load_config
-    from edge.sinks import open_observer
+    from edge.endpoints.build import open_observer
     from edge.sources.lsl import LslSource
 
     bundle = load_bundle(tiny_bundle / "bundle")

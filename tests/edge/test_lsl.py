@@ -20,11 +20,12 @@ from edge.bundle import load_bundle
 from edge.cli import main as edge_main
 from edge.config import load_config
 from edge.daemon import Daemon
+from edge.endpoints.build import open_observer, open_sink, parse_source, source_shape
 from edge.errors import UserError
 from edge.model import Model
-from edge.sinks import ResilientSink, SampleClock, open_observer, open_sink
+from edge.sinks import ResilientSink, SampleClock
 from edge.sinks.lsl import DEFAULT_NAME, LslOutlet, source_id
-from edge.sources import SourceError, parse_source, source_shape
+from edge.sources import SourceError
 from edge.sources.lsl import MISSING, LslSource, unit_factor
 from edge.synthetic import SyntheticSubject
 
@@ -429,8 +430,8 @@ def test_without_mne_lsl_the_cli_says_it_in_one_line(tiny_bundle, tmp_path):
 
 
 def test_lsl_strings_do_not_import_mne_lsl_or_touch_the_network():
-    code = ("import sys; from edge.sources import parse_source, source_shape; "
-            "from edge.sinks import open_observer, open_sink; "
+    code = ("import sys; from edge.endpoints.build import parse_source, source_shape; "
+            "from edge.endpoints.build import open_observer, open_sink; "
             "assert source_shape('lsl:emg') is None; open_sink('lsl'); open_observer('lsl:x'); "
             "print([m for m in ('mne_lsl', 'mne') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

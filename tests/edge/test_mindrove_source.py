@@ -7,8 +7,8 @@ import pytest
 from mindrove.board_shim import BoardIds, BoardShim
 from mindrove.data_filter import DataFilter
 
+from edge.endpoints.build import open_source
 from edge.errors import UserError
-from edge.sources import open_source
 from edge.sources.mindrove import MindroveSource
 from edge.sources.recording_file import write_playback_file
 

@@ -87,7 +87,11 @@ class FileSink(BaseSink):
         self.f.write(json.dumps({"t": int(t), "angles": [float(a) for a in angles]}) + "\\n")
         self.f.flush()
 
+    def safe_pose(self):
+        self.f.write(json.dumps({"event": "safe_pose"}) + "\\n")
+
     def close(self):
+        self.safe_pose()
         self.f.close()
 
 
@@ -136,6 +140,7 @@ def tree_state():
 
 def test_a_new_kind_in_one_module_is_accepted_everywhere(plugin, tiny_bundle, tmp_path):
     before = tree_state()
+    assert before is not None, "the test needs the project's git checkout to compare with"
     bundle = tiny_bundle / "bundle"
     angles = tmp_path / "angles.jsonl"
     cfg = tmp_path / "config.yaml"
@@ -169,6 +174,8 @@ def test_a_new_kind_in_one_module_is_accepted_everywhere(plugin, tiny_bundle, tm
     ran = edge("run", "--bundle", bundle, "--config", cfg, "--duration", "3", site=plugin)
     assert ran.returncode == 0, ran.stderr
     rows = [json.loads(line) for line in angles.read_text().splitlines()]
+    assert rows[-1] == {"event": "safe_pose"}  # the daemon's shutdown reached the new hand
+    rows = [r for r in rows if "angles" in r]
     assert len(rows) >= 5, ran.stderr  # 10 Hz after the 1.2 s warm-up
     assert all(len(r["angles"]) == 15 for r in rows)
     assert [r["t"] for r in rows] == sorted(r["t"] for r in rows)
@@ -177,3 +184,55 @@ def test_a_new_kind_in_one_module_is_accepted_everywhere(plugin, tiny_bundle, tm
     gone = edge("check", "--config", cfg)
     assert gone.returncode == 1 and "unknown config key 'noise'" in gone.stderr
     assert tree_state() == before  # no file of the project was touched
+
+
+BROKEN = '''
+from dataclasses import dataclass
+
+from edge.endpoints.kind import Kind
+
+
+@dataclass
+class Taken:
+    smoothing: str = "none"
+
+
+class GuardThief(Kind):
+    name, form, roles = "thief", "thief", ("source",)
+    summary = "a plug-in whose config section takes the daemon's 'guard'"
+    section, settings = "guard", Taken
+
+
+class NoSettings(Kind):
+    name, form, roles = "bare", "bare", ("hand",)
+    section = "bare"
+
+
+KINDS = (GuardThief(), NoSettings())
+'''
+
+
+def test_a_plugin_that_would_break_the_config_is_left_out_with_a_warning(tmp_path, tiny_bundle):
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "trr_broken.py").write_text(BROKEN)
+    (site / "trr_unloadable.py").write_text("raise ImportError('a missing library')\n")
+    info = site / "trr_broken-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: trr-broken\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(
+        "[trr_edge.endpoints]\nbroken = trr_broken:KINDS\ngone = trr_unloadable:KINDS\n")
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text("guard:\n  max_speed_dps: 200\n")
+    out = edge("check", "--bundle", tiny_bundle / "bundle", "--config", cfg, site=site)
+    assert out.returncode == 0, out.stderr  # the daemon's own guard section still works
+    assert "Traceback" not in out.stderr
+    assert "kind 'thief' is left out: its config section 'guard' is a name already in use" \
+        in out.stderr
+    assert "kind 'bare' is left out: its config section needs a name and a dataclass" \
+        in out.stderr
+    assert "endpoint plug-in gone (trr_unloadable:KINDS) failed to load (ImportError: a " \
+        "missing library); it is left out" in out.stderr
+    cfg.write_text("source: thief\n")
+    out = edge("check", "--config", cfg, site=site)
+    assert out.returncode == 1 and "unknown source 'thief'" in out.stderr
