@@ -252,20 +252,14 @@ class HandKind(Kind):
     def parse(self, text, arg, sep, role):
         if not arg.strip():
             raise UserError(f"hand {self.name} needs a port: --hand {self.name}:/dev/ttyUSB0")
-        try:
-            _split_port_baud(text, arg)
-        except ValueError as exc:
-            raise UserError(f"hand {text!r} cannot be used: {exc}") from exc
+        _split_port_baud(text, arg)  # a ValueError: the registry says "cannot be used"
         return arg
 
     def check(self, endpoint, config, bundle, role):
         self.open(endpoint, config, bundle, role)  # built, never opened: no port, no thread
 
     def open(self, endpoint, config, bundle, role):
-        try:
-            return self.factory(endpoint.arg, bundle=bundle, config=config)
-        except ValueError as exc:
-            raise UserError(f"hand {endpoint.text!r} cannot be used: {exc}") from exc
+        return self.factory(endpoint.arg, bundle=bundle, config=config)
 
 
 SERIAL_KIND = HandKind(

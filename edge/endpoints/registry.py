@@ -60,10 +60,7 @@ class LegacyHandKind(Kind):
         self.open(endpoint, config, bundle, role)  # built, never opened: no port, no thread
 
     def open(self, endpoint, config, bundle, role):
-        try:
-            return self._entry.load()(endpoint.arg, bundle=bundle, config=config)
-        except ValueError as exc:
-            raise UserError(f"hand {endpoint.text!r} cannot be used: {exc}") from exc
+        return self._entry.load()(endpoint.arg, bundle=bundle, config=config)
 
 
 def _plugins():
@@ -192,28 +189,30 @@ def parse(text, role):
         if role == "source":
             raise UserError(f"unknown source {text!r}; use {forms(role)}")
         raise UserError(f"unknown {word} {text!r}; use one of {forms(role, ', ')}")
-    endpoint = Endpoint(kind, text)
-    return Endpoint(kind, text, _as_user_error(endpoint, role,
+    return Endpoint(kind, text, _as_user_error(text, role,
                                                lambda: kind.parse(text, arg, sep, role)))
 
 
-def _as_user_error(endpoint, role, call):
+def _as_user_error(text, role, call):
+    """``call()``; a kind's ``ValueError`` (a bad argument or option) becomes the one message
+    ``ROLE 'TEXT' cannot be used: ...`` of every kind, built-in or plug-in."""
     try:
         return call()
-    except ValueError as exc:  # a kind's own refusal (a bad argument), said as a user error
-        raise UserError(f"{ROLE_WORDS[role]} {endpoint.text!r} cannot be used: {exc}") from exc
+    except ValueError as exc:
+        raise UserError(f"{ROLE_WORDS[role]} {text!r} cannot be used: {exc}") from exc
 
 
 def check(endpoint, config, bundle, role):
     """The kind's :meth:`~edge.endpoints.kind.Kind.check` of ``endpoint``; a ``ValueError``
     of the kind's becomes a :class:`UserError` naming the string."""
-    _as_user_error(endpoint, role, lambda: endpoint.kind.check(endpoint, config, bundle, role))
+    _as_user_error(endpoint.text, role,
+                   lambda: endpoint.kind.check(endpoint, config, bundle, role))
 
 
 def open_endpoint(endpoint, config, bundle, role):
     """The kind's :meth:`~edge.endpoints.kind.Kind.open` of ``endpoint`` (built, not
     started), with the errors of :func:`check`."""
-    return _as_user_error(endpoint, role,
+    return _as_user_error(endpoint.text, role,
                           lambda: endpoint.kind.open(endpoint, config, bundle, role))
 
 

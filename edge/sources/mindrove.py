@@ -45,6 +45,9 @@ from edge.schema import PERIOD_S, Range
 
 log = logging.getLogger(__name__)
 
+#: Where a missing playback file comes from (said when it does not exist).
+WRITE_ONE = "write one with 'trr-edge record-playback --input REC.fif --out OUT.csv'"
+
 
 def _sdk():
     try:
@@ -90,8 +93,7 @@ class MindroveSource(Source):
         self.playback_file = playback_file
         if playback_file is not None:
             if not os.path.isfile(playback_file):
-                raise UserError(f"playback file {playback_file} does not exist; write one with "
-                                "'trr-edge record-playback --input REC.fif --out OUT.csv'")
+                raise UserError(f"playback file {playback_file} does not exist; {WRITE_ONE}")
             self.name = "playback"
             self.no_data_hint = (f"the SDK's playback board delivered nothing from "
                                  f"{playback_file}; check that it is a file written by "
@@ -236,10 +238,6 @@ class MindroveSource(Source):
             self._gap = True
             log.warning("%s: %d packet(s) lost (package numbers jumped)", self.name, lost)
         self._last_package = int(pkg[-1])
-
-
-#: Where a missing playback file comes from (said when it does not exist).
-WRITE_ONE = "write one with 'trr-edge record-playback --input REC.fif --out OUT.csv'"
 
 
 @dataclass
