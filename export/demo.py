@@ -7,6 +7,7 @@ for a few seconds, printing angles (JSON lines) and the latency summary.
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from edge.bundle import MANIFEST
@@ -26,13 +27,16 @@ def make_demo_bundle(root, minutes=3.0, epochs=25, progress=print):
         return bundle
     progress(f"making a demo bundle in {bundle} (once): {minutes:g} min of synthetic EMG, "
              f"at most {epochs} epochs")
+    t0 = time.monotonic()
     (path,) = write_synthetic(root / "data", subjects=1, minutes=minutes, seed=0,
                               progress=progress)
     rec = read_recording(path)
     cfg = TrainConfig(epochs=epochs, seed=0)
     trained = train_model("trr", [(rec.emg, rec.angles)], cfg, progress=progress)
     save_run(trained, root / "run", [rec.name], cfg)
-    return write_bundle(root / "run", bundle, progress=progress)
+    written = write_bundle(root / "run", bundle, progress=progress)
+    progress(f"demo bundle made in {time.monotonic() - t0:.0f} s (the next demo re-uses it)")
+    return written
 
 
 def run_demo(root="demo", seconds=8.0, minutes=3.0, epochs=25):
