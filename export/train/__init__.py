@@ -54,7 +54,17 @@ The parts (each imports its siblings directly; this package re-exports their nam
 :mod:`export.train.model`
     :func:`train_model` and its result, :class:`Trained`;
 :mod:`export.train.runs`
-    a run on disk: :func:`save_run`, :func:`load_run`, :func:`check_run_dir`.
+    a run on disk: :func:`save_run`, :func:`load_run`, :func:`check_run_dir`, the resume
+    state (:func:`save_resume`, :func:`load_resume`);
+:mod:`export.train.data`
+    the labelled minutes of the recordings trained on and their record for resuming (no
+    torch).
+
+Checkpoints and resuming (``trr-export train``): every epoch that improves the validation loss
+writes the run (``training.status`` ``"in progress"``) and the loop's resume state
+(``resume.pt``), atomically; Ctrl-C and SIGTERM (:func:`sigterm_as_interrupt`) keep the best
+weights, marked ``"interrupted"``; ``train_model(..., resume=state)`` goes on after the state's
+epoch exactly as if training had never stopped (:mod:`export.train.loop`).
 """
 
 from export.kinds import COVARIANCE_KINDS, FEATURE_NAMES, MODEL_KINDS
@@ -65,11 +75,15 @@ from export.train.config import (
     augment_refusal,
     training_settings,
 )
+from export.train.data import MIN_LABELLED_MINUTES
 from export.train.loop import (
     TrainingInterrupted,
+    TrainingTerminated,
+    check_resume_state,
     contiguous_validation,
     fit_network,
     seed_everything,
+    sigterm_as_interrupt,
 )
 from export.train.model import (
     LIMIT_MARGIN_DEG,
@@ -82,12 +96,17 @@ from export.train.model import (
 )
 from export.train.runs import (
     CHECKPOINT,
+    RESUME,
     RUN_FILE,
     RUN_FILES,
+    STATUSES,
     VALIDATION,
     check_run_dir,
+    clear_run,
+    load_resume,
     load_run,
     raw_input_dict,
+    save_resume,
     save_run,
 )
 from export.train.sequences import (
@@ -102,10 +121,13 @@ from export.train.sequences import (
 
 __all__ = [
     "ARCH_DEFAULTS", "AUGMENTS", "CHECKPOINT", "COVARIANCE_KINDS", "FEATURE_NAMES",
-    "LIMIT_MARGIN_DEG", "MIN_SEQUENCES", "MODEL_KINDS", "PREDICT_BATCH", "ROTATION_SHIFTS",
-    "RUN_FILE", "RUN_FILES", "VALIDATION", "FeatureMaker", "Sequences", "TrainConfig",
-    "Trained", "TrainingInterrupted", "augment_refusal", "build_net", "check_run_dir",
-    "contiguous_validation", "fit_network", "labelled_sequences", "load_run",
-    "raw_input_dict", "recording_shape", "rotated_training_sequences", "save_run",
-    "seed_everything", "split_part", "train_model", "training_settings", "valid_targets",
+    "LIMIT_MARGIN_DEG", "MIN_LABELLED_MINUTES", "MIN_SEQUENCES", "MODEL_KINDS",
+    "PREDICT_BATCH", "RESUME", "ROTATION_SHIFTS", "RUN_FILE", "RUN_FILES", "STATUSES",
+    "VALIDATION", "FeatureMaker", "Sequences", "TrainConfig", "Trained", "TrainingInterrupted",
+    "TrainingTerminated", "augment_refusal", "build_net", "check_resume_state",
+    "check_run_dir", "clear_run", "contiguous_validation", "fit_network",
+    "labelled_sequences", "load_resume", "load_run", "raw_input_dict", "recording_shape",
+    "rotated_training_sequences", "save_resume", "save_run", "seed_everything",
+    "sigterm_as_interrupt", "split_part", "train_model", "training_settings",
+    "valid_targets",
 ]

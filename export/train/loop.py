@@ -5,11 +5,28 @@ a validation plateau, early stopping that restores the best weights (the setting
 :class:`~export.train.config.TrainConfig`).  Deterministic for a seed: the weights are seeded
 by :func:`seed_everything`, the batch order by a generator seeded from the configuration.
 Ctrl-C after the first finished epoch keeps the best weights (:class:`TrainingInterrupted`);
-a NaN or infinite train loss is a :class:`~edge.errors.UserError`.
+so does SIGTERM inside :func:`sigterm_as_interrupt` (the exception says which signal); a NaN
+or infinite train loss is a :class:`~edge.errors.UserError`.
+
+Contract
+--------
+Checkpoints: ``on_improved(history, state)`` is called after every epoch whose validation
+loss improved, in the training thread, with ``net`` holding that epoch's (the best) weights;
+what it writes is the caller's (``trr-export train`` writes the run, :mod:`export.train.runs`).
+Resuming: ``state`` (and :attr:`TrainingInterrupted.state`, the state at the end of the last
+finished epoch) is everything the loop needs to go on exactly where it stopped: the epoch,
+the current and the best weights, the optimizer's and the scheduler's state, the best/stale
+counters, the history, the batch-order generator's and torch's RNG state.  ``fit_network(...,
+resume=state)`` on the same data and settings then gives the same weights, epoch for epoch,
+as a run that was never stopped.
 """
 
+import copy
 import math
+import signal
+import threading
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -43,24 +60,91 @@ def contiguous_validation(n, fraction, rng, margin):
 
 
 class TrainingInterrupted(KeyboardInterrupt):
-    """Ctrl-C during training after at least one finished epoch.
+    """Ctrl-C (or SIGTERM in :func:`sigterm_as_interrupt`) after at least one finished epoch.
 
     Attributes
     ----------
     history : dict
         As :func:`fit_network` returns it, with ``interrupted=True``; the network holds the
         best weights so far.
+    state : dict
+        The loop's state at the end of the last finished epoch, to resume from
+        (:func:`fit_network`'s ``resume``).
+    signal : {"SIGINT", "SIGTERM"}
+        What stopped it (``trr-export train`` exits 130 for SIGINT, 143 for SIGTERM).
     trained : Trained or None
         Set by :func:`train_model`: the model as far as it got, ready for :func:`save_run`.
     """
 
-    def __init__(self, history):
+    def __init__(self, history, state=None, signal="SIGINT"):
         super().__init__(f"training interrupted after {history['epochs_run']} epoch(s)")
         self.history = history
+        self.state = state
+        self.signal = signal
         self.trained = None
 
 
-def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None):
+class TrainingTerminated(KeyboardInterrupt):
+    """SIGTERM inside :func:`sigterm_as_interrupt`: handled as Ctrl-C, told apart for the exit
+    code (143)."""
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """Within the block, the first SIGTERM raises :class:`TrainingTerminated` in the main
+    thread (later ones are ignored, so that saving the run is not cut short); the previous
+    handler is restored on exit.  Outside the main thread the block runs unchanged."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired = []
+
+    def handle(signum, frame):
+        if fired:
+            return
+        fired.append(signum)
+        raise TrainingTerminated("stopped by SIGTERM")
+
+    old = signal.signal(signal.SIGTERM, handle)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def check_resume_state(net, state):
+    """Raise :class:`UserError` when ``state`` (a resume state) holds weights of another
+    network than ``net`` (another kind, or data of another shape)."""
+    have = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in state["net"].items()}
+    if have != got:
+        diff = sorted(set(have.items()) ^ set(got.items()))
+        raise UserError(
+            f"the run to resume holds the weights of another network ({len(got)} tensors, "
+            f"{diff[0][0]} of shape {got.get(diff[0][0], 'none')} where this training builds "
+            f"{have.get(diff[0][0], 'none')}): resume it on its own data and kind, or train "
+            "a new run with --out")
+
+
+def _snapshot(net, opt, sched, gen, epoch, best, best_epoch, best_state, stale, history):
+    """The resume state at the end of ``epoch`` (copies: training goes on in place)."""
+    current = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    return {
+        "format": 1,
+        "epoch": epoch,
+        "net": current,
+        "best_net": None if best_epoch == epoch else best_state,
+        "optimizer": copy.deepcopy(opt.state_dict()),
+        "scheduler": copy.deepcopy(sched.state_dict()),
+        "best": best, "best_epoch": best_epoch, "stale": stale,
+        "history": {k: list(v) for k, v in history.items()},
+        "generator": gen.get_state(),
+        "torch_rng": torch.get_rng_state(),
+    }
+
+
+def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None, on_improved=None,
+                resume=None):
     """Train ``net`` in place with early stopping; the best weights are restored.
 
     Parameters
@@ -68,18 +152,27 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None):
     x_tr, x_val : ndarray, shape (n, seq_len, n_features)
     y_tr, y_val : ndarray, shape (n, n_joints)
         Standardised targets.
+    on_improved : callable, optional
+        ``on_improved(history, state)`` after each epoch that improved the validation loss
+        (the module's Contract); ``history`` has ``status="in progress"``.
+    resume : dict, optional
+        A ``state`` of an earlier call on the same data and settings: go on after its epoch.
 
     Returns
     -------
     history : dict
+        ``train_loss``, ``val_loss``, ``lr`` per epoch, ``best_epoch``, ``best_val_loss``,
+        ``epochs_run``, ``interrupted`` and ``status`` (``"finished"``).
 
     Raises
     ------
     TrainingInterrupted
-        On Ctrl-C after at least one finished epoch, with the best weights so far restored
-        in ``net`` (a Ctrl-C during the first epoch is a plain KeyboardInterrupt).
+        On Ctrl-C (or SIGTERM, :func:`sigterm_as_interrupt`) after at least one finished
+        epoch, with the best weights so far restored in ``net`` (a Ctrl-C during the first
+        epoch is a plain KeyboardInterrupt, a SIGTERM a :class:`TrainingTerminated`).
     UserError
-        An epoch's train loss is NaN or infinite (training diverged).
+        An epoch's train loss is NaN or infinite (training diverged), or ``resume`` holds
+        another network's weights.
     """
     gen = torch.Generator().manual_seed(cfg.seed)
     xt, yt = torch.from_numpy(x_tr), torch.from_numpy(y_tr.astype(np.float32))
@@ -90,9 +183,23 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None):
     loss_fn = torch.nn.HuberLoss(delta=cfg.huber_delta)
     best, best_state, best_epoch, stale = math.inf, None, 0, 0
     history = {"train_loss": [], "val_loss": [], "lr": []}
-    epoch = 0
+    epoch, state = 0, None
+    if resume is not None:
+        check_resume_state(net, resume)
+        net.load_state_dict(resume["net"])
+        opt.load_state_dict(resume["optimizer"])
+        sched.load_state_dict(resume["scheduler"])
+        gen.set_state(resume["generator"])
+        torch.set_rng_state(resume["torch_rng"])
+        epoch, best, best_epoch, stale = (resume["epoch"], resume["best"],
+                                          resume["best_epoch"], resume["stale"])
+        best_state = resume["best_net"] if resume["best_net"] is not None else {
+            k: v.detach().clone() for k, v in resume["net"].items()}
+        history = {k: list(v) for k, v in resume["history"].items()}
+        state = resume
     try:
-        for epoch in range(1, cfg.epochs + 1):
+        while epoch < cfg.epochs and stale < cfg.patience:
+            epoch += 1
             t0 = time.perf_counter()
             net.train()
             order = torch.randperm(len(xt), generator=gen)
@@ -127,22 +234,33 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None):
                 best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
             else:
                 stale += 1
+            state = _snapshot(net, opt, sched, gen, epoch, best, best_epoch, best_state, stale,
+                              history)
             if progress:
                 progress(f"epoch {epoch:3d}/{cfg.epochs}  train {train_loss:.4f}  "
                          f"val {val_loss:.4f}  lr {lr:.1e}  {time.perf_counter() - t0:.1f}s"
                          f"{'  *' if improved else ''}")
-            if stale >= cfg.patience:
-                if progress:
-                    progress(f"early stop: no improvement for {cfg.patience} epochs")
-                break
-    except KeyboardInterrupt:
-        if best_state is None:
+            if improved and on_improved is not None:
+                on_improved({**{k: list(v) for k, v in history.items()}, "best_epoch": epoch,
+                             "best_val_loss": best, "epochs_run": epoch, "interrupted": False,
+                             "status": "in progress"}, state)
+            if stale >= cfg.patience and progress:
+                progress(f"early stop: no improvement for {cfg.patience} epochs")
+    except KeyboardInterrupt as exc:
+        if state is None:
             raise  # not one finished epoch: nothing worth keeping
+        # the last finished epoch's state, whatever of the next one had been done
+        best, best_epoch, history = state["best"], state["best_epoch"], {
+            k: list(v) for k, v in state["history"].items()}
+        best_state = state["best_net"] if state["best_net"] is not None else state["net"]
         net.load_state_dict(best_state)
         history.update(best_epoch=best_epoch, best_val_loss=best,
-                       epochs_run=len(history["val_loss"]), interrupted=True)
-        raise TrainingInterrupted(history) from None
+                       epochs_run=len(history["val_loss"]), interrupted=True,
+                       status="interrupted")
+        raise TrainingInterrupted(
+            history, state,
+            "SIGTERM" if isinstance(exc, TrainingTerminated) else "SIGINT") from None
     net.load_state_dict(best_state)
     history.update(best_epoch=best_epoch, best_val_loss=best, epochs_run=epoch,
-                   interrupted=False)
+                   interrupted=False, status="finished")
     return history

@@ -109,7 +109,8 @@ def recording_shape(parts, fs, joint_names):
 
 
 def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progress=None,
-                recentre=True, augment=None, groups=None, fs=500.0, joint_names=None):
+                recentre=True, augment=None, groups=None, fs=500.0, joint_names=None,
+                on_checkpoint=None, resume=None):
     """Fit features and a network.
 
     Parameters
@@ -136,6 +137,13 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     joint_names : sequence of str, optional
         Names of the angles (the recordings' ``joint_names``); default the EMG-FK joints for
         15 angles.
+    on_checkpoint : callable, optional
+        ``on_checkpoint(trained, state)`` after every epoch that improved the validation loss:
+        the :class:`Trained` so far (its net holds that epoch's weights, ``history["status"]``
+        is ``"in progress"``) and the loop's resume state (:mod:`export.train.loop`).
+    resume : dict, optional
+        A resume state of an earlier training of the same kind on the same parts and
+        configuration: training goes on after its epoch, as if never stopped.
 
     Returns
     -------
@@ -147,7 +155,9 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
         Too few sequences with a valid label in the training parts (the message gives the
         lengths and how many were left out as bad), or none in the validation parts.
     TrainingInterrupted
-        Ctrl-C after the first epoch; its ``trained`` holds the best weights so far.
+        Ctrl-C (or SIGTERM in :func:`~export.train.loop.sigterm_as_interrupt`) after the
+        first epoch; its ``trained`` holds the best weights so far, its ``state`` the resume
+        state of the last finished epoch.
     """
     if augment not in AUGMENTS:
         raise UserError(f"--augment {augment!r} is not known; choose rotate (or leave it out)")
@@ -209,9 +219,13 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
                                         convention_of(joint_names)),
                        joint_names=joint_names)
 
+    def improved(history, state):
+        on_checkpoint(trained(history), state)
+
     try:
         history = fit_network(net, x_tr, (y_tr - y_mean) / y_std, x_val,
-                              (y_val - y_mean) / y_std, replace(cfg, lr=lr), batch, progress)
+                              (y_val - y_mean) / y_std, replace(cfg, lr=lr), batch, progress,
+                              on_improved=improved if on_checkpoint else None, resume=resume)
     except TrainingInterrupted as exc:
         exc.trained = trained(exc.history)
         raise

@@ -3,8 +3,20 @@
 :func:`save_run` writes what a bundle is made from (:mod:`export.bundle_writer`) and what
 ``trr-export bundle`` and the tests read back with :func:`load_run`; :func:`check_run_dir`
 refuses an output before any training (a file, or an existing run without ``overwrite``).
+
+Contract
+--------
+Every file is written under a temporary name, fsync'd and renamed into place
+(:func:`export.labels.stream.write_durable`), ``run.json`` last: a run killed at any moment
+(SIGKILL, a power cut) leaves the files of its last complete write, loadable by
+:func:`load_run`.  ``training.status`` in ``run.json`` is ``"in progress"`` (a checkpoint
+written during training: the best weights of the epochs finished so far), ``"interrupted"``
+(Ctrl-C or SIGTERM; ``training.interrupted`` is then true) or ``"finished"``.  A run that is
+not finished also holds ``resume.pt`` (:func:`save_resume`): the training loop's state to go
+on from (``trr-export train --resume RUN``); it is removed once training finishes.
 """
 
+import io
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -17,11 +29,14 @@ from edge.joints import convention_of
 from edge.rawemg import ENVELOPE_HZ, ENVELOPE_ORDER
 from export import nets
 from export.kinds import MODEL_KINDS
+from export.labels.stream import write_durable
 
 CHECKPOINT = "checkpoint.pt"
 RUN_FILE = "run.json"
 VALIDATION = "validation.npz"
-RUN_FILES = (CHECKPOINT, RUN_FILE, VALIDATION)
+RESUME = "resume.pt"
+RUN_FILES = (CHECKPOINT, RUN_FILE, VALIDATION, RESUME)
+STATUSES = ("in progress", "interrupted", "finished")
 
 
 def check_run_dir(out, overwrite=False):
@@ -44,16 +59,24 @@ def check_run_dir(out, overwrite=False):
     return out
 
 
-def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
+def save_run(trained, out, subjects, cfg, extra=None, overwrite=True, validation=True):
     """Write a training run: state_dict checkpoint, JSON pipeline state, validation block.
 
-    ``training.interrupted`` in ``run.json`` says whether training was stopped by Ctrl-C
-    (the weights are then the best of the finished epochs).
+    ``training.status`` in ``run.json`` is ``trained.history["status"]`` (``"finished"``
+    when the history does not say, ``"interrupted"`` for an interrupted one), and
+    ``training.interrupted`` whether training was stopped by Ctrl-C or SIGTERM (the weights
+    are then the best of the finished epochs).  Each file is written atomically (the module's
+    Contract); ``validation=False`` leaves an already written ``validation.npz`` as it is (it
+    does not change during a training).  A finished run's ``resume.pt`` is removed.
     """
     out = check_run_dir(out, overwrite)
     out.mkdir(parents=True, exist_ok=True)
-    torch.save(trained.net.state_dict(), out / CHECKPOINT)
     maker = trained.maker
+    history = trained.history
+    interrupted = bool(history.get("interrupted", False))
+    status = history.get("status", "interrupted" if interrupted else "finished")
+    if status not in STATUSES:
+        raise ValueError(f"training status {status!r} is not one of {STATUSES}")
     run = {
         "kind": trained.kind,
         "arch": MODEL_KINDS[trained.kind]["arch"],
@@ -70,25 +93,55 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True):
         "training": {
             "subjects": list(subjects),
             "config": asdict(cfg),
-            "best_epoch": trained.history["best_epoch"],
-            "epochs_run": trained.history["epochs_run"],
-            "best_val_loss": trained.history["best_val_loss"],
-            "n_train": trained.history["n_train"],
-            "n_val": trained.history["n_val"],
-            "n_bad_left_out": trained.history.get("n_bad", 0),
-            "recentre": bool(trained.history.get("recentre", False)),
-            "augment": trained.history.get("augment"),
+            "status": status,
+            "best_epoch": history["best_epoch"],
+            "epochs_run": history["epochs_run"],
+            "best_val_loss": history["best_val_loss"],
+            "n_train": history["n_train"],
+            "n_val": history["n_val"],
+            "n_bad_left_out": history.get("n_bad", 0),
+            "recentre": bool(history.get("recentre", False)),
+            "augment": history.get("augment"),
             "n_parameters": nets.n_parameters(trained.net),
-            "batch": trained.history.get("batch"),
-            "initial_lr": trained.history.get("initial_lr"),
-            "interrupted": bool(trained.history.get("interrupted", False)),
+            "batch": history.get("batch"),
+            "initial_lr": history.get("initial_lr"),
+            "interrupted": interrupted,
             **(extra or {}),
         },
-        "history": {k: trained.history[k] for k in ("train_loss", "val_loss", "lr")},
+        "history": {k: history[k] for k in ("train_loss", "val_loss", "lr")},
     }
-    (out / RUN_FILE).write_text(json.dumps(run, indent=1) + "\n")
-    np.savez(out / VALIDATION, x=trained.x_val, y=trained.y_val_deg)
+    write_durable(out / CHECKPOINT, lambda f: torch.save(trained.net.state_dict(), f))
+    if validation or not (out / VALIDATION).is_file():
+        write_durable(out / VALIDATION,
+                      lambda f: np.savez(f, x=trained.x_val, y=trained.y_val_deg))
+    write_durable(out / RUN_FILE, lambda f: f.write((json.dumps(run, indent=1) + "\n").encode()))
+    if status == "finished":
+        (out / RESUME).unlink(missing_ok=True)
     return out
+
+
+def save_resume(out, state):
+    """Write the training loop's resume state (:mod:`export.train.loop`) to ``out/resume.pt``,
+    atomically."""
+    buf = io.BytesIO()  # serialised first: the temporary file is then written in one go
+    torch.save(state, buf)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    write_durable(Path(out) / RESUME, lambda f: f.write(buf.getbuffer()))
+
+
+def load_resume(run_dir):
+    """The resume state in ``run_dir/resume.pt``, or None when there is none."""
+    path = Path(run_dir) / RESUME
+    if not path.is_file():
+        return None
+    return torch.load(path, weights_only=True)
+
+
+def clear_run(out):
+    """Remove a run's files from ``out`` (``--force`` before a new training: no file of the
+    old run is left beside the new one's first checkpoint)."""
+    for name in RUN_FILES:
+        (Path(out) / name).unlink(missing_ok=True)
 
 
 def raw_input_dict(maker):
