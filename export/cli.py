@@ -48,8 +48,10 @@ def _deprecated_subjects(_text):
         "in train and evaluate); e.g. trr-export synth --out data/ --count 3")
 
 
-def _add_training_data_args(p, data_help="directory of .fif recordings"):
-    p.add_argument("--data", required=True, help=data_help)
+def _add_training_data_args(p, data_help="directory of .fif recordings", required=True):
+    p.add_argument("--data", required=required,
+                   help=data_help if required else f"{data_help} (needed unless --resume, which "
+                   "reads the run's own)")
     p.add_argument("--subjects", help="comma-separated recording names, e.g. "
                    "Subject_01,Subject_02 (default: all in --data)")
     p.add_argument("--epochs", type=positive_int, default=200, help="maximum epochs")
@@ -111,10 +113,17 @@ def build_parser():
     t = add_command(sub, "train", help="train TRR on recordings",
                     description="Train the Temporal Riemannian Regressor on FIF recordings "
                     "and save a run (state_dict checkpoint, JSON pipeline state, "
-                    "validation block). Ctrl-C after the first epoch saves the best weights "
-                    "so far, marked interrupted in run.json (exit 130).")
-    _add_training_data_args(t)
-    t.add_argument("--out", required=True, help="run directory to write")
+                    "validation block). Prints the minutes with valid labels used per "
+                    "recording. Every epoch that improves the validation loss writes the run "
+                    "(marked in progress in run.json; a killed run keeps it). Ctrl-C or "
+                    "SIGTERM after the first epoch saves the best weights so far, marked "
+                    "interrupted in run.json (exit 130, SIGTERM 143); --resume RUN goes on "
+                    "from the last finished epoch. See docs/train.md.")
+    _add_training_data_args(t, required=False)
+    t.add_argument("--out", help="run directory to write (needed unless --resume)")
+    t.add_argument("--resume", metavar="RUN",
+                   help="go on with the interrupted (or killed) run in RUN from its last "
+                   "finished epoch, on its recordings with its settings (default: a new run)")
     t.add_argument("--bands", choices=["paper", "simplified"], default="paper",
                    help="TRR with three bands (paper) or one (simplified)")
     t.add_argument("--model", choices=list(MODEL_KINDS), default=None,
@@ -130,7 +139,10 @@ def build_parser():
                    help="also train on every sequence with the electrode ring rotated by "
                    "+1 and -1 electrode, covariances P C P^T (default: no augmentation)")
     add_force(t, "an existing run in --out")
-    t.set_defaults(func=cmd_train)
+    # --resume refuses an option given with another value than the run's: it needs the defaults
+    t.set_defaults(func=cmd_train, train_defaults={
+        k: t.get_default(k) for k in ("epochs", "seed", "zscore", "recentre", "augment",
+                                      "until_annotation", "model")})
 
     b = add_command(sub, "bundle", help="freeze a run into a device bundle",
                     description="Export a run to ONNX, check it against PyTorch, and write "

@@ -29,29 +29,134 @@ def _subjects(text):
     return [s.strip() for s in text.split(",") if s.strip()] if text else None
 
 
+# train's options that --resume takes from the run (a different value is refused)
+RESUMED = ("epochs", "seed", "zscore", "recentre", "augment", "until_annotation")
+
+
 def cmd_train(args):
     # each command loads its own modules (torch, mne, mediapipe behind them): the
     # others and --help stay fast
+    from export.train import TrainingTerminated, sigterm_as_interrupt
+
+    # SIGTERM (a stopped service, a scheduler's time limit) ends training as Ctrl-C does
+    with sigterm_as_interrupt():
+        try:
+            return _train(args)
+        except TrainingTerminated:
+            if args.resume:
+                kept = f"{args.resume} is as it was; resume it again with --resume"
+            else:
+                kept = f"nothing was kept (no run written to {args.out})"
+            print(f"{PROG}: terminated by SIGTERM before the first epoch finished: {kept}",
+                  file=sys.stderr)
+            return 143
+
+
+def _resume_settings(args):
+    """``(run dir, run.json, resume state)`` of ``--resume``, with the command's options checked
+    against the run's (refused when they differ) and set to the run's."""
+    import json
+    from pathlib import Path
+
+    from export.train import RUN_FILE, load_resume  # torch behind it: loaded when train runs
+
+    run_dir = Path(args.resume)
+    if args.out is not None and Path(args.out).resolve() != run_dir.resolve():
+        raise UserError(f"--resume {run_dir} goes on in the run's own directory; leave out "
+                        f"--out {args.out}")
+    try:
+        run = json.loads((run_dir / RUN_FILE).read_text())
+        training = run["training"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise UserError(f"--resume {run_dir} holds no readable run ({RUN_FILE}: "
+                        f"{getattr(exc, 'strerror', None) or exc}); give the --out of an "
+                        "interrupted 'trr-export train'") from exc
+    status = training.get("status")
+    if status == "finished" or (status is None and not training.get("interrupted")):
+        raise UserError(f"--resume {run_dir}: the run finished (best epoch "
+                        f"{training.get('best_epoch')} of {training.get('epochs_run')}); "
+                        "there is nothing to resume: train a new run with --out")
+    state = load_resume(run_dir)
+    if state is None or "data" not in training:
+        raise UserError(f"--resume {run_dir} has no resume state (resume.pt, and the data in "
+                        f"{RUN_FILE}): train it again with --out {run_dir} --force")
+    if state.get("kind") != run["kind"]:
+        raise UserError(f"--resume {run_dir}: its resume.pt is of a {state.get('kind')} run, "
+                        f"its {RUN_FILE} of a {run['kind']} one: train it again with --out "
+                        f"{run_dir} --force")
+    recorded = {"epochs": training["config"]["epochs"], "seed": training["config"]["seed"],
+                "zscore": run["zscore"], "recentre": "on" if training["recentre"] else "off",
+                "augment": training["augment"],
+                "until_annotation": bool(training.get("until_annotation"))}
+    kind = {"paper": "trr", "simplified": "trr-simplified"}[args.bands]
+    given = {**{k: getattr(args, k) for k in RESUMED},
+             "model": args.model if args.model is not None else
+             (kind if args.bands != "paper" else None)}
+    recorded["model"] = run["kind"]
+    for key, value in given.items():
+        if value != args.train_defaults.get(key) and value != recorded[key]:
+            flag = "--" + key.replace("_", "-")
+            was = ((f"with {flag}" if recorded[key] else f"without {flag}")
+                   if isinstance(value, bool) else f"with {flag} {recorded[key]}, not {value}")
+            raise UserError(f"--resume {run_dir}: the run was trained {was}; leave out {flag} "
+                            "(a resumed run keeps its settings)")
+    subjects = _subjects(args.subjects)
+    if subjects is not None and subjects != training["subjects"]:
+        raise UserError(f"--resume {run_dir}: the run was trained on "
+                        f"{','.join(training['subjects'])}; leave out --subjects")
+    for key in RESUMED:
+        setattr(args, key, recorded[key])
+    args.model = run["kind"]
+    return run_dir, run, state
+
+
+def _train(args):
+    # each command loads its own modules (torch, mne, mediapipe behind them): the
+    # others and --help stay fast
+    import logging
+    from pathlib import Path
+
     from export.recordings import list_recordings, read_recording
     from export.synth import split_donned
     from export.train import (
         TrainConfig,
         TrainingInterrupted,
         check_run_dir,
+        clear_run,
+        save_resume,
         save_run,
         train_model,
     )
+    from export.train.data import (  # with the others above
+        check_same_data,
+        fingerprint,
+        labelled_data,
+        too_little_labelled,
+        total_line,
+        total_minutes,
+    )
 
-    out = check_run_dir(args.out, args.force)
-    bands = {"paper": "trr", "simplified": "trr-simplified"}[args.bands]
-    if args.model is not None:
-        if args.bands != "paper" and args.model != bands:
-            raise UserError(f"--bands {args.bands} chooses the TRR kind {bands}; with --model "
-                            f"{args.model} leave out --bands")
-        bands = args.model
-    files = split_donned(list_recordings(args.data, _subjects(args.subjects)),
-                         _subjects(args.subjects))
-    parts, rates, names = [], set(), None
+    if args.resume:
+        out, run, state = _resume_settings(args)
+        subjects = run["training"]["subjects"]
+        data_dir = Path(args.data or run["training"]["data"]["dir"])
+        bands = run["kind"]
+        print(f"resuming {out} after epoch {state['epoch']} of {args.epochs} (best epoch "
+              f"{state['best_epoch']}, val loss {state['best']:.4f})")
+    else:
+        if args.out is None or args.data is None:
+            raise UserError("train needs --data DIR and --out RUN (a new run), or --resume RUN "
+                            "(to go on with an interrupted one)")
+        out, state, data_dir = check_run_dir(args.out, args.force), None, Path(args.data)
+        subjects = _subjects(args.subjects)
+        bands = {"paper": "trr", "simplified": "trr-simplified"}[args.bands]
+        if args.model is not None:
+            if args.bands != "paper" and args.model != bands:
+                raise UserError(f"--bands {args.bands} chooses the TRR kind {bands}; with "
+                                f"--model {args.model} leave out --bands")
+            bands = args.model
+    files = split_donned(list_recordings(data_dir, subjects), subjects)
+    parts, rates, names, used, prints = [], set(), None, [], []
     for f in files:
         rec = read_recording(f)
         rates.add(rec.fs)
@@ -62,31 +167,58 @@ def cmd_train(args):
         # the labels in BAD_* spans (and NaN angles) are not trained on
         bad = rec.require_labels(rec.bad_mask()[:stop], what="training")
         parts.append((rec.emg[:, :stop], rec.angles[:, :stop], bad))
-        left_out = (f" ({bad.sum() / rec.fs / 60:.1f} min without valid labels left out)"
-                    if bad.any() else "")
-        print(f"{f.name}: {parts[-1][0].shape[1] / rec.fs / 60:.1f} min of training "
-              f"data{left_out}")
+        used.append(labelled_data(f.name, bad, rec.fs))
+        prints.append(fingerprint(f.name, *parts[-1]))
+        print(used[-1].line())
+    print(total_line(used))
+    if (warning := too_little_labelled(used)) is not None:
+        logging.getLogger(__name__).warning(warning)
     if len(rates) > 1:
         listed = ", ".join(f"{r:g}" for r in sorted(rates))
         raise UserError(f"the recordings have different sampling rates ({listed} Hz): train "
                         "on recordings of one rate")
-    cfg = TrainConfig(epochs=args.epochs, seed=args.seed)
-    extra = {"until_annotation": bool(args.until_annotation)}
+    if args.resume:
+        check_same_data(run["training"]["data"]["recordings"], prints, out, data_dir)
+        cfg = TrainConfig(**run["training"]["config"])
+    else:
+        cfg = TrainConfig(epochs=args.epochs, seed=args.seed)
+        clear_run(out)  # --force: no file of an older run stays beside the new checkpoints
+    stems = [f.stem for f in files]
+    extra = {"until_annotation": bool(args.until_annotation),
+             "labelled_minutes": round(total_minutes(used), 4),
+             "data": {"dir": str(data_dir.resolve()), "recordings": [
+                 {**p, **u.to_dict()} for p, u in zip(prints, used, strict=True)]}}
+    written = [bool(args.resume)]  # a resumed run has its validation block already
+
+    def checkpoint(trained, loop_state):
+        # resume.pt first: it stands on its own, run.json (written last) points at the weights
+        save_resume(out, {**loop_state, "kind": trained.kind})
+        save_run(trained, out, stems, cfg, extra=extra, overwrite=True,
+                 validation=not written[0])
+        written[0] = True
+
     try:
         trained = train_model(bands, parts, cfg, zscore=args.zscore, progress=print,
                               recentre=args.recentre == "on", augment=args.augment,
-                              fs=rates.pop(), joint_names=names)
+                              fs=rates.pop(), joint_names=names, on_checkpoint=checkpoint,
+                              resume=state)
     except TrainingInterrupted as exc:
-        save_run(exc.trained, out, [f.stem for f in files], cfg, extra=extra, overwrite=True)
+        save_resume(out, {**exc.state, "kind": exc.trained.kind})
+        save_run(exc.trained, out, stems, cfg, extra=extra, overwrite=True,
+                 validation=not written[0])
         h = exc.history
-        raise KeyboardInterrupt(
-            f"the best weights so far (epoch {h['best_epoch']} of {h['epochs_run']} finished, "
-            f"val loss {h['best_val_loss']:.4f}) saved to {out}, marked interrupted in "
-            f"{out / 'run.json'}") from None
-    save_run(trained, out, [f.stem for f in files], cfg, extra=extra, overwrite=True)
+        kept = (f"the best weights so far (epoch {h['best_epoch']} of {h['epochs_run']} "
+                f"finished, val loss {h['best_val_loss']:.4f}) saved to {out}, marked "
+                f"interrupted in {out / 'run.json'}; go on with: {PROG} train --resume {out}")
+        if exc.signal == "SIGTERM":
+            print(f"{PROG}: terminated by SIGTERM: {kept}", file=sys.stderr)
+            return 143
+        raise KeyboardInterrupt(kept) from None
+    save_run(trained, out, stems, cfg, extra=extra, overwrite=True, validation=not written[0])
     h = trained.history
     print(f"best epoch {h['best_epoch']} (val loss {h['best_val_loss']:.4f}); run saved to "
           f"{out}")
+    return 0
 
 
 def cmd_bundle(args):
