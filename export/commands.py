@@ -140,6 +140,9 @@ def _train(args):
         out, run, state = _resume_settings(args)
         subjects = run["training"]["subjects"]
         data_dir = Path(args.data or run["training"]["data"]["dir"])
+        if args.data is None and not data_dir.is_dir():
+            raise UserError(f"--resume {out}: its recordings were in {data_dir}, which is not "
+                            "a directory (any more): give their place with --data DIR")
         bands = run["kind"]
         print(f"resuming {out} after epoch {state['epoch']} of {args.epochs} (best epoch "
               f"{state['best_epoch']}, val loss {state['best']:.4f})")

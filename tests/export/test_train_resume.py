@@ -152,7 +152,9 @@ def test_sigkill_mid_run_leaves_a_loadable_checkpoint_and_resume_finishes(data, 
     assert proc.wait(timeout=60) == -signal.SIGKILL
     run, _, _ = load_run(out)
     assert run["training"]["status"] == "in progress"
-    r = _run("train", "--resume", out)
+    moved = tmp_path / "moved"  # the same recordings in another place are the run's data
+    shutil.copytree(data, moved)
+    r = _run("train", "--resume", out, "--data", moved)
     assert r.returncode == 0, r.stderr
     _assert_same_run(out, reference)
 
@@ -194,6 +196,18 @@ def test_resume_refuses_changed_recordings(terminated, data, tmp_path, capsys):
     assert export_main(["train", "--resume", str(out), "--data", str(other)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "has changed" in err[0], err
+
+
+def test_resume_without_data_when_the_recordings_moved_says_to_give_them(terminated, tmp_path,
+                                                                         capsys):
+    out = tmp_path / "run"
+    shutil.copytree(terminated[0], out)
+    run = json.loads((out / "run.json").read_text())
+    run["training"]["data"]["dir"] = str(tmp_path / "gone")
+    (out / "run.json").write_text(json.dumps(run))
+    assert export_main(["train", "--resume", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "gone" in err[0] and "--data DIR" in err[0], err
 
 
 def test_resume_refuses_the_state_of_another_kind(terminated, tmp_path, capsys):
