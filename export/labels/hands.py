@@ -22,7 +22,9 @@ angles (never zeros), and so do degenerate triplets (two coincident points).
 0.10.14``, the legacy ``mp.solutions.hands.Hands`` with ``max_num_hands=1``,
 ``model_complexity=1``, detection and tracking confidence 0.5) and returns its *world*
 landmarks (metres, centred on the hand), which do not depend on the camera's distance or
-lens.  That release bundles the palm and hand models in its wheel; nothing here downloads.
+lens; :meth:`HandTracker.landmarks` gives the image landmarks of the same hand beside them
+(``multi_hand_landmarks``: x, y normalised to the image's width and height), for drawing.
+That release bundles the palm and hand models in its wheel; nothing here downloads.
 mediapipe is imported only when a tracker is made; without it the tracker raises a
 :class:`~edge.errors.UserError` naming the extra to install.
 """
@@ -145,13 +147,29 @@ class HandTracker:
 
     def world_landmarks(self, rgb):
         """World landmarks ``(21, 3)`` in metres of the hand in an RGB uint8 image, or None."""
+        return self.landmarks(rgb)[0]
+
+    def landmarks(self, rgb):
+        """``(world, image)`` landmarks of the hand in an RGB uint8 image, or ``(None, None)``.
+
+        Returns
+        -------
+        world : ndarray, shape (21, 3), metres, centred on the hand; or None
+        image : ndarray, shape (21, 2), x and y as fractions of the image's width and
+            height (0..1 inside the image; a landmark the model places outside lies
+            beyond); or None
+        """
         if self._hands is None:
             raise RuntimeError("HandTracker is closed")
         result = self._hands.process(np.ascontiguousarray(rgb))
         hands = result.multi_hand_world_landmarks
         if not hands:
-            return None
-        return np.array([(p.x, p.y, p.z) for p in hands[0].landmark], dtype=float)
+            return None, None
+        world = np.array([(p.x, p.y, p.z) for p in hands[0].landmark], dtype=float)
+        flat = result.multi_hand_landmarks
+        image = (np.array([(p.x, p.y) for p in flat[0].landmark], dtype=float) if flat
+                 else None)
+        return world, image
 
     def close(self):
         if self._hands is not None:

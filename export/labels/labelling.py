@@ -3,7 +3,8 @@
 Contract
 --------
 A label source has ``kind`` and ``frames(start, stop)``, which yields :class:`LabelFrame`
-(host monotonic time, landmarks, angles, image) until ``stop`` is set or it ends.
+(host monotonic time, landmarks, angles, image, the landmarks in the image) until ``stop`` is
+set or it ends.
 
 - :class:`CameraLabels`: a device's frames carry the monotonic time of their capture; a
   *video file* is paced in real time from its own frame times, frame ``t`` at ``session
@@ -15,7 +16,9 @@ A label source has ``kind`` and ``frames(start, stop)``, which yields :class:`La
 :class:`LabelThread` runs a source's frames into a
 :class:`~export.labels.stores.LabelStore`, the teleoperated hand
 (:class:`~export.labels.teleop.Teleop`) and the preview, so labelling never holds up the
-EMG; it reports its end (``done``, ``ended``, ``error``) to the session.
+EMG; it reports its end (``done``, ``ended``, ``error``) to the session.  The preview gets
+each frame's image and image landmarks; it keeps the newest for the live view
+(:class:`~export.labels.preview.Preview`), which reads them in its own threads.
 """
 
 import logging
@@ -35,18 +38,22 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class LabelFrame:
-    """One labelled frame: host monotonic time, landmarks (21, 3) or None, angles (15,)."""
+    """One labelled frame: host monotonic time, landmarks (21, 3) or None, angles (15,), the
+    BGR image, and the landmarks in it (21, 2) normalised to its width and height, or None."""
 
     t: float
     landmarks: object
     angles: np.ndarray
     image: object = None
+    points: object = None
 
 
 class CameraLabels:
     """Frames of a :class:`~export.labels.camera.Camera` through a hand tracker.
 
-    ``tracker`` has ``world_landmarks(rgb) -> (21, 3) or None`` and ``close()``; default a
+    ``tracker`` has ``world_landmarks(rgb) -> (21, 3) or None`` and ``close()``, and may have
+    ``landmarks(rgb) -> (world, image)`` (:meth:`~export.labels.hands.HandTracker.landmarks`:
+    the image landmarks too, for the live view); default a
     :class:`~export.labels.hands.HandTracker` in video mode, made in the labelling thread.
     """
 
@@ -72,12 +79,20 @@ class CameraLabels:
                     else:
                         t = frame.t
                     rgb = np.ascontiguousarray(frame.image[..., ::-1])
-                    lm = tracker.world_landmarks(rgb)
+                    lm, points = _track(tracker, rgb)
                     ang = (np.full(N_JOINTS, np.nan) if lm is None
                            else landmarks_to_angles(lm))
-                    yield LabelFrame(t, lm, ang, frame.image)
+                    yield LabelFrame(t, lm, ang, frame.image, points)
         finally:
             tracker.close()
+
+
+def _track(tracker, rgb):
+    """``(world, image)`` landmarks from a tracker; image None for one that gives only world."""
+    both = getattr(tracker, "landmarks", None)
+    if both is None:
+        return tracker.world_landmarks(rgb), None
+    return both(rgb)
 
 
 class PacedAngles:
@@ -119,7 +134,7 @@ class LabelThread(threading.Thread):
                 if self.teleop is not None:
                     self.teleop.update(f.t, f.angles)
                 if self.preview is not None:
-                    self.preview.show(f.image, bool(np.isfinite(f.angles).all()))
+                    self.preview.show(f.image, bool(np.isfinite(f.angles).all()), f.points)
             self.ended = not self.stop_event.is_set()
         except Exception as exc:  # noqa: BLE001 - reported by the session, which ends
             self.error = exc
