@@ -2,7 +2,8 @@
 
 - :mod:`edge.view.address` — the one check of ``--view`` / ``view:`` (light: no server).
 - :mod:`edge.view.server` — :class:`~edge.view.server.ViewServer`, the bounded, read-only HTTP
-  server (``/``, ``/static/...``, ``/state.json``, ``/events``) in threads of its own.
+  server (``/``, ``/static/...``, ``/state.json``, ``/events``, ``/history.json``, and
+  ``/frame.jpg`` for a view with camera images) in threads of its own.
 - :mod:`edge.view.state` — :class:`~edge.view.state.DaemonState`, the snapshot of a running
   daemon, built in the server's threads from fields the loop sets anyway.
 - :mod:`edge.endpoints.exposure` — what the daemon can be reached on: the sockets an endpoint
@@ -27,4 +28,5 @@ def start_view(address, daemon, where=""):
     from edge.view.server import ViewServer
     from edge.view.state import DaemonState
 
-    return ViewServer(address, DaemonState(daemon), where=where).start()
+    state = DaemonState(daemon)
+    return ViewServer(address, state, where=where, trace=state.trace).start()

@@ -10,7 +10,18 @@ Contract
 - Endpoints: ``/`` (the page), ``/static/<file>`` (only the files shipped in
   ``edge/view/static/``, read at start; no listing, no path is ever joined to a directory),
   ``/state.json`` (one snapshot), ``/events`` (Server-Sent Events: one snapshot per message at
-  the view's rate). Anything else: 404.
+  the view's rate), ``/history.json`` (the traced angles of the last ``history_s``, so a page
+  that opens has its traces at once) and, only for a view given an ``image`` callable,
+  ``/frame.jpg`` (the newest camera image). Anything else: 404.
+- History: with a ``trace`` callable (the newest angles, or None), a thread of the server
+  samples it ``rate_hz`` times a second into a ring of ``history_s`` (:data:`HISTORY_S`)
+  seconds, whether or not anyone watches (a copy of one row: the loop does nothing for it).
+- Images: ``image()`` returns ``(tag, JPEG bytes, meta)`` or None; it is called in the server's
+  threads when a snapshot is built, at most ``image_hz`` (:data:`IMAGE_HZ`) times a second,
+  and the last :data:`IMAGE_KEEP` images are kept. The snapshot then carries ``frame``:
+  ``{"tag", **meta}`` of the newest kept image, and ``/frame.jpg?f=TAG`` serves that very
+  image while it is kept (the newest otherwise; 404 before the first), so what a page draws
+  over it (e.g. ``meta["points"]``) belongs to the image it shows.
 - Read-only: GET and HEAD only (405 otherwise, with ``Allow``); no endpoint changes anything.
 - Bounds: request line :data:`MAX_LINE` bytes (414), headers :data:`MAX_HEADER_BYTES` bytes /
   :data:`MAX_HEADERS` lines (431), the whole request head within ``request_timeout_s``
@@ -38,6 +49,7 @@ Contract
   warning that anyone on the network can read the angles.
 """
 
+import collections
 import io
 import json
 import logging
@@ -67,6 +79,9 @@ MAX_PER_ADDRESS = 8  # open connections per client address (a page load takes fo
 SSE_SNDBUF = 16 * 1024  # small kernel buffer: less queued for a client that fell behind
 STREAM_S = 5.0  # a stream's age from which it yields its slot when all slots are taken
 RETRY_MS = 250  # the reconnect delay told to EventSource clients
+HISTORY_S = 30.0  # seconds of traced angles kept for a page that opens
+IMAGE_HZ = 4.0  # camera images encoded per second at most
+IMAGE_KEEP = 3  # encoded images kept, so the one a snapshot named can still be fetched
 _REFUSED = (b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: text/plain\r\n"
             b"Content-Length: 30\r\nRetry-After: 5\r\nConnection: close\r\n\r\n"
             b"503 too many open connections\n")
@@ -215,6 +230,13 @@ class _Handler(BaseHTTPRequestHandler):
             return self._send(200, "application/json", view.latest())
         if path == "/events":
             return self._events(view)
+        if path == "/history.json":
+            return self._send(200, "application/json", view.history_json())
+        if path == "/frame.jpg" and view.image is not None:
+            jpeg = view.frame(self.path.split("?", 1)[1] if "?" in self.path else "")
+            if jpeg is None:
+                return self._fail(404)
+            return self._send(200, "image/jpeg", jpeg)
         self._fail(404)
 
     def _send(self, code, ctype, body):
@@ -344,12 +366,22 @@ class ViewServer:
         Open connections in all and per client address; beyond either, 503 at once.
     where : str
         Origin for messages.
+    trace : callable, optional
+        The newest angles (a list) or None; sampled into the history (``/history.json``).
+    history_s : float
+        Seconds of traced angles kept.
+    image : callable, optional
+        ``(tag, JPEG bytes, meta dict)`` of the newest camera image, or None: serves
+        ``/frame.jpg`` and adds ``frame`` to the snapshot (see the module docstring).
+    image_hz : float
+        Images taken from ``image`` per second at most.
     """
 
     def __init__(self, address, snapshot, rate_hz=10.0, max_streams=4, send_timeout_s=2.0,
                  requests_per_s=10.0, burst=30, request_timeout_s=REQUEST_TIMEOUT_S,
                  stream_s=STREAM_S,
-                 max_connections=MAX_CONNECTIONS, max_per_address=MAX_PER_ADDRESS, where=""):
+                 max_connections=MAX_CONNECTIONS, max_per_address=MAX_PER_ADDRESS, where="",
+                 trace=None, history_s=HISTORY_S, image=None, image_hz=IMAGE_HZ):
         if isinstance(address, tuple):
             self.host, self.port = address
             explicit = True
@@ -382,6 +414,13 @@ class ViewServer:
         self.clients_dropped = 0
         self._lock = threading.Lock()
         self._cached, self._cached_at = b"{}", -math.inf
+        self.trace = trace
+        self.history = collections.deque(maxlen=max(1, int(round(history_s * self.rate_hz))))
+        self._history_cached, self._history_at = b"{}", -math.inf
+        self._history_thread = None
+        self.image, self.image_hz = image, float(image_hz)
+        self.images = collections.deque(maxlen=IMAGE_KEEP)  # (tag, jpeg, meta)
+        self._image_at = -math.inf
         self._httpd = None
         self._thread = None
 
@@ -429,7 +468,10 @@ class ViewServer:
             now = time.monotonic()
             if now - self._cached_at >= 0.9 / self.rate_hz:
                 try:
-                    data = _clean(self.snapshot())
+                    data = self.snapshot()
+                    if self.image is not None:
+                        data = {**data, "frame": self._newest_image(now)}
+                    data = _clean(data)
                     self._cached = json.dumps(data, separators=(",", ":"),
                                               allow_nan=False).encode()
                 except Exception:  # noqa: BLE001 - a view bug must not end the daemon
@@ -437,6 +479,63 @@ class ViewServer:
                 self._cached_at = now
                 self.snapshots_built += 1
             return self._cached
+
+    def _newest_image(self, now):
+        """``{"tag", **meta}`` of the newest kept image (a new one taken when due), or None."""
+        if now - self._image_at >= 0.9 / self.image_hz:
+            self._image_at = now
+            try:
+                got = self.image()
+            except Exception:  # noqa: BLE001 - a view bug must not end the session
+                log.error("view: taking the camera image failed", exc_info=True)
+                got = None
+            if got is not None and (not self.images or self.images[-1][0] != got[0]):
+                self.images.append(got)
+        if not self.images:
+            return None
+        tag, _, meta = self.images[-1]
+        return {"tag": tag, **meta}
+
+    def frame(self, query):
+        """The JPEG named by ``f=TAG`` in ``query`` while it is kept, else the newest; or
+        None before the first image."""
+        images = list(self.images)  # appended under the snapshot's lock: read a copy
+        if not images:
+            return None
+        want = next((v for k, _, v in (p.partition("=") for p in query.split("&"))
+                     if k == "f"), None)
+        for tag, jpeg, _ in images:
+            if str(tag) == want:
+                return jpeg
+        return images[-1][1]
+
+    def _sample_history(self):
+        period, failed = 1.0 / self.rate_hz, False
+        while not self.stopping.wait(period):
+            try:
+                angles = self.trace()
+            except Exception:  # noqa: BLE001 - a view bug must not end the loop it watches
+                if not failed:
+                    log.error("view: reading the traced angles failed", exc_info=True)
+                failed = True
+                continue
+            if angles is not None:
+                self.history.append((time.monotonic(), [float(a) for a in angles]))
+
+    def history_json(self):
+        """The history as JSON: ``rate_hz``, ``age_s`` (seconds before now, oldest first)
+        and ``angles`` (one list per sample); rebuilt at most ``rate_hz`` times a second."""
+        with self._lock:
+            now = time.monotonic()
+            if now - self._history_at >= 0.9 / self.rate_hz:
+                rows = list(self.history)
+                data = _clean({"rate_hz": self.rate_hz, "span_s": self.history.maxlen /
+                               self.rate_hz, "age_s": [now - t for t, _ in rows],
+                               "angles": [a for _, a in rows]})
+                self._history_cached = json.dumps(data, separators=(",", ":"),
+                                                  allow_nan=False).encode()
+                self._history_at = now
+            return self._history_cached
 
     @property
     def url(self):
@@ -465,6 +564,10 @@ class ViewServer:
         self._thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.2},
                                         name="view-server", daemon=True)
         self._thread.start()
+        if self.trace is not None:
+            self._history_thread = threading.Thread(target=self._sample_history,
+                                                    name="view-history", daemon=True)
+            self._history_thread.start()
         if not is_loopback(self.host):
             log.warning("view on %s: anyone on the network who can reach this address can read "
                         "the joint angles and the device's state (read-only); bind to "
@@ -499,3 +602,6 @@ class ViewServer:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+        if self._history_thread is not None:
+            self._history_thread.join(timeout=2.0)
+            self._history_thread = None

@@ -21,7 +21,8 @@ the hand says about itself, :func:`hand_fields`: ``protocol``, ``answering``, ``
 ``present_deg``, ``unanswered``, ``answer_timeouts``, ``last_answer_age_s``, ``connected``;
 null for a hand that tells nothing) and, when the hand reports its present pose in the
 bundle's joint order, ``hands.present`` (one angle per joint, null for a joint it does not
-report), drawn over the commanded hand.
+report), drawn over the commanded hand.  :meth:`DaemonState.trace` gives the newest angles
+alone, for the server's history of the traces.
 
 The hand's report comes from ``daemon.sink.hand_state()``, called in the view's threads (the
 hand copies a few fields under its own counter lock, held for those reads only); a sink
@@ -149,6 +150,12 @@ class DaemonState:
         if now - last > max(d.stall_s, 3.0 * p.budget_ms / 1000.0):
             return "stalled"
         return "streaming"
+
+    def trace(self):
+        """The newest angles (a list) or None: what the view's history keeps (a copy of the
+        guard's output, read without a lock like the snapshot's)."""
+        angles = self.daemon.pipeline.last_angles
+        return None if angles is None else [float(a) for a in angles]
 
     def __call__(self):
         d = self.daemon
