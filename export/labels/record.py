@@ -60,6 +60,7 @@ from edge.view.address import parse_view
 from edge.view.server import ViewServer
 
 from .camera import Camera
+from .coverage import Coverage
 from .labelling import CameraLabels, LabelThread
 from .preview import Preview, RecordView
 from .session_writer import (
@@ -133,7 +134,8 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
         EMG silence that ends the session (a shorter one is reconnected through).
     view : str, int or None
         ``"[HOST:]PORT"``: serve the live view (:mod:`edge.view`) of the session: the camera's
-        hand and the EMG counters (this session runs no model, so there is one hand).
+        image with the hand's landmarks, its hand, the counters and the joints' coverage
+        (:class:`~export.labels.preview.RecordView`; this session runs no model).
     stream_every_s : float
         How often what was recorded is written to ``out/partial/`` (see
         :mod:`export.labels.stream`): at most this much (and the chunk being written) is lost
@@ -173,8 +175,10 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     server = None
     if view is not None:
         try:
-            server = ViewServer(view, RecordView(store, lstore, source_text, teleop),
-                                where="--view").start()
+            rv = RecordView(store, lstore, source_text, teleop, seconds, pv)
+            server = ViewServer(view, rv, where="--view", trace=rv.trace,
+                                image=rv.image if isinstance(labels, CameraLabels) else None
+                                ).start()
         except UserError:
             _close(src, None, None, pv, _Signals(False))
             raise
@@ -330,6 +334,12 @@ def _stream_failed(stream, store, lstore, seconds, start):
 def _progress_line(elapsed, seconds, store, lstore):
     n = lstore.n
     share = f"{lstore.detected / n:.0%}" if n else "-"
-    return (f"{elapsed:5.0f} s of {seconds:.0f} s ({max(0.0, seconds - elapsed):.0f} s left): "
+    line = (f"{elapsed:5.0f} s of {seconds:.0f} s ({max(0.0, seconds - elapsed):.0f} s left): "
             f"hand in {share} of frames, EMG {store.n} samples, {store.packets_lost} lost, "
             f"camera {n / elapsed if elapsed > 0 else 0:.1f} fps")
+    if not lstore.detected:
+        return line + "; coverage -"
+    # every 5 s: one pass over the session's angles (a copy, under the labeller's lock)
+    cov = Coverage().update(lstore)
+    low = ", ".join(f"{name} {s:.0%}" for name, s in cov.lowest(3))
+    return line + f"; coverage {cov.total():.0%}" + (f", move more: {low}" if low else "")

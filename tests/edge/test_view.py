@@ -432,8 +432,8 @@ def test_record_view_shows_the_camera_hand(tmp_path):
             except OSError:
                 time.sleep(0.1)
                 continue
-            if s.get("hands", {}).get("camera") and (not seen or s["predictions"] >
-                                                     seen[-1]["predictions"]):
+            if s.get("hands", {}).get("camera") and (not seen or s["frames"] >
+                                                     seen[-1]["frames"]):
                 seen.append(s)
             time.sleep(0.4)
 
@@ -446,6 +446,7 @@ def test_record_view_shows_the_camera_hand(tmp_path):
     assert result.status == "complete" and len(seen) == 2
     a, b = seen
     assert a["mode"] == "record" and set(a["hands"]) == {"camera"}  # no model: one hand
+    assert "predictions" not in a and "frame" not in a  # no model; labels without images
     assert len(b["hands"]["camera"]) == 15 and a["hands"]["camera"] != b["hands"]["camera"]
     assert b["emg_samples"] > a["emg_samples"] > 0 and b["stream"] == "streaming"
 

@@ -1,5 +1,8 @@
-// TRR Edge live view: reads /events (Server-Sent Events, one JSON snapshot per message) and
-// draws the hand(s), the joint traces and the device's health. Read-only: nothing is sent back.
+// TRR Edge live view: reads /history.json once (the traces' last 30 s), then /events
+// (Server-Sent Events, one JSON snapshot per message) and draws the hand(s), the joint traces
+// and the device's health; a recording session (mode "record") draws the camera's image with
+// the hand's landmarks, the session's counters and the joints' coverage instead of the
+// model's loop. Read-only: nothing is sent back.
 "use strict";
 
 const SVG = "http://www.w3.org/2000/svg";
@@ -18,6 +21,11 @@ const FINGERS = [
   { name: "Pinky", base: [28, -64], dir: 13, len: [38, 23, 19] },
 ];
 const OBLIQUE = 0.45;  // a three-quarter view: flexion also shows as a sideways curl
+// MediaPipe's hand connections (landmark pairs), for the bones drawn over the camera image
+const HAND_CONNECTIONS = [[0, 1], [1, 2], [2, 3], [3, 4], [0, 5], [5, 6], [6, 7], [7, 8],
+  [5, 9], [9, 10], [10, 11], [11, 12], [9, 13], [13, 14], [14, 15], [15, 16], [13, 17],
+  [0, 17], [17, 18], [18, 19], [19, 20]];
+const LOW_COVERAGE = 0.5;   // a joint below this share of its range is highlighted
 
 const el = (id) => document.getElementById(id);
 let joints = [];
@@ -25,6 +33,8 @@ let history = [];   // [{t, angles}]
 let system = [];    // [{t, temp, freq, throttling}]
 let messages = 0;
 let firstPredictions = null;
+let frameShown = null;      // the tag of the camera image shown
+let frameLoading = false;
 
 function make(tag, attrs, parent) {
   const node = document.createElementNS(SVG, tag);
@@ -138,13 +148,16 @@ function setupJoints(names) {
   sel.addEventListener("change", drawTraces);
 }
 
+// 0..180 degrees onto the traces' height (180: 22 units below the top, so its label fits)
+function traceY(v) { return 172 - (v / 180) * 150; }
+
 function drawTraces() {
   const svg = el("traces");
   svg.textContent = "";
   for (const v of [0, 90, 180]) {
-    const y = 170 - (v / 180) * 160;
+    const y = traceY(v);
     make("line", { class: "grid", x1: 0, x2: 600, y1: y, y2: y }, svg);
-    make("text", { x: 2, y: y - 2 }, svg).textContent = `${v}°`;
+    make("text", { x: 2, y: y - 3 }, svg).textContent = `${v}°`;
   }
   const chosen = [...el("trace-joints").selectedOptions].map((o) => o.value);
   const legend = el("trace-legend");
@@ -154,7 +167,7 @@ function drawTraces() {
     const colour = COLOURS[c % COLOURS.length];
     const off = TRACE_LEN - history.length;  // the newest at the right edge
     const pts = history.map((h, i) => `${((off + i) / (TRACE_LEN - 1)) * 600},${
-      170 - (h.angles[j] / 180) * 160}`);
+      traceY(h.angles[j])}`);
     make("polyline", { points: pts.join(" "), stroke: colour, "data-joint": name }, svg);
     const s = document.createElement("span");
     s.style.color = colour; s.textContent = name;
@@ -192,6 +205,7 @@ function setCount(id, v) { const n = el(id); n.textContent = v; n.setAttribute("
 function update(s) {
   messages += 1;
   document.body.setAttribute("data-messages", messages);
+  document.body.setAttribute("data-mode", s.mode || "");
   if (!joints.length && s.joints) setupJoints(s.joints);
   el("mode").textContent = s.mode === "record" ? "recording session" : "live view";
   const hands = s.hands || {};
@@ -209,6 +223,13 @@ function update(s) {
     if (history.length > TRACE_LEN) history.shift();
   }
   drawTraces();
+  const badge = el("stream-state");
+  badge.textContent = s.stream; badge.setAttribute("data-state", s.stream);
+  if (s.mode === "record") updateRecord(s); else updateRun(s);
+}
+
+// The daemon's loop: predictions, latency, the device's health.
+function updateRun(s) {
   if (firstPredictions === null) {
     firstPredictions = s.predictions;
     document.body.setAttribute("data-first-predictions", s.predictions);
@@ -239,8 +260,6 @@ function update(s) {
   el("freq").textContent = sys.freq_mhz == null ? "unavailable" : `${fmt(sys.freq_mhz, 0)} MHz`;
   el("throttle").textContent = `throttling: ${sys.throttle_text ?? "-"}`;
   el("throttle").className = sys.throttling ? "c-throttle" : "muted";
-  const badge = el("stream-state");
-  badge.textContent = s.stream; badge.setAttribute("data-state", s.stream);
   const banner = el("banner");
   banner.setAttribute("data-safe", String(!!s.safe_pose));
   banner.setAttribute("data-stale", String(!!s.stale));
@@ -248,6 +267,127 @@ function update(s) {
   banner.textContent = s.safe_pose ? `HAND IN SAFE POSE (stream: ${s.stream})`
     : s.stale ? `STREAM ${String(s.stream).toUpperCase()}: angles are not fresh`
       : "streaming: the hand follows the model";
+}
+
+function secs(v) { return v === null || v === undefined ? "-" : `${Math.round(v)} s`; }
+
+// A recording session: no model runs; the camera, the counters and the coverage.
+function updateRecord(s) {
+  drawFrame(s.frame);
+  const left = s.left_s === null || s.left_s === undefined ? "" : `, ${secs(s.left_s)} left`;
+  el("rec-time").textContent = s.seconds ? `${secs(s.elapsed_s)} of ${secs(s.seconds)}${left}`
+    : secs(s.elapsed_s);
+  const share = s.hand_share === null || s.hand_share === undefined ? "-"
+    : `${Math.round(100 * s.hand_share)} %`;
+  const found = el("hand-found");
+  found.textContent = `${s.frames_with_hand} of ${s.frames} frames (${share})`;
+  found.setAttribute("data-value", s.frames_with_hand);
+  setCount("emg-samples", s.emg_samples);
+  setCount("packets-lost", s.packets_lost);
+  el("camera-fps").textContent = s.camera_fps === null || s.camera_fps === undefined ? "-"
+    : `${fmt(s.camera_fps, 1)} fps`;
+  el("rec-source").textContent = s.source ?? "-";
+  drawCoverage(s.coverage);
+  const banner = el("banner");
+  banner.setAttribute("data-safe", String(!!s.safe_pose));
+  banner.setAttribute("data-stale", String(!!s.stale));
+  document.body.setAttribute("data-safe", String(!!s.safe_pose));
+  const time = s.seconds ? `${secs(s.elapsed_s)} of ${secs(s.seconds)}` : secs(s.elapsed_s);
+  banner.textContent = s.stream !== "streaming" ? `NO EMG YET from ${s.source ?? "the source"}`
+    : !s.hands || !s.hands.camera ? "NO HAND IN VIEW: show the whole hand to the camera"
+      : `recording ${time}: the camera sees the hand`;
+}
+
+// The camera image the snapshot names, with its landmarks: the image is fetched when the tag
+// changes and the previous one has loaded, and the points drawn are that image's own.
+function drawFrame(frame) {
+  el("no-frame").hidden = !!frame;
+  if (!frame || frame.tag === frameShown || frameLoading) return;
+  frameLoading = true;
+  const img = el("frame");
+  img.onload = () => {
+    frameLoading = false;
+    frameShown = frame.tag;
+    img.hidden = false;
+    el("frame-caption").textContent = frame.points ? "hand found" : "no hand in this frame";
+    drawLandmarks(frame);
+  };
+  img.onerror = () => { frameLoading = false; };
+  img.src = `/frame.jpg?f=${encodeURIComponent(frame.tag)}`;
+}
+
+function drawLandmarks(frame) {
+  const svg = el("landmarks");
+  svg.textContent = "";
+  const [w, h] = frame.size;
+  svg.setAttribute("viewBox", `0 0 ${w} ${h}`);
+  svg.setAttribute("preserveAspectRatio", "none");
+  svg.setAttribute("data-tag", frame.tag);
+  const pts = frame.points || [];
+  const xy = pts.map(([x, y]) => [x * w, y * h]);
+  const r = Math.max(w, h) / 110;
+  for (const [a, b] of HAND_CONNECTIONS) {
+    if (!xy[a] || !xy[b]) continue;
+    make("line", { class: "lm-bone", x1: xy[a][0], y1: xy[a][1], x2: xy[b][0], y2: xy[b][1],
+      "stroke-width": r * 0.7 }, svg);
+  }
+  xy.forEach(([x, y], i) => {
+    make("circle", { class: "lm-point", cx: x, cy: y, r, "stroke-width": r * 0.3,
+      "data-landmark": i }, svg);
+  });
+  svg.setAttribute("data-points", xy.length);
+}
+
+// Each joint's share of its expected range seen so far, lowest first; the lowest are named.
+function drawCoverage(cov) {
+  const box = el("coverage");
+  box.textContent = "";
+  if (!cov) return;
+  const rows = joints.map((name, j) => ({ name, share: cov.share[j], range: cov.range[j] }));
+  rows.sort((a, b) => a.share - b.share);
+  for (const row of rows) {
+    const low = row.share < LOW_COVERAGE;
+    const div = document.createElement("div");
+    div.className = "cov-row";
+    div.setAttribute("data-joint", row.name);
+    div.setAttribute("data-share", row.share.toFixed(2));
+    div.setAttribute("data-low", String(low));
+    div.title = `${row.name}: expected ${row.range[0]}–${row.range[1]}°`;
+    const name = document.createElement("span");
+    name.className = "cov-name"; name.textContent = row.name;
+    const bar = document.createElement("span");
+    bar.className = "cov-bar";
+    const fill = document.createElement("span");
+    fill.className = "cov-fill"; fill.style.width = `${Math.round(100 * row.share)}%`;
+    bar.appendChild(fill);
+    const pct = document.createElement("span");
+    pct.className = "cov-pct"; pct.textContent = `${Math.round(100 * row.share)} %`;
+    div.append(name, bar, pct);
+    box.appendChild(div);
+  }
+  const total = el("coverage-total");
+  total.textContent = `${Math.round(100 * cov.total)} % of the joints' ranges seen`;
+  total.setAttribute("data-value", cov.total.toFixed(3));
+  const lowest = rows.filter((r) => r.share < 1).slice(0, 3);
+  const hint = el("coverage-hint");
+  hint.textContent = lowest.length ? `move more: ${lowest.map((r) =>
+    `${r.name} ${Math.round(100 * r.share)} %`).join(", ")}` : "every joint's range seen";
+  hint.setAttribute("data-low", String(lowest.some((r) => r.share < LOW_COVERAGE)));
+  el("coverage-note").textContent = `share of ${cov.bins} bins of each joint's expected range ` +
+    `visited by at least ${cov.min_frames} frames with a hand`;
+}
+
+// The traces' last 30 s, kept by the server, so they do not start empty.
+async function loadHistory() {
+  try {
+    const r = await fetch("/history.json", { cache: "no-store" });
+    const h = await r.json();
+    for (const a of h.angles || []) history.push({ angles: a });
+    while (history.length > TRACE_LEN) history.shift();
+    document.body.setAttribute("data-history", history.length);
+  } catch (e) {
+    document.body.setAttribute("data-history", "failed");
+  }
 }
 
 // EventSource reconnects by itself when a stream ends (the server ends one that has been open
@@ -263,4 +403,4 @@ function connect() {
   };
 }
 
-connect();
+loadHistory().then(connect);
