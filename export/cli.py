@@ -64,6 +64,7 @@ def _add_recentre(p):
 
 
 def _add_record_args(p, record_only=False):
+    """The options of record and session; ``record_only``: those only record has (none now)."""
     p.add_argument("--minutes", type=positive_float, default=8.0,
                    help="length of the session")
     p.add_argument("--source", default="mindrove",
@@ -75,10 +76,11 @@ def _add_record_args(p, record_only=False):
                    "serial:PORT[,BAUD] or leap:PORT")
     p.add_argument("--preview", action="store_true",
                    help="show the camera image with the hand status (needs a display)")
-    if record_only:  # live view of the session (edge/view, docs/view.md)
-        p.add_argument("--view", metavar="[HOST:]PORT",
-                       help="serve a read-only live view of the camera's hand and the EMG "
-                       "counters on this port (host 127.0.0.1 unless given)")
+    # live view of the session (edge/view, docs/view.md), for record and session alike
+    p.add_argument("--view", metavar="[HOST:]PORT",
+                   help="serve a read-only live view of the recording on this port (host "
+                   "127.0.0.1 unless given): the camera's image with the hand's landmarks, "
+                   "the counters and how much of each joint's range was seen")
 
 
 def build_parser():

@@ -301,7 +301,7 @@ def cmd_session(args):
                           epochs=args.epochs, bands=args.bands, seed=args.seed,
                           deploy=args.deploy, force=args.force, progress=print,
                           source=args.source, camera=args.camera, hand=args.hand,
-                          preview=args.preview)
+                          preview=args.preview, view=args.view)
     if outcome.exit_code == 130:
         raise KeyboardInterrupt(f"the session so far is in {outcome.out}")
     return outcome.exit_code

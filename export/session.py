@@ -86,8 +86,8 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     deploy : path, optional
         The device's bundle directory (e.g. ``/var/lib/trr-edge``).
     **record_options
-        Passed to :func:`export.labels.record.record` (source, camera, hand, preview, config,
-        labels, ...).
+        Passed to :func:`export.labels.record.record` (source, camera, hand, preview, view,
+        config, labels, ...).
 
     Returns
     -------
