@@ -373,3 +373,51 @@ def test_recording_page_in_chromium(tmp_path):
     assert "coverage " in log and "move more: " in log
     w, h = png_size(shot)
     assert (w, h) == (1280, 1320) and len(shot) > 20_000
+
+
+# ----------------------------------------------------------------------------- landmarks
+
+
+def test_the_tracker_gives_image_landmarks_beside_the_world_ones():
+    cv2 = pytest.importorskip("cv2")
+    pytest.importorskip("mediapipe")
+    from export.labels.hands import HandTracker
+
+    cap = cv2.VideoCapture(str(GIF))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+    found = 0
+    with HandTracker(static_image_mode=True) as tracker:
+        for rgb in frames[::4]:
+            world, image = tracker.landmarks(rgb)
+            if world is None:
+                assert image is None
+                continue
+            found += 1
+            assert world.shape == (21, 3) and image.shape == (21, 2)
+            assert np.allclose(tracker.world_landmarks(rgb), world)  # the same hand
+            assert ((image > -0.2) & (image < 1.2)).all()  # normalised to the image
+            assert np.ptp(image[:, 1]) > 0.05  # a hand's extent, not a point
+    assert found >= 3
+
+
+def test_a_tracker_without_image_landmarks_still_labels():
+    from export.labels.labelling import _track
+
+    world = np.zeros((21, 3))
+
+    class WorldOnly:
+        def world_landmarks(self, rgb):
+            return world
+
+    class Both(WorldOnly):
+        def landmarks(self, rgb):
+            return world, np.full((21, 2), 0.5)
+
+    assert _track(WorldOnly(), None) == (world, None)
+    got = _track(Both(), None)
+    assert got[0] is world and got[1].shape == (21, 2)
