@@ -66,14 +66,13 @@ def bin_counts(angles, ranges=EXPECTED_RANGE, bins=N_BINS):
     ranges = np.asarray(ranges, dtype=float)
     a = np.asarray(angles, dtype=float).reshape(-1, len(ranges))
     lo, hi = ranges[:, 0], ranges[:, 1]
-    counts = np.zeros((len(ranges), bins), dtype=np.int64)
     with np.errstate(invalid="ignore"):
         k = np.floor((a - lo) / (hi - lo) * bins)
     ok = np.isfinite(k)
     k = np.clip(k[ok], 0, bins - 1).astype(np.int64)
     joint = np.broadcast_to(np.arange(len(ranges)), a.shape)[ok]
-    np.add.at(counts, (joint, k), 1)
-    return counts
+    flat = np.bincount(joint * bins + k, minlength=len(ranges) * bins)
+    return flat.reshape(len(ranges), bins).astype(np.int64)
 
 
 def shares(counts, min_frames=MIN_FRAMES):

@@ -50,6 +50,7 @@ import math
 import signal
 import threading
 import time
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,6 +79,7 @@ from .teleop import open_teleop
 log = logging.getLogger(__name__)
 
 PROGRESS_EVERY_S = 5.0
+_COVERAGE = weakref.WeakKeyDictionary()  # label store -> its Coverage, for the progress line
 DROP_LIMIT_S = 10.0
 
 
@@ -339,7 +341,7 @@ def _progress_line(elapsed, seconds, store, lstore):
             f"camera {n / elapsed if elapsed > 0 else 0:.1f} fps")
     if not lstore.detected:
         return line + "; coverage -"
-    # every 5 s: one pass over the session's angles (a copy, under the labeller's lock)
-    cov = Coverage().update(lstore)
+    # counted as the frames arrive: each line reads only the frames new since the last
+    cov = _COVERAGE.setdefault(lstore, Coverage()).update(lstore)
     low = ", ".join(f"{name} {s:.0%}" for name, s in cov.lowest(3))
     return line + f"; coverage {cov.total():.0%}" + (f", move more: {low}" if low else "")

@@ -67,10 +67,10 @@ function flexColour(interior) {
   return `hsl(${140 - 140 * f}, 70%, 55%)`;
 }
 
-function drawHand(svg, angles, present) {
+function drawHand(svg, angles, present, none = "no angles yet") {
   svg.textContent = "";
   if (!angles) {
-    make("text", { x: -60, y: -60, fill: "#8a94a3" }, svg).textContent = "no angles yet";
+    make("text", { x: -60, y: -60, fill: "#8a94a3" }, svg).textContent = none;
     svg.setAttribute("data-angles", "");
     svg.setAttribute("data-present-angles", "");
     return;
@@ -213,7 +213,8 @@ function update(s) {
     const fig = document.querySelector(`figure[data-hand="${name}"]`);
     fig.hidden = !(name in hands);
     if (name in hands) {
-      drawHand(el(`hand-${name}`), hands[name], name === "model" ? hands.present : null);
+      drawHand(el(`hand-${name}`), hands[name], name === "model" ? hands.present : null,
+        s.mode === "record" && s.frames ? "no hand now" : undefined);
     }
   }
   drawHandStatus(s);
