@@ -79,7 +79,6 @@ from .teleop import open_teleop
 log = logging.getLogger(__name__)
 
 PROGRESS_EVERY_S = 5.0
-_COVERAGE = weakref.WeakKeyDictionary()  # label store -> its Coverage, for the progress line
 DROP_LIMIT_S = 10.0
 
 
@@ -331,6 +330,9 @@ def _stream_failed(stream, store, lstore, seconds, start):
             + int(left * fs * (ch + 2) * 8 + left * frame_rate * 82 * 8))
     # the session's files are written next; if they do not fit either, that line says so
     return disk_full_message(partial.parent, need, "record again")
+
+
+_COVERAGE = weakref.WeakKeyDictionary()  # label store -> its Coverage, for the progress line
 
 
 def _progress_line(elapsed, seconds, store, lstore):

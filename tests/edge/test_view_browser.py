@@ -32,6 +32,7 @@ READ_PAGE = """JSON.stringify({
   safe: document.getElementById('banner').dataset.safe,
   traces: document.querySelectorAll('#traces polyline').length,
   p50: document.getElementById('lat-total-p50').textContent,
+  history: +document.body.dataset.history,
 })"""
 
 
@@ -76,6 +77,7 @@ def test_page_draws_and_updates_in_chromium(tiny_bundle, tmp_path):
     # drawn: 15 joints (5 fingers x 3) from 15 angles, traces, a latency figure
     assert first["joints"] == 15 and len(first["angles"].split(",")) == 15
     assert first["traces"] >= 1 and first["p50"] not in ("", "-")
+    assert first["history"] > 0  # the traces began with the server's past angles
     assert first["stream"] == "streaming" and first["safe"] == "false"
     # updated: the counter and the drawn angles of two reads at different times differ
     assert second["messages"] > first["messages"]
