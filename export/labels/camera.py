@@ -15,7 +15,9 @@ Time stamps (``Frame.t``, seconds):
 - video file: the file's own time of the frame, OpenCV's ``CAP_PROP_POS_MSEC`` read right after
   the frame (the presentation time of that frame, 0 for the first; it follows variable frame
   rates); where the backend reports no usable time (negative, non-finite, or not increasing),
-  ``index / fps``.
+  ``index / fps``.  With ``loop`` a file starts again at its end and its times go on: the
+  second pass's frame ``t`` is ``duration + t`` (``duration`` = the last frame's time + one
+  frame period), so a short clip can stand in for a camera in a long session.
 
 A device that stops delivering frames is reported, not hung on: frames are grabbed on a
 background thread, and :meth:`Camera.read` raises :class:`CameraError` when none arrives
@@ -88,6 +90,9 @@ def _device_index(source):
         return int(source)
     if Path(source).is_char_device():  # /dev/video0: OpenCV opens it by path
         return str(source)
+    if str(source).startswith("/dev/"):  # a device node that is not there
+        raise CameraError(f"camera {source} does not exist; check that the camera is "
+                          "connected (ls /dev/video*), or give another device or a video file")
     return None
 
 
@@ -108,10 +113,21 @@ class Camera:
         ``capture(source) -> object`` with OpenCV's ``VideoCapture`` methods (``isOpened``,
         ``grab``, ``retrieve``, ``read``, ``get``, ``release``); default ``cv2.VideoCapture``.
         For tests and other backends.
+    loop : bool
+        A video file starts again at its end, its times going on (see the module docstring);
+        refused for a device.
     """
 
-    def __init__(self, source, timeout=2.0, first_timeout=None, capture=None):
+    def __init__(self, source, timeout=2.0, first_timeout=None, capture=None, loop=False):
         self.device = _device_index(source)
+        if loop and self.device is not None:
+            raise UserError(f"--loop repeats a video file; camera {self.device} is a device: "
+                            "leave --loop out, or give a video file as --camera")
+        self.loop = bool(loop)
+        self.passes = 0  # completed passes through a looped file
+        self._offset = 0.0  # seconds added to this pass's frame times
+        self._pass_index = 0  # frames read in this pass
+        self._last_t = None  # the last frame's time in this pass (file time)
         self.source = source if self.device is None else self.device
         self.timeout = float(timeout)
         self.first_timeout = max(self.timeout, 5.0) if first_timeout is None else first_timeout
@@ -157,6 +173,7 @@ class Camera:
         self._latest = self._failed = None
         if self.is_file:
             self._fps = float(cap.get(_prop("CAP_PROP_FPS")) or 0.0)
+            self.passes, self._offset, self._pass_index, self._last_t = 0, 0.0, 0, None
         else:
             # one stop event per session: a thread left blocked by an earlier session never
             # writes into this one
@@ -168,8 +185,16 @@ class Camera:
 
     # ---------------------------------------------------------------- files
 
+    @property
+    def fps(self):
+        """A video file's frame rate as its header states it (0 when unknown)."""
+        return self._fps
+
     def _read_file(self):
         ok, image = self._cap.read()
+        if (not ok or image is None) and self.loop and self._pass_index > 0:
+            self._rewind()
+            ok, image = self._cap.read()
         if not ok or image is None:
             return None
         ms = float(self._cap.get(_prop("CAP_PROP_POS_MSEC")))
@@ -177,14 +202,42 @@ class Camera:
             t = ms / 1000.0
             self._last_ms = ms
         elif self._fps > 0 and math.isfinite(self._fps):
-            t = self._index / self._fps
+            t = self._pass_index / self._fps
             self._last_ms = math.inf  # once the stamps fail, stay on index / fps
         else:
             raise CameraError(f"{self.source} gives no frame times (no position, no frame "
                               "rate); re-encode it, e.g. as .mp4 at a constant frame rate")
-        frame = Frame(image, t, self._index)
+        self._last_t = t
+        frame = Frame(image, self._offset + t, self._index)
         self._index += 1
+        self._pass_index += 1
         return frame
+
+    def pass_duration(self):
+        """The length of one pass through the file so far: the last frame's time + one frame
+        period (the header's rate, else the mean period), None before the first frame."""
+        if self._last_t is None:
+            return None
+        if self._fps > 0 and math.isfinite(self._fps):
+            period = 1.0 / self._fps
+        elif self._pass_index > 1:
+            period = self._last_t / (self._pass_index - 1)
+        else:
+            period = 0.0
+        return self._last_t + period
+
+    def played(self):
+        """Seconds of a video file read so far, all passes: the end of its last frame."""
+        return self._offset + (self.pass_duration() or 0.0)
+
+    def _rewind(self):
+        """The next pass of a looped file: opened again, its times after the last pass's."""
+        self._offset += self.pass_duration()
+        self.passes += 1
+        self._cap.release()
+        factory = self._capture_factory or import_cv2().VideoCapture
+        self._cap = factory(str(self.source))
+        self._pass_index, self._last_ms, self._last_t = 0, -math.inf, None
 
     # ---------------------------------------------------------------- devices
 
