@@ -65,11 +65,14 @@ def _add_recentre(p):
 
 def _add_record_args(p, record_only=False):
     p.add_argument("--minutes", type=positive_float, default=8.0,
-                   help="length of the session")
+                   help="minutes of EMG to record, counted from the first sample")
     p.add_argument("--source", default="mindrove",
                    help="EMG source: mindrove, playback:FILE.csv, synthetic or replay:REC.fif")
     p.add_argument("--camera", default="0",
                    help="camera device index or node, or a video file (played in real time)")
+    p.add_argument("--loop", action="store_true",
+                   help="play a video file given as --camera again from its start when it "
+                   "ends (its times going on), for trying without a camera")
     p.add_argument("--hand", default="none",
                    help="drive a hand with the camera's angles while recording: none, "
                    "serial:PORT[,BAUD] or leap:PORT")

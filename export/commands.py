@@ -271,7 +271,7 @@ def cmd_record(args):
     check_session_dir(args.out, args.force)
     result = record(args.out, args.minutes, source=args.source, camera=args.camera,
                     hand=args.hand, preview=args.preview, force=args.force, progress=print,
-                    view=args.view)
+                    view=args.view, loop=args.loop)
     if result.status == "interrupted":
         raise KeyboardInterrupt(f"{result.message}; the session so far is in {result.out}")
     if result.status == "fault":
@@ -301,7 +301,7 @@ def cmd_session(args):
                           epochs=args.epochs, bands=args.bands, seed=args.seed,
                           deploy=args.deploy, force=args.force, progress=print,
                           source=args.source, camera=args.camera, hand=args.hand,
-                          preview=args.preview)
+                          preview=args.preview, loop=args.loop)
     if outcome.exit_code == 130:
         raise KeyboardInterrupt(f"the session so far is in {outcome.out}")
     return outcome.exit_code

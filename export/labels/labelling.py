@@ -6,19 +6,25 @@ A label source has ``kind`` and ``frames(start, stop)``, which yields :class:`La
 (host monotonic time, landmarks, angles, image) until ``stop`` is set or it ends.
 
 - :class:`CameraLabels`: a device's frames carry the monotonic time of their capture; a
-  *video file* is paced in real time from its own frame times, frame ``t`` at ``session
-  start + t`` (the clip's t=0 is the session start), so a session from a file behaves as one
-  from a camera.  Every frame of a file is labelled (none is skipped); a live camera hands
-  over the newest.  Angles per frame: :func:`~export.labels.hands.landmarks_to_angles`.
+  *video file* is labelled at its own frame times, frame ``t`` at ``start + t`` (the clip's
+  t=0 is ``start``, the session's first EMG sample), paced so that no frame is labelled before
+  its time.  Every frame of a file is labelled (none is skipped) and keeps its time however
+  slow the hand model is: a model slower than real time makes the labelling fall behind, not
+  the labels wrong (the session labels the rest after the EMG ends).  A live camera hands over
+  the newest frame.  Angles per frame: :func:`~export.labels.hands.landmarks_to_angles`.
 - :class:`PacedAngles`: angles from elsewhere, paced the same way (tests, other labellers).
 
 :class:`LabelThread` runs a source's frames into a
 :class:`~export.labels.stores.LabelStore`, the teleoperated hand
 (:class:`~export.labels.teleop.Teleop`) and the preview, so labelling never holds up the
-EMG; it reports its end (``done``, ``ended``, ``error``) to the session.
+EMG; it reports its end (``done``, ``ended``, ``error``) to the session, and how it kept up:
+``labelled`` frames, ``max_lag_s`` (how far behind a frame's time its label came, at worst),
+the wall time it labelled for.  ``until`` (a time on the session's clock, inf until the
+session sets it) ends it at the first frame after that time.
 """
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -46,14 +52,18 @@ class LabelFrame:
 class CameraLabels:
     """Frames of a :class:`~export.labels.camera.Camera` through a hand tracker.
 
-    ``tracker`` has ``world_landmarks(rgb) -> (21, 3) or None`` and ``close()``; default a
-    :class:`~export.labels.hands.HandTracker` in video mode, made in the labelling thread.
+    ``tracker`` has ``world_landmarks(rgb) -> (21, 3) or None`` and ``close()`` (closed when
+    the frames end); default a :class:`~export.labels.hands.HandTracker` in video mode, made in
+    the labelling thread.  The camera may be open already (the pre-flight check opened a
+    device: it goes on from there).  ``video_end``: once a file has ended, the time of its end
+    on the session's clock (``start`` + the seconds played, all passes).
     """
 
     def __init__(self, camera, tracker=None):
         self.camera = camera
         self.tracker = tracker
         self.kind = "file" if camera.is_file else "device"
+        self.video_end = None
 
     def frames(self, start, stop):
         tracker = self.tracker if self.tracker is not None else HandTracker(
@@ -63,10 +73,11 @@ class CameraLabels:
                 while not stop.is_set():
                     frame = cam.read()
                     if frame is None:
+                        self.video_end = start + cam.played() if cam.is_file else None
                         return
                     if cam.is_file:
                         t = start + frame.t
-                        # real-time pacing: the clip's t=0 is the session start
+                        # real-time pacing, never ahead: the clip's t=0 is the clock's origin
                         if stop.wait(max(0.0, t - time.monotonic())):
                             return
                     else:
@@ -110,20 +121,40 @@ class LabelThread(threading.Thread):
         self.done = threading.Event()
         self.error = None
         self.ended = False
+        self.until = math.inf  # the session's end, once known: frames after it are not wanted
+        self.labelled = 0
+        self.last_t = None  # session-clock time of the last labelled frame
+        self.max_lag_s = 0.0
+        self.first_wall = self.last_wall = None  # monotonic times of the first, last label
+        self.after_s = 0.0  # seconds the session labelled for after the EMG was complete
 
     def run(self):
+        frames = self.labels.frames(self.start_t, self.stop_event)
+        reached_until = False
         try:
-            for f in self.labels.frames(self.start_t, self.stop_event):
+            for f in frames:
+                if f.t > self.until:
+                    reached_until = True  # the frames after the session's end show nothing
+                    break
                 lm = np.full((N_LANDMARKS, 3), np.nan) if f.landmarks is None else f.landmarks
                 self.store.add(f.t, lm, f.angles)
+                now = time.monotonic()
+                self.labelled += 1
+                self.last_t = f.t
+                self.max_lag_s = max(self.max_lag_s, now - f.t)
+                self.first_wall = now if self.first_wall is None else self.first_wall
+                self.last_wall = now
                 if self.teleop is not None:
                     self.teleop.update(f.t, f.angles)
                 if self.preview is not None:
                     self.preview.show(f.image, bool(np.isfinite(f.angles).all()))
-            self.ended = not self.stop_event.is_set()
+            self.ended = not (self.stop_event.is_set() or reached_until)
         except Exception as exc:  # noqa: BLE001 - reported by the session, which ends
             self.error = exc
             if not isinstance(exc, UserError):
                 log.error("labelling failed", exc_info=True)
         finally:
+            close = getattr(frames, "close", None)
+            if close is not None:
+                close()  # the camera and the model are released now, not when collected
             self.done.set()

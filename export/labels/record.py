@@ -2,12 +2,28 @@
 
 Contract
 --------
+Before anything is written the session passes its pre-flight (:mod:`export.labels.preflight`):
+the output is writable, the camera delivers a frame, the hand model runs on it, the disk has
+room for the planned minutes and the source delivers samples; a failure is one line with the
+fix and leaves nothing behind.  What the checks opened (the streaming source, a device camera,
+the model) the session goes on with.
+
 :func:`record` reads EMG through the daemon's own sources (:func:`edge.endpoints.build.open_source`)
 in the calling thread and camera frames (+ MediaPipe) in a thread of their own
 (:mod:`export.labels.labelling`), so labelling never holds up the EMG.  Everything is put on
 one clock, the host's ``time.monotonic()``: each EMG chunk is stamped when it arrives and its
 samples' times are fitted from the sample count (:mod:`export.labels.clock`); a camera frame
-carries the time of its capture, a video file's frames are paced from the session start.
+carries the time of its capture, a video file's frame ``t`` is labelled at the first EMG
+sample's time + ``t`` (the session's clock starts at its first sample).
+
+Length: ``minutes`` of EMG, counted in samples at the source's rate from the first one (the
+samples filled in for lost packets and reconnects count), so a session of ``minutes`` holds
+that many minutes whatever the source's start-up took (two minutes synchronise).  A video
+file shorter than that ends the session with it, unless ``loop`` plays it again (its times
+going on).  A video labelled slower than real time falls behind, never skips a frame: when
+the EMG is complete the rest of the video up to the EMG's end is labelled (a progress line
+says how much), so no tail of the recording is lost to the model's speed; ``session.json``
+says how far behind it fell (``camera.max_lag_s``).
 The stores (:mod:`export.labels.stores`) hold both; at the end the angles are resampled onto
 the EMG sample times, no-hand stretches annotated ``BAD_no_hand``, lost samples
 ``BAD_packet_loss`` / ``BAD_emg_gap``, and synchronisation runs on recordings of two minutes
@@ -37,8 +53,8 @@ anything new is written.
 Teleoperation (``hand``): each frame's angles go, guarded, to a robot hand
 (:mod:`export.labels.teleop`).
 
-Endings (:class:`SessionResult`): ``complete`` (duration reached, the video or a finite
-source ended; exit 0), ``interrupted`` (SIGINT, 130), ``terminated`` (SIGTERM, 143),
+Endings (:class:`SessionResult`): ``complete`` (the minutes of EMG are in, the video or a
+finite source ended; exit 0), ``interrupted`` (SIGINT, 130), ``terminated`` (SIGTERM, 143),
 ``fault`` (the camera stalled or failed, no EMG for ``drop_limit_s``, the stream could not
 be written, or the session ended without one EMG sample; 1).  Each one writes everything
 recorded so far first.  A shorter EMG silence is handled as the daemon
@@ -59,8 +75,8 @@ from edge.errors import UserError
 from edge.view.address import parse_view
 from edge.view.server import ViewServer
 
-from .camera import Camera
-from .labelling import CameraLabels, LabelThread
+from .labelling import LabelThread
+from .preflight import exit_hint, preflight
 from .preview import Preview, RecordView
 from .session_writer import (
     EXIT_CODES,
@@ -71,13 +87,30 @@ from .session_writer import (
 )
 from .stores import EmgStore, LabelStore
 from .stream import FORMAT as STREAM_FORMAT
-from .stream import PARTIAL_DIR, SessionStream, disk_full_message, final_bytes, is_disk_full
+from .stream import (
+    PARTIAL_DIR,
+    SessionStream,
+    disk_full_message,
+    final_bytes,
+    is_disk_full,
+    stream_bytes,
+)
 from .teleop import open_teleop
 
 log = logging.getLogger(__name__)
 
 PROGRESS_EVERY_S = 5.0
 DROP_LIMIT_S = 10.0
+#: Seconds the source has, in the pre-flight, to deliver its first samples.
+FIRST_SAMPLES_S = 5.0
+#: Labelling more than this far behind when the EMG is complete is said in a progress line.
+BEHIND_SAID_S = 1.0
+
+
+def planned_samples(minutes, fs):
+    """The EMG samples a session of ``minutes`` records at ``fs`` (its end is counted in
+    samples from the first one)."""
+    return int(math.ceil(float(minutes) * 60.0 * float(fs) - 1e-9))
 
 
 @dataclass
@@ -113,24 +146,32 @@ class _Signals:
 def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview=False,
            force=False, config=None, labels=None, tracker=None, capture=None,
            progress=print, drop_limit_s=DROP_LIMIT_S, progress_every_s=PROGRESS_EVERY_S,
-           camera_timeout_s=2.0, install_signals=True, view=None, stream_every_s=1.0):
+           camera_timeout_s=2.0, install_signals=True, view=None, stream_every_s=1.0,
+           loop=False, first_samples_s=FIRST_SAMPLES_S):
     """Record a session into the directory ``out`` (see the module docstring).
 
     Parameters
     ----------
+    minutes : float
+        Minutes of EMG to record, counted from the first sample.
     source : str or edge.sources.Source
         A source string (``mindrove``, ``playback:FILE.csv``, ``synthetic``, ``replay:F``) or
         a source object.
     camera : int, str or Path
         A camera device (``0``) or a video file; ignored when ``labels`` is given.
+    loop : bool
+        A video file shorter than the session starts again (its times going on); refused for
+        a device.
     labels : object with ``frames(start, stop)``, optional
         Another label source, e.g. :class:`~export.labels.labelling.PacedAngles` (tests,
-        labels from elsewhere).
+        labels from elsewhere); its times are relative to the first EMG sample.
     tracker, capture : optional
         Stand-ins for the hand model and OpenCV's capture (see
         :class:`~export.labels.labelling.CameraLabels`).
     drop_limit_s : float
         EMG silence that ends the session (a shorter one is reconnected through).
+    first_samples_s : float
+        Seconds the source has, in the pre-flight, to deliver its first samples.
     view : str, int or None
         ``"[HOST:]PORT"``: serve the live view (:mod:`edge.view`) of the session: the camera's
         hand and the EMG counters (this session runs no model, so there is one hand).
@@ -159,10 +200,16 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
         src = open_source(source, cfg)
     else:
         src = source
-    if labels is None:
-        labels = CameraLabels(Camera(camera, timeout=camera_timeout_s, capture=capture),
-                              tracker)
     teleop, sink = open_teleop(hand, cfg)
+    checked = preflight(out, seconds, src, source_text, camera, labels, tracker, capture,
+                        loop=loop, camera_timeout_s=camera_timeout_s,
+                        timeout_s=first_samples_s, progress=progress)
+    labels = checked.labels
+    target = seconds
+    if checked.video_s is not None and checked.video_s < seconds:
+        target = checked.video_s
+        progress(f"the video is {target:.1f} s long: the session records {target:.1f} s of "
+                 "EMG (--loop plays it again)")
     pv = Preview(preview, progress)
 
     store = EmgStore(src.n_channels, src.fs, getattr(src, "package_modulo", 256),
@@ -176,22 +223,26 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
             server = ViewServer(view, RecordView(store, lstore, source_text, teleop),
                                 where="--view").start()
         except UserError:
-            _close(src, None, None, pv, _Signals(False))
+            checked.close()
+            pv.close()
             raise
     # --- end live view
-    if force:
-        remove_old_session(out)  # before anything new is written: never two sessions mixed
-    info["seconds"] = seconds
     try:
+        if force:
+            remove_old_session(out)  # before anything new is written: never two sessions mixed
+        info["seconds"] = target
         stream = SessionStream(Path(out) / PARTIAL_DIR, {"format": STREAM_FORMAT, **info},
                                store, lstore, teleop, stream_every_s, src).open()
     except UserError:
-        _close(src, None, None, pv, _Signals(False))
+        checked.close()
+        pv.close()
         if server is not None:  # live view
             server.close()
         raise
     start_mono, start_unix = time.monotonic(), time.time()
     info.update(start_monotonic=start_mono, start_unix=start_unix)
+    for chunk, t_arr, ts, pk in checked.first:  # the pre-flight's samples are the first
+        store.add(chunk, t_arr, ts, pk)
     stream.begin(start_mono, start_unix)
     signals = _Signals(install_signals)
     status, message = "complete", ""
@@ -199,24 +250,24 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     try:
         if sink is not None:
             sink.open()
-        try:
-            src.start()
-        except Exception as exc:  # noqa: BLE001 - SourceError or a driver's own error
-            raise UserError(f"cannot start the EMG source {source_text}: {exc}; "
-                            f"{src.no_data_hint}") from exc
-        lt = LabelThread(labels, lstore, start_mono, teleop, pv)
+        lt = LabelThread(labels, lstore, checked.origin, teleop, pv)
         lt.start()
-        status, message = _emg_loop(src, store, lstore, lt, signals, cfg, start_mono, seconds,
-                                    drop_limit_s, progress, progress_every_s, stream)
+        status, message, until = _emg_loop(src, store, lstore, lt, signals, cfg, start_mono,
+                                           target, drop_limit_s, progress, progress_every_s,
+                                           stream, checked.origin, target < seconds)
+        if until is not None:
+            status, message = _finish_labels(lt, src, until, signals, status, message,
+                                             progress, progress_every_s)
     except Exception as exc:
         # a bug or a user error mid-session: keep what was recorded, then report it
         status, message = "fault", f"{exc}"
         if not isinstance(exc, UserError):
             log.error("recording failed", exc_info=True)
-        if store.n == 0 and lt is None:
+        if lt is None:
+            checked.close()
             _close(src, lt, sink, pv, signals)
             stream.close()
-            stream.remove()  # nothing was recorded
+            stream.remove()  # the session did not begin
             if server is not None:  # live view
                 server.close()
             raise
@@ -227,15 +278,70 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     if status == "complete" and store.n == 0:
         # a session without EMG is no session: it must not look like one that worked
         status, message = "fault", (f"no EMG arrived from {source_text} "
-                                    f"({message or 'the session ended'}); {src.no_data_hint}")
+                                    f"({message or 'the session ended'}); {exit_hint(src)}")
     info["source_dropped"] = int(getattr(src, "dropped", 0))
     info["targets"] = teleop.targets if teleop is not None else None
+    info["labelling"] = _labelling_doc(lt, labels)
     partial = Path(out) / PARTIAL_DIR
     then = (f"run 'trr-export recover --input {partial} --out DIR' to write the session from what "
             "reached the disk")
     summary = write_session(out, store, lstore, info, status, message, progress, then=then)
     stream.remove()  # the session's files hold everything it streamed
     return SessionResult(status, message, out, summary)
+
+
+def _labelling_doc(lt, labels):
+    """How the labelling kept up, for session.json's ``camera``."""
+    if lt is None:
+        return {}
+    doc = {"frames_labelled": lt.labelled, "max_lag_s": round(lt.max_lag_s, 3)}
+    cam = getattr(labels, "camera", None)
+    if cam is not None and cam.is_file:
+        doc["video_fps"] = cam.fps
+        doc["video_passes"] = cam.passes + 1
+    if lt.first_wall is not None and lt.last_wall > lt.first_wall:
+        doc["labelled_fps"] = round((lt.labelled - 1) / (lt.last_wall - lt.first_wall), 2)
+    doc["labelled_after_recording_s"] = round(lt.after_s, 1)
+    return doc
+
+
+def _finish_labels(lt, src, until, signals, status, message, progress, every):
+    """The EMG is complete: a video file is labelled up to its end (``until``); a camera or
+    other labels stop now.  Returns the session's (status, message)."""
+    lt.until = until
+    if getattr(lt.labels, "kind", None) != "file" or lt.done.is_set():
+        return status, message
+    t0 = time.monotonic()
+    last = lt.last_t if lt.last_t is not None else lt.start_t
+    behind = until - last
+    if behind > BEHIND_SAID_S:
+        try:
+            src.stop()  # the EMG is complete: the armband need not stream meanwhile
+        except Exception as exc:  # noqa: BLE001 - stopping must finish
+            log.warning("stopping the EMG source: %s", exc)
+        rate = (lt.labelled - 1) / (lt.last_wall - lt.first_wall) if (
+            lt.first_wall is not None and lt.last_wall > lt.first_wall) else 0.0
+        fps = getattr(lt.labels.camera, "fps", 0.0) or 0.0
+        eta = f", about {behind * fps / rate:.0f} s at {rate:.1f} frames/s" if (
+            rate > 0 and fps > 0) else ""
+        progress(f"labelling the last {behind:.0f} s of video after the recording (the hand "
+                 f"model is slower than the video here{eta})")
+    next_progress = t0 + every
+    while not lt.done.wait(0.05):
+        if signals.received is not None:
+            name = "SIGINT" if signals.received == signal.SIGINT else "SIGTERM"
+            left = until - (lt.last_t if lt.last_t is not None else lt.start_t)
+            lt.after_s = time.monotonic() - t0
+            return (("interrupted" if name == "SIGINT" else "terminated"),
+                    f"stopped by {name} with the last {left:.0f} s of video not labelled")
+        if time.monotonic() >= next_progress:
+            next_progress += every
+            left = until - (lt.last_t if lt.last_t is not None else lt.start_t)
+            progress(f"labelling: {max(0.0, left):.0f} s of video left")
+    lt.after_s = time.monotonic() - t0
+    if lt.error is not None:
+        return "fault", f"{lt.error}"
+    return status, message
 
 
 def _close(src, lt, sink, pv, signals):
@@ -253,27 +359,42 @@ def _close(src, lt, sink, pv, signals):
 
 
 def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s, progress,
-              every, stream):
+              every, stream, origin, video_ends=False):
+    """Until ``seconds`` of EMG are in (by sample count) -> (status, message, until): ``until``
+    the session-clock time to label a video up to, None when the session ended otherwise."""
     stall_s = cfg.stream.stall_ms / 1000.0
     delay = cfg.stream.reconnect_min_s
     last_data = time.monotonic()
     next_reconnect = last_data + stall_s
     next_progress = start + every
     reconnects = 0
+    fs = float(src.fs)
+    need = planned_samples(seconds / 60.0, fs)
+    filled = 0  # samples a reconnect's gap will be filled with (assemble_emg inserts them)
+    gap_from = None  # arrival of the last chunk before a reconnect
+    video_ended = False  # the label thread read the video's end
     while True:
         if signals.received is not None:
             name = "SIGINT" if signals.received == signal.SIGINT else "SIGTERM"
-            return ("interrupted" if name == "SIGINT" else "terminated"), f"stopped by {name}"
+            return (("interrupted" if name == "SIGINT" else "terminated"),
+                    f"stopped by {name}", None)
         if stream.error is not None:
-            return "fault", _stream_failed(stream, store, lstore, seconds, start)
-        if lt.done.is_set():
+            return "fault", _stream_failed(stream, store, lstore, seconds, start), None
+        if lt.done.is_set() and not video_ended:
             if lt.error is not None:
-                return "fault", f"{lt.error}"
-            return "complete", (f"the video ended after {time.monotonic() - start:.1f} s"
-                                if lt.ended else "the labels ended")
-        now = time.monotonic()
-        if now - start >= seconds:
-            return "complete", f"{seconds / 60:g} minutes recorded"
+                return "fault", f"{lt.error}", None
+            end = getattr(lt.labels, "video_end", None)
+            if not lt.ended or end is None:
+                return "complete", "the labels ended", None
+            # the video is over: the EMG goes on to the video's end, then the session ends
+            video_ended = True
+            need = min(need, planned_samples((end - origin) / 60.0, fs))
+        if store.n + filled >= need:
+            if video_ended:
+                return "complete", f"the video ended after {need / fs:.1f} s", None
+            done = (f"the video ended after {need / fs:.1f} s" if video_ends
+                    else f"{seconds / 60:g} minutes recorded")
+            return "complete", done, origin + need / fs
         err = None
         try:
             chunk = src.read()
@@ -284,15 +405,19 @@ def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s
             pk = getattr(src, "last_packages", None)
             ts = getattr(src, "last_timestamps", None)
             src.take_gap()  # the gap is placed from the package numbers themselves
+            if gap_from is not None:
+                # the samples of the silence are filled in at the end: they count now
+                filled += max(0, int(round((t_arr - chunk.shape[1] / fs - gap_from) * fs)))
+                gap_from = None
             store.add(chunk, t_arr, ts, pk)
             last_data, delay = t_arr, cfg.stream.reconnect_min_s
             next_reconnect = t_arr + stall_s
         elif src.finished:
-            return "complete", "the EMG source ended"
+            return "complete", "the EMG source ended", None
         elif t_arr - last_data > drop_limit_s:
             why = f" ({err})" if err is not None else ""
             return "fault", (f"no EMG for {t_arr - last_data:.1f} s{why}: the armband dropped; "
-                             f"{src.no_data_hint}")
+                             f"{exit_hint(src)}"), None
         elif t_arr >= next_reconnect:
             # as the daemon: a silent source reconnects, with back-off
             log.warning("no EMG for %.0f ms%s: reconnecting", 1000 * (t_arr - last_data),
@@ -303,6 +428,8 @@ def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s
             except Exception as exc:  # noqa: BLE001 - retried after the back-off
                 log.warning("reconnect failed: %s", exc)
             store.new_segment()
+            if gap_from is None:
+                gap_from = last_data
             next_reconnect = time.monotonic() + delay
             delay = min(delay * 2, cfg.stream.reconnect_max_s)
         if err is not None:
@@ -322,7 +449,7 @@ def _stream_failed(stream, store, lstore, seconds, start):
     fs, ch = store.fs, store.n_channels
     frame_rate = lstore.n / max(1e-3, time.monotonic() - start)
     need = (final_bytes(int(fs * seconds), ch, int(frame_rate * seconds))
-            + int(left * fs * (ch + 2) * 8 + left * frame_rate * 82 * 8))
+            + stream_bytes(int(left * fs), ch, int(left * frame_rate)))
     # the session's files are written next; if they do not fit either, that line says so
     return disk_full_message(partial.parent, need, "record again")
 

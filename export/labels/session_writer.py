@@ -21,7 +21,10 @@ recording start = the time of FIF sample 0, ``sample`` the FIF sample position o
 frame, ``landmarks`` (n, 21, 3) world metres NaN without a hand, ``angles`` (n, 15) NaN
 without a hand, ``detected``), ``emg_clock.npz`` (``arrival_t``, ``arrival_n``,
 ``arrival_segment``, ``sdk_timestamp``, ``package``) and ``session.json`` (devices, clock,
-packet loss, detection rate, fps, duration, the sync report, how the session ended).
+packet loss, detection rate, fps, duration, ``hand_seen_s`` (the duration less the no-hand
+spans), how the labelling kept up (``labelling``, from the session), the sync report, how the
+session ended).  The last progress line says the minutes of EMG and those with the hand seen.
+:func:`sync_too_short` is the length rule of synchronisation.
 
 :func:`check_session_dir` refuses a directory that holds a session (or the ``partial/``
 data of one that did not end) without ``force``; :func:`remove_old_session` removes them
@@ -124,6 +127,15 @@ def _version(dist):
         return None
 
 
+def sync_too_short(n_samples, fs):
+    """Why a recording of ``n_samples`` at ``fs`` is too short to synchronise, or None."""
+    need = N_SEGMENTS * MIN_SEGMENT_S
+    if n_samples >= need * fs:
+        return None
+    return (f"the recording is {n_samples / fs:.1f} s long; synchronisation needs {need:g} s "
+            "or more: record longer, or run 'trr-export sync' on a longer recording")
+
+
 def write_session(out, store, lstore, info, status, message, progress, extra=None,
                   then="run the command again"):
     """Write a session's files into ``out`` from its stores (the end of
@@ -164,12 +176,10 @@ def _write_session(out, staging, store, lstore, info, status, message, progress,
         fs = info["fs"]
         rec = Recording(emg=emg, angles=angles, fs=fs, name="recording")
         sync_doc = {"status": "skipped"}
-        need = N_SEGMENTS * MIN_SEGMENT_S
         shift = 0
-        if n < need * fs:
-            sync_doc["reason"] = (f"the recording is {n / fs:.1f} s long; synchronisation needs "
-                                  f"{need:g} s or more: record longer, or run 'trr-export sync' "
-                                  "on a longer recording")
+        too_short = sync_too_short(n, fs)
+        if too_short:
+            sync_doc["reason"] = too_short
             progress(f"sync skipped: {sync_doc['reason']}")
         elif not detected.any():
             sync_doc["reason"] = "no hand was seen: there are no labels to synchronise"
@@ -220,6 +230,8 @@ def _write_session(out, staging, store, lstore, info, status, message, progress,
                               for d in sorted({x for *_, x in rec.annotations})}
         doc["no_hand_spans_s"] = [[round(o, 4), round(du, 4)] for o, du, d in rec.annotations
                                   if d == BAD_NO_HAND]
+        # what training can use of the labels: the recording less its no-hand spans
+        doc["hand_seen_s"] = max(0.0, dur - sum(du for _, du in doc["no_hand_spans_s"]))
         rel_t = frame_t - t0
         sample_pos = rel_t / b
     else:
@@ -229,11 +241,16 @@ def _write_session(out, staging, store, lstore, info, status, message, progress,
         doc["emg"] = {"samples": 0}
         doc["sync"] = {"status": "skipped", "reason": "no EMG was recorded"}
         doc["duration_s"] = 0.0
+        doc["hand_seen_s"] = 0.0
     n_frames = len(frame_t)
     span = float(frame_t[-1] - frame_t[0]) if n_frames > 1 else 0.0
     doc["camera"] = {"frames": n_frames, "detected": int(detected.sum()),
                      "detection_rate": float(detected.mean()) if n_frames else 0.0,
                      "fps": (n_frames - 1) / span if span > 0 else 0.0}
+    if info.get("labelling"):
+        # how the labelling kept up: a video's own rate, the rate it was labelled at, how far
+        # behind it fell at worst, how long it went on after the EMG
+        doc["labelling"] = info["labelling"]
     if info.get("hand") is not None:
         doc["hand"] = {"targets": info.get("targets"), **info["hand"]}
     doc.update(extra or {})
@@ -250,6 +267,8 @@ def _write_session(out, staging, store, lstore, info, status, message, progress,
     fsync_dir(out)
     shutil.rmtree(staging, ignore_errors=True)
     progress(_summary_line(doc, out))
+    progress(f"{doc['status']}: {doc['duration_s'] / 60:.1f} min of EMG, "
+             f"{doc['hand_seen_s'] / 60:.1f} min with the hand seen")
     return doc
 
 

@@ -126,6 +126,12 @@ def final_bytes(n_samples, n_channels, n_frames):
     return int(n_samples * per_sample + n_frames * per_frame + 65536)
 
 
+def stream_bytes(n_samples, n_channels, n_frames):
+    """About what ``partial/`` takes for ``n_samples`` EMG samples and ``n_frames`` frames
+    (float64: the channels, SDK stamp and package number; a frame's time, landmarks, angles)."""
+    return int(n_samples * (n_channels + 2) * 8 + n_frames * (1 + 21 * 3 + 15) * 8)
+
+
 def disk_full_message(where, need, then):
     """One line: the disk holding ``where`` is full, how much it needs, what to do ``then``."""
     return (f"the disk holding {where} is full ({megabytes(free_bytes(where))} free, about "

@@ -280,15 +280,18 @@ class StallingCamera:
 
 def test_a_camera_that_stalls_ends_the_session_with_the_data_written(tmp_path):
     out = tmp_path / "s"
+    # 31 frames: the pre-flight check takes the first, the session labels 30
     result = record(out, minutes=1, source="synthetic", camera=0, tracker=FakeTracker(),
-                    capture=StallingCamera(30), camera_timeout_s=0.3, progress=quiet,
+                    capture=StallingCamera(31), camera_timeout_s=0.3, progress=quiet,
                     install_signals=False)
     assert result.status == "fault" and result.exit_code == 1
     assert "camera 0 delivered no frame" in result.message
     rec = read_recording(out / "recording.fif")
     assert 1.0 < rec.n_times / rec.fs < 10.0
     doc = json.loads((out / "session.json").read_text())
-    assert doc["status"] == "fault" and doc["camera"]["frames"] == 30
+    # a frame grabbed between the pre-flight and the session's start is not labelled (a
+    # camera hands over its newest frame)
+    assert doc["status"] == "fault" and 25 <= doc["camera"]["frames"] <= 30
     assert doc["camera"]["detection_rate"] == 1.0
     # the time after the last frame has no hand: BAD_no_hand up to the end
     last = [a for a in rec.annotations if a[2] == BAD_NO_HAND][-1]
@@ -396,8 +399,10 @@ def test_sigint_ends_a_running_session_with_everything_written(tmp_path):
          "--source", "synthetic", "--camera", str(GIF)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     try:
-        line = proc.stdout.readline()  # the first progress line: 5 s recorded
-        assert "left" in line, line
+        line = ""
+        while "left" not in line:  # the first progress line (5 s recorded), after the
+            line = proc.stdout.readline()  # pre-flight's lines
+            assert line, "the session ended before its first progress line"
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=30)
     finally:
@@ -412,3 +417,113 @@ def test_sigint_ends_a_running_session_with_everything_written(tmp_path):
     assert doc["camera"]["frames"] >= 45
     assert not any(p.name.startswith((".writing", "partial")) for p in out.iterdir())
 
+
+
+# --------------------------------------------------------------------------- the session's length
+
+
+def test_minutes_are_counted_in_samples_from_the_first_one(tmp_path):
+    out = tmp_path / "s"
+    result = record(out, minutes=2 / 60, source="synthetic", labels=_flat_labels(60),
+                    progress=quiet, install_signals=False)
+    assert result.status == "complete" and "minutes recorded" in result.message
+    rec = read_recording(out / "recording.fif")
+    # at least the 1000 samples of 2 s at 500 Hz, and not more than the last chunk beyond
+    assert 1000 <= rec.n_times < 1000 + 50
+
+
+# --------------------------------------------------------------------------- video files
+
+
+class SlowVideo:
+    """A video file's capture: ``n`` frames at 10 fps, each frame's time from its position."""
+
+    def __init__(self, n):
+        self.n, self.i, self.opened = n, 0, 0
+
+    def __call__(self, source):
+        self.i = 0
+        self.opened += 1
+        return self
+
+    def isOpened(self):  # noqa: N802 (OpenCV's name)
+        return True
+
+    def read(self):
+        if self.i >= self.n:
+            return False, None
+        self.i += 1
+        return True, np.full((8, 8, 3), self.i % 256, np.uint8)
+
+    def get(self, prop):
+        return {0: (self.i - 1) * 100.0, 5: 10.0, 7: float(self.n)}[prop]
+
+    def release(self):
+        pass
+
+
+class SlowTracker(FakeTracker):
+    """A hand in every frame, found at about 6.7 frames/s: slower than the 10 fps video."""
+
+    def world_landmarks(self, rgb):
+        time.sleep(0.15)
+        return self.hand
+
+
+def test_a_video_labelled_slower_than_real_time_is_labelled_to_the_end(tmp_path):
+    video = tmp_path / "clip.avi"
+    video.write_bytes(b"stand-in")  # the capture stand-in reads it
+    out = tmp_path / "s"
+    lines = []
+    result = record(out, minutes=3 / 60, source="synthetic", camera=str(video),
+                    capture=SlowVideo(60), tracker=SlowTracker(), progress=lines.append,
+                    install_signals=False)
+    assert result.status == "complete" and result.exit_code == 0
+    assert any(line.startswith("labelling the last") for line in lines), lines
+    rec = read_recording(out / "recording.fif")
+    lm = np.load(out / "landmarks.npz")
+    doc = json.loads((out / "session.json").read_text())
+    # every frame inside the 3 s of EMG is labelled, at its own time (10 fps), none skipped
+    assert doc["camera"]["frames"] in (30, 31) and lm["detected"].all()
+    np.testing.assert_allclose(np.diff(lm["t"]), 0.1, atol=1e-6)
+    assert lm["t"][-1] > rec.n_times / rec.fs - 0.2
+    # so no tail of the recording is without a hand
+    assert not [a for a in rec.annotations if a[2] == BAD_NO_HAND]
+    assert doc["hand_seen_s"] == pytest.approx(doc["duration_s"])
+    lab = doc["labelling"]
+    assert lab["video_fps"] == 10.0 and lab["frames_labelled"] == doc["camera"]["frames"]
+    assert lab["labelled_fps"] < 8.0 and lab["max_lag_s"] > 0.5
+    assert lab["labelled_after_recording_s"] > 0.5
+    assert lines[-1] == "complete: 0.1 min of EMG, 0.1 min with the hand seen"
+
+
+def test_a_looped_video_goes_on_with_its_times(tmp_path):
+    from export.labels.camera import Camera
+
+    video = tmp_path / "clip.avi"
+    video.write_bytes(b"stand-in")
+    cap = SlowVideo(5)
+    with Camera(video, capture=cap, loop=True) as cam:
+        t = [cam.read().t for _ in range(12)]
+        assert cam.passes == 2 and cap.opened == 3
+    np.testing.assert_allclose(t, np.arange(12) / 10.0, atol=1e-9)
+    with Camera(video, capture=SlowVideo(5)) as cam:  # without loop the file ends
+        assert len(list(cam)) == 5
+
+
+@needs_model
+def test_a_looped_gif_labels_the_whole_session(tmp_path):
+    out = tmp_path / "s"
+    result = record(out, minutes=10 / 60, source="synthetic", camera=str(GIF), loop=True,
+                    progress=quiet, install_signals=False)
+    assert result.status == "complete" and "minutes recorded" in result.message
+    rec = read_recording(out / "recording.fif")
+    lm = np.load(out / "landmarks.npz")
+    doc = json.loads((out / "session.json").read_text())
+    assert rec.n_times >= 5000
+    # the GIF lasts 8 s: its second pass's frames follow the first's, 0.1 s apart
+    assert doc["camera"]["frames"] in (100, 101) and doc["labelling"]["video_passes"] == 2
+    np.testing.assert_allclose(np.diff(lm["t"]), 0.1, atol=1e-6)
+    # the second pass sees what the first saw: the hand in the same frames
+    det = lm["detected"]
+    assert det[:20].any() and (det[80:100] == det[:20]).mean() > 0.8

@@ -256,6 +256,15 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(where)], capture_output=True)
 
 
+@pytest.fixture
+def room_claimed(monkeypatch):
+    """The pre-flight's room check is told the disk is large: the disk fills during the
+    session (as when another program fills it), not before."""
+    import export.labels.preflight as preflight
+
+    monkeypatch.setattr(preflight, "free_bytes", lambda path: 1 << 40)
+
+
 def check_recoverable(partial, emg, tmp_path):
     samples, _, chunks = on_disk(partial)
     assert chunks >= 1 and samples > 0
@@ -267,7 +276,8 @@ def check_recoverable(partial, emg, tmp_path):
 
 
 def test_a_full_disk_ends_the_session_with_one_line_and_the_stream_kept(tmp_path,
-                                                                         small_disk):
+                                                                         small_disk,
+                                                                         room_claimed):
     emg = synthetic_emg(15000, seed=5)
     csv = tmp_path / "armband.csv"
     write_playback_file(emg, csv)
@@ -285,7 +295,8 @@ def test_a_full_disk_ends_the_session_with_one_line_and_the_stream_kept(tmp_path
 
 
 @needs_model
-def test_trr_export_record_on_a_full_disk_says_so_in_one_line(tmp_path, small_disk, capsys):
+def test_trr_export_record_on_a_full_disk_says_so_in_one_line(tmp_path, small_disk, capsys,
+                                                               room_claimed):
     emg = synthetic_emg(15000, seed=6)
     csv = tmp_path / "armband.csv"
     write_playback_file(emg, csv)
@@ -320,19 +331,18 @@ class SilentSource(Source):
         return self._empty
 
 
-def test_force_over_a_session_with_no_new_emg_leaves_no_old_data(tmp_path):
+def test_force_over_a_session_with_no_new_emg_leaves_the_old_one_untouched(tmp_path):
+    # a source that ends without a sample fails the pre-flight: the old session is not
+    # removed (it would be, under --force, once the session begins)
     out = tmp_path / "s"
     first = record(out, minutes=1 / 60, source="synthetic", labels=flat_labels(60),
                    progress=quiet, install_signals=False)
     assert first.status == "complete" and (out / "recording.fif").exists()
-    again = record(out, minutes=1 / 60, source=SilentSource(), labels=flat_labels(60),
-                   force=True, progress=quiet, install_signals=False)
-    assert again.status == "fault" and again.exit_code != 0
-    assert "no EMG arrived from silent" in again.message
-    doc = json.loads((out / "session.json").read_text())
-    assert doc["status"] == "fault" and doc["emg"]["samples"] == 0
-    # the old recording is gone: nothing of the first session sits beside the new one
-    assert not (out / "recording.fif").exists() and not (out / "emg_clock.npz").exists()
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with pytest.raises(UserError, match="the EMG source silent ended before its first sample"):
+        record(out, minutes=1 / 60, source=SilentSource(), labels=flat_labels(60), force=True,
+               progress=quiet, install_signals=False)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
 def test_force_replaces_an_old_stream_and_without_force_it_is_kept(tmp_path):
@@ -351,19 +361,20 @@ def test_force_replaces_an_old_stream_and_without_force_it_is_kept(tmp_path):
 
 
 @needs_model
-def test_a_session_with_no_emg_is_not_complete_on_the_command_line(tmp_path, capsys):
-    # over an old session, a session over before its first EMG chunk (60 ns): it ends with
-    # nothing recorded, says so, and nothing of the old session is left beside it
+def test_the_shortest_session_holds_its_first_samples(tmp_path, capsys):
+    # over an old session, a session of 60 ns: its clock starts at its first sample, so it
+    # holds the first chunk, complete, and nothing of the old session is left beside it
     out = tmp_path / "s"
     record(out, minutes=1 / 60, source="synthetic", labels=flat_labels(60), progress=quiet,
            install_signals=False)
-    line = user_error(main, capsys, ["record", "--out", str(out), "--minutes", "1e-9",
-                                     "--source", "synthetic", "--camera", str(GIF), "--force"],
-                      "no EMG arrived from synthetic")
-    assert "ended early" in line
+    code = main(["record", "--out", str(out), "--minutes", "1e-9", "--source", "synthetic",
+                 "--camera", str(GIF), "--force"])
+    lines = capsys.readouterr().out.splitlines()
+    assert code == 0
+    assert lines[-1].startswith("complete: 0.0 min of EMG")
     doc = json.loads((out / "session.json").read_text())
-    assert doc["status"] == "fault" and doc["emg"]["samples"] == 0
-    assert not (out / "recording.fif").exists()
+    assert doc["status"] == "complete" and 1 <= doc["emg"]["samples"] < 500
+    assert read_recording(out / "recording.fif").n_times == doc["emg"]["samples"]
 
 
 # --------------------------------------------------------------------------- recover errors
@@ -452,7 +463,9 @@ def test_a_slow_disk_holds_up_neither_the_emg_nor_the_session(tmp_path, monkeypa
     rec = read_recording(out / "recording.fif")
     assert rec.n_times / rec.fs == pytest.approx(3.0, abs=0.3)
     gaps = np.diff(np.load(out / "emg_clock.npz")["arrival_t"])
-    assert gaps.max() < 1.0  # the loop never waited for a 2.2 s write
+    # the loop never waited for a 2.2 s write (the first gap is the session's start: meta.json
+    # is written after the pre-flight read the first samples, before the loop)
+    assert gaps[1:].max() < 1.0
     assert "the disk is slow" in caplog.text
     # what reached the disk late is whole: the stream holds the session
     assert on_disk(out / "partial")[0] == rec.n_times
