@@ -29,6 +29,7 @@ cv2 is imported when a camera is opened; without it :class:`~edge.errors.UserErr
 extra to install.
 """
 
+import contextlib
 import logging
 import math
 import threading
@@ -156,11 +157,12 @@ class Camera:
             if not path.is_file():
                 what = "is a directory" if path.is_dir() else "does not exist"
                 raise CameraError(f"video {path} {what}; give the path of a video file")
-        factory = self._capture_factory
+        factory, quiet = self._capture_factory, contextlib.nullcontext()
         if factory is None:
             cv2 = import_cv2()
-            factory = cv2.VideoCapture
-        cap = factory(str(self.source) if self.is_file else self.device)
+            factory, quiet = cv2.VideoCapture, _QuietOpenCV(cv2)
+        with quiet:  # a camera that is not there: our one line, not OpenCV's backends' lines
+            cap = factory(str(self.source) if self.is_file else self.device)
         if not cap.isOpened():
             cap.release()
             if self.is_file:
@@ -326,6 +328,24 @@ class Camera:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class _QuietOpenCV:
+    """OpenCV's own log silenced while a capture is opened (each backend it tries prints its
+    failure to stderr); restored after."""
+
+    def __init__(self, cv2):
+        self._log = getattr(getattr(cv2, "utils", None), "logging", None)
+        self._old = None
+
+    def __enter__(self):
+        if self._log is not None:
+            self._old = self._log.getLogLevel()
+            self._log.setLogLevel(self._log.LOG_LEVEL_SILENT)
+
+    def __exit__(self, *exc):
+        if self._log is not None and self._old is not None:
+            self._log.setLogLevel(self._old)
 
 
 # OpenCV's property ids, stable across releases; named here so a fake capture needs no cv2
