@@ -93,8 +93,9 @@ class CameraLabels:
 
 class PacedAngles:
     """Angle labels from elsewhere (another labeller, a recording's angles), paced in real
-    time: frame ``i`` is delivered at ``session start + t[i]``; NaN angles are frames
-    without a hand.  For tests and for labels that do not come from this camera."""
+    time: frame ``i`` is delivered at ``start + t[i]`` (a session passes its first EMG
+    sample's time); NaN angles are frames without a hand.  For tests and for labels that do
+    not come from this camera."""
 
     kind = "labels"
 

@@ -225,3 +225,12 @@ def test_two_minutes_are_enough_to_synchronise():
     assert planned_samples(2, 500.0) == 60000
     assert sync_too_short(planned_samples(2, 500.0), 500.0) is None
     assert "needs 120 s" in sync_too_short(planned_samples(2, 500.0) - 1, 500.0)
+
+
+def test_the_armbands_hint_says_no_retrying_where_the_program_ends():
+    from edge.sources.mindrove import MindroveSource
+
+    src = MindroveSource()  # made, not started: no network is touched
+    assert src.no_data_hint.endswith("; retrying")  # the daemon's words: it retries
+    hint = preflight.exit_hint(src)
+    assert "switched on" in hint and "retrying" not in hint
