@@ -273,10 +273,12 @@ def build_parser():
                      "deploy", description="The whole loop in one directory: record a session "
                      "(as 'record'), synchronise it, train TRR on its first part, freeze and "
                      "check the bundle as the device does, print the error on the held-out last "
-                     "part (degrees) and the command that runs the new bundle; with --deploy, "
-                     "put the bundle in the device's bundle directory with an atomic switch of "
-                     "its 'current' link. Every output is checked before the recording starts. "
-                     "See docs/record.md.")
+                     "part (degrees), and checks it (held-out NMSE, sync, labelled minutes: the "
+                     "verdict in OUT/verdict.json); with --deploy, and only when every check "
+                     "passes, put the bundle in the device's bundle directory with an atomic "
+                     "switch of its 'current' link (refused: exit 1, each failed check and what "
+                     "to do printed, the bundle kept). Every output is checked before the "
+                     "recording starts. See docs/record.md.")
     se.add_argument("--out", required=True, help="session directory to write (recording, "
                     "run/, bundle/)")
     _add_record_args(se)
@@ -288,7 +290,22 @@ def build_parser():
     se.add_argument("--epochs", type=positive_int, default=200, help="maximum epochs")
     se.add_argument("--seed", type=int, default=0, help="random seed")
     se.add_argument("--deploy", help="the device's bundle directory (e.g. /var/lib/trr-edge): "
-                    "deploy the new bundle there")
+                    "deploy the new bundle there when every check passes (held-out error, "
+                    "sync, labelled minutes); refused: exit 1, the bundle kept")
+    se.add_argument("--deploy-anyway", action="store_true",
+                    help="with --deploy: deploy also when checks failed, with a warning that "
+                    "names them")
+    se.add_argument("--label-delay-ms", type=float, metavar="MS",
+                    help="the labels' known delay behind the EMG in ms (e.g. from 'trr-export "
+                    "sync' on a longer session with this camera and armband), applied instead "
+                    "of the estimate; the sync check then passes (default: the estimate, "
+                    "applied only when confident)")
+    se.add_argument("--max-nmse", type=positive_float, default=0.8,
+                    help="held-out NMSE a model must reach to be deployed (1.0 is the mean "
+                    "pose)")
+    se.add_argument("--min-labelled-minutes", type=nonnegative_float, default=2.0,
+                    help="minutes of training data with a hand in view (outside BAD_* spans) "
+                    "a model must be trained on to be deployed")
     add_force(se, "an existing session, run or bundle in --out")
     se.set_defaults(func=cmd_session)
 

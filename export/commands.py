@@ -300,6 +300,9 @@ def cmd_session(args):
     outcome = run_session(args.out, minutes=args.minutes, holdout=args.holdout,
                           epochs=args.epochs, bands=args.bands, seed=args.seed,
                           deploy=args.deploy, force=args.force, progress=print,
+                          deploy_anyway=args.deploy_anyway, label_delay_ms=args.label_delay_ms,
+                          max_nmse=args.max_nmse,
+                          min_labelled_minutes=args.min_labelled_minutes,
                           source=args.source, camera=args.camera, hand=args.hand,
                           preview=args.preview)
     if outcome.exit_code == 130:

@@ -37,9 +37,16 @@ def session(tmp_path_factory):
     idx = np.arange(0, rec.n_times, 10)  # 50 fps of labels
     labels = PacedAngles(idx / FS, rec.angles[:, idx].T)
     lines = []
-    outcome = run_session(tmp / "s", minutes=0.6, holdout=0.25, epochs=3, deploy=tmp / "device",
-                          progress=lines.append, source=f"replay:{fif}", labels=labels,
-                          install_signals=False)
+    # What lets this short session pass the deployment checks, each given openly: the labels
+    # are the EMG recording's own angles, paced by the same clock, so their delay is known
+    # (0 ms; 36 s are too short to estimate it); 36 s hold 0.45 min of training data, under
+    # the 2 minutes a person's session needs; 100 epochs (early stopping ends them sooner)
+    # beat the mean pose by the margin on so little data (3 epochs left a held-out NMSE of
+    # 1.28, refused).
+    outcome = run_session(tmp / "s", minutes=0.6, holdout=0.25, epochs=100,
+                          deploy=tmp / "device", progress=lines.append, source=f"replay:{fif}",
+                          labels=labels, install_signals=False, label_delay_ms=0.0,
+                          min_labelled_minutes=0.3)
     return outcome, lines, tmp
 
 
@@ -48,9 +55,15 @@ def test_session_end_to_end_reports_the_heldout_error_and_deploys(session):
     out = tmp / "s"
     assert outcome.exit_code == 0
     text = "\n".join(lines)
-    for step in ("[1/5] recording", "[2/5] training", "[3/5] freezing", "[4/5] checking",
-                 "[5/5] held-out error"):
+    for step in ("[1/6] recording", "[2/6] training", "[3/6] freezing", "[4/6] checking",
+                 "[5/6] held-out error", "[6/6] deployment checks"):
         assert step in text
+    # every deployment check passed, and the verdict file says so
+    verdict = json.loads((out / "verdict.json").read_text())
+    assert verdict["passed"] and verdict["failed"] == [] and verdict["exit_code"] == 0
+    assert verdict["deployed"] == str(outcome.deployed.bundle_dir)
+    assert outcome.heldout.mean_nmse <= verdict["limits"]["max_nmse"] == 0.8
+    assert "all 4 checks passed:" in text and "label delay given: +0 ms" in text
     # the bundle passes the device's own check
     assert edge_main(["check", "--bundle", str(out / "bundle")]) == 0
     # the held-out error is the bundle's error on the last quarter, computed independently
