@@ -19,7 +19,7 @@ from export.labels.labelling import PacedAngles
 from export.labels.stores import BAD_NO_HAND
 from export.labels.sync import BAD_SYNC
 from export.predict import Score
-from export.recordings import write_recording
+from export.recordings import read_recording, write_recording
 from export.session import (
     EXIT_REFUSED,
     MAX_NMSE,
@@ -175,9 +175,10 @@ def paced(angles):
 def refused(tmp_path_factory):
     """A session whose labels are another recording's angles: unrelated to the EMG.
 
-    Given what the session that deploys (test_session.py) is given: the delay (0 ms), a
-    minimum of labelled minutes a short session reaches, 100 epochs; only the labels differ,
-    so the held-out error alone refuses it."""
+    Given what the session that deploys (test_session.py) is given: a known delay (here
+    100 ms: unrelated labels have no true one, and this one moves the labels in
+    recording.fif), a minimum of labelled minutes a short session reaches, 100 epochs; only
+    the labels differ, so the held-out error alone refuses it."""
     tmp = tmp_path_factory.mktemp("refused")
     rec = make_recording(seed=2, minutes=0.5)
     write_recording(rec, tmp / "armband.fif")
@@ -186,7 +187,7 @@ def refused(tmp_path_factory):
     outcome = run_session(tmp / "s", minutes=0.4, holdout=0.35, epochs=100,
                           deploy=tmp / "device", progress=lines.append,
                           source=f"replay:{tmp / 'armband.fif'}", labels=paced(other.angles),
-                          install_signals=False, label_delay_ms=0.0, min_labelled_minutes=0.2)
+                          install_signals=False, label_delay_ms=100.0, min_labelled_minutes=0.2)
     return outcome, lines, tmp
 
 
@@ -211,6 +212,24 @@ def test_a_session_with_unrelated_labels_is_not_deployed(refused):
     assert doc["failed"] == ["held-out error"]
     assert doc["exit_code"] == 1 and doc["deployed"] is None
     assert doc["deploy"] == str(tmp / "device")
+
+
+def test_a_given_delay_moves_the_sessions_labels(refused):
+    outcome, lines, tmp = refused
+    out = tmp / "s"
+    assert "label delay given: +100 ms (50 samples) applied instead of the estimate" in \
+        "\n".join(lines)
+    assert json.loads((out / "session.json").read_text())["label_delay"]["shift"] == 50
+    rec = read_recording(out / "recording.fif")
+    held = [(o, d) for o, d, desc in rec.annotations if desc == BAD_SYNC]
+    assert held == [pytest.approx((rec.n_times / FS - 0.1, 0.1), abs=1e-5)]
+    # recording.fif's label at sample g is the camera's at g + 50 (landmarks.npz keeps the
+    # labels as the camera gave them, at their FIF sample positions)
+    lm = np.load(out / "landmarks.npz")
+    g = np.arange(1000, rec.n_times - 1000)
+    for j in (0, 7):
+        np.testing.assert_allclose(rec.angles[j, g], np.interp(g + 50, lm["sample"],
+                                                                lm["angles"][:, j]), atol=1e-3)
 
 
 def test_deploy_anyway_deploys_a_refused_model_with_a_warning(tmp_path):
