@@ -51,7 +51,16 @@ from export.labels.stores import BAD_NO_HAND
 from export.labels.sync import BAD_SYNC, apply_offset, held_span
 from export.predict import predict_angles, score_prediction
 from export.recordings import read_recording, write_recording
-from export.train import TrainConfig, check_run_dir, save_run, train_model
+from export.train import (
+    TrainConfig,
+    TrainingInterrupted,
+    TrainingTerminated,
+    check_run_dir,
+    save_run,
+    sigterm_as_interrupt,
+    train_model,
+)
+from export.train.data import MIN_LABELLED_MINUTES, labelled_data
 
 log = logging.getLogger(__name__)
 
@@ -66,13 +75,6 @@ EXIT_REFUSED = 1  # deployment asked for and refused: not done; everything made 
 # the angles' variance on EMG it never saw: clearly more than the mean pose, with room for the
 # noise of a short held-out part, and not so strict that a usable real-EMG model is refused.
 MAX_NMSE = 0.8
-# Minutes of training data with a valid label (outside BAD_* spans: a hand in view, no lost
-# samples).  On a synthetic session (60 epochs, scored on the same held-out minute) the
-# held-out NMSE fell from 0.46 with 0.5 min of training to 0.34 with 1 min and 0.22 with 2 min.
-# Synthetic EMG is learnt from little; a person's needs more, so this is a floor, not an
-# optimum: 1200 sequences at the 100 ms hop (under five batches of 256), several passes of
-# each finger through its range, and the length synchronisation needs to estimate the delay.
-MIN_LABELLED_MINUTES = 2.0
 # Labelled predictions the held-out NMSE is computed from: 50 are 5 s at the 100 ms hop;
 # fewer are one or two finger movements, not an estimate of the error.
 MIN_HELDOUT_PREDICTIONS = 50
@@ -412,12 +414,36 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     heldout_min = (rec.n_times - cut) / rec.fs / 60.0
     progress(f"[2/6] training on the first {cut / rec.fs / 60:.1f} min ({labelled_min:.1f} min "
              f"labelled); the last {heldout_min:.1f} min are held out")
+    progress(labelled_data("recording.fif (training part)", bad[:cut], rec.fs).line())
     cfg = TrainConfig(epochs=epochs, seed=seed)
-    trained = train_model(BANDS[bands], [(rec.emg[:, :cut], rec.angles[:, :cut], bad[:cut])],
-                          cfg, progress=progress, fs=rec.fs, joint_names=rec.joint_names)
-    save_run(trained, out / "run", [out.name], cfg,
-             extra={"session": str(out), "heldout_from_sample": cut,
-                    "label_delay_ms": label_delay_ms}, overwrite=force)
+    extra = {"session": str(out), "heldout_from_sample": cut, "label_delay_ms": label_delay_ms,
+             "labelled_minutes": round(labelled_min, 4)}
+
+    def checkpoint(trained, _loop_state):
+        # every improving epoch: a SIGKILL or a power cut keeps the best weights so far
+        save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
+
+    try:
+        with sigterm_as_interrupt():  # SIGTERM in the break ends training as Ctrl-C does
+            trained = train_model(BANDS[bands],
+                                  [(rec.emg[:, :cut], rec.angles[:, :cut], bad[:cut])], cfg,
+                                  progress=progress, fs=rec.fs, joint_names=rec.joint_names,
+                                  on_checkpoint=checkpoint)
+    except TrainingTerminated:
+        progress(f"training stopped by SIGTERM before its first epoch finished: no run kept; "
+                 f"train the recording later with: trr-export train --data {out} "
+                 f"--out {out / 'run'}")
+        return SessionOutcome(143, out)
+    except TrainingInterrupted as exc:
+        save_run(exc.trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
+        h = exc.history
+        stopped = "SIGTERM" if exc.signal == "SIGTERM" else "Ctrl-C"
+        progress(f"training stopped by {stopped}: the best weights so far (epoch "
+                 f"{h['best_epoch']} of {h['epochs_run']} finished) are in {out / 'run'}, "
+                 f"marked interrupted; freeze them with: trr-export bundle --run {out / 'run'} "
+                 f"--out {out / 'bundle'}")
+        return SessionOutcome(143 if exc.signal == "SIGTERM" else 130, out)
+    save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
 
     progress("[3/6] freezing the bundle")
     write_bundle(out / "run", out / "bundle", progress=progress, overwrite=force)
