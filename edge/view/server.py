@@ -20,8 +20,9 @@ Contract
   threads when a snapshot is built, at most ``image_hz`` (:data:`IMAGE_HZ`) times a second,
   and the last :data:`IMAGE_KEEP` images are kept. The snapshot then carries ``frame``:
   ``{"tag", **meta}`` of the newest kept image, and ``/frame.jpg?f=TAG`` serves that very
-  image while it is kept (the newest otherwise; 404 before the first), so what a page draws
-  over it (e.g. ``meta["points"]``) belongs to the image it shows.
+  image while it is kept (404 once it is no longer kept, and before the first image; without
+  ``f=`` the newest), so what a page draws over it (e.g. ``meta["points"]``) belongs to the
+  image it shows: a page that asks too late gets no image, never another one.
 - Read-only: GET and HEAD only (405 otherwise, with ``Allow``); no endpoint changes anything.
 - Bounds: request line :data:`MAX_LINE` bytes (414), headers :data:`MAX_HEADER_BYTES` bytes /
   :data:`MAX_HEADERS` lines (431), the whole request head within ``request_timeout_s``
@@ -497,17 +498,16 @@ class ViewServer:
         return {"tag": tag, **meta}
 
     def frame(self, query):
-        """The JPEG named by ``f=TAG`` in ``query`` while it is kept, else the newest; or
-        None before the first image."""
+        """The JPEG named by ``f=TAG`` in ``query`` while it is kept (None once it is not: its
+        points belong to no other image), the newest without ``f=``; None before the first."""
         images = list(self.images)  # appended under the snapshot's lock: read a copy
         if not images:
             return None
         want = next((v for k, _, v in (p.partition("=") for p in query.split("&"))
                      if k == "f"), None)
-        for tag, jpeg, _ in images:
-            if str(tag) == want:
-                return jpeg
-        return images[-1][1]
+        if want is None:
+            return images[-1][1]
+        return next((jpeg for tag, jpeg, _ in images if str(tag) == want), None)
 
     def _sample_history(self):
         period, failed = 1.0 / self.rate_hz, False

@@ -188,7 +188,11 @@ def test_the_frame_is_the_one_the_snapshot_names(server):
     assert k["tag"] == tag + 2 and fetch(v.url + f"frame.jpg?f={tag}")[2] == body
     time.sleep(0.3)
     newest = json.loads(fetch(v.url + "state.json")[2])["frame"]["tag"]
-    assert newest == tag + 3 and fetch(v.url + f"frame.jpg?f={tag}")[2] == b"jpeg %d" % newest
+    assert newest == tag + 3
+    # no longer kept: no image at all, never another one under the named image's points
+    with pytest.raises(urllib.error.HTTPError) as e:
+        fetch(v.url + f"frame.jpg?f={tag}")
+    assert e.value.code == 404
     assert fetch(v.url + "frame.jpg")[2] == b"jpeg %d" % newest  # no tag: the newest
     # a few images a second at most, however often snapshots are built
     assert k["tag"] <= 5 * 1.5
