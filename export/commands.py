@@ -96,8 +96,13 @@ def _resume_settings(args):
     for key, value in given.items():
         if value != args.train_defaults.get(key) and value != recorded[key]:
             flag = "--" + key.replace("_", "-")
-            was = ((f"with {flag}" if recorded[key] else f"without {flag}")
-                   if isinstance(value, bool) else f"with {flag} {recorded[key]}, not {value}")
+            if key == "model" and args.model is None:  # the kind came from --bands
+                was = f"as a {recorded[key]} run, not {value} (--bands {args.bands})"
+                flag = "--bands"
+            elif isinstance(value, bool):
+                was = f"with {flag}" if recorded[key] else f"without {flag}"
+            else:
+                was = f"with {flag} {recorded[key]}, not {value}"
             raise UserError(f"--resume {run_dir}: the run was trained {was}; leave out {flag} "
                             "(a resumed run keeps its settings)")
     subjects = _subjects(args.subjects)

@@ -170,6 +170,7 @@ def test_resume_refuses_a_finished_run(reference, capsys):
     (["--model", "mlp-cmts"], "--model"),
     (["--seed", "5"], "--seed"),
     (["--out", "elsewhere"], "leave out --out"),
+    (["--bands", "simplified"], "leave out --bands"),  # the flag given, not --model
 ])
 def test_resume_refuses_other_settings(terminated, tmp_path, capsys, extra, said):
     out = tmp_path / "run"
