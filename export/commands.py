@@ -36,15 +36,22 @@ RESUMED = ("epochs", "seed", "zscore", "recentre", "augment", "until_annotation"
 def cmd_train(args):
     # each command loads its own modules (torch, mne, mediapipe behind them): the
     # others and --help stay fast
-    from export.train import TrainingTerminated, sigterm_as_interrupt
+    from pathlib import Path
 
-    # SIGTERM (a stopped service, a scheduler's time limit) ends training as Ctrl-C does
-    with sigterm_as_interrupt():
+    from export.train import RUN_FILE, TrainingTerminated, sigterm_as_interrupt
+
+    # SIGTERM (a stopped service, a scheduler's time limit) ends training as Ctrl-C does; once
+    # the loop has ended it waits until the run is saved (export.train.loop, hold_sigterm)
+    with sigterm_as_interrupt() as sigterm:
         try:
-            return _train(args)
+            return _train(args, sigterm)
         except TrainingTerminated:
+            # raised only before an epoch finished: no checkpoint of this training exists
             if args.resume:
                 kept = f"{args.resume} is as it was; resume it again with --resume"
+            elif args.out is not None and (Path(args.out) / RUN_FILE).is_file():
+                kept = (f"{args.out} holds a checkpoint marked in progress; go on with: "
+                        f"{PROG} train --resume {args.out}")
             else:
                 kept = f"nothing was kept (no run written to {args.out})"
             print(f"{PROG}: terminated by SIGTERM before the first epoch finished: {kept}",
@@ -115,7 +122,7 @@ def _resume_settings(args):
     return run_dir, run, state
 
 
-def _train(args):
+def _train(args, sigterm):
     # each command loads its own modules (torch, mne, mediapipe behind them): the
     # others and --help stay fast
     import logging
@@ -226,6 +233,10 @@ def _train(args):
     h = trained.history
     print(f"best epoch {h['best_epoch']} (val loss {h['best_val_loss']:.4f}); run saved to "
           f"{out}")
+    if sigterm.held:
+        # training had finished: the run was saved whole, the work asked for is done (exit 0)
+        print(f"{PROG}: SIGTERM came after training had finished; the finished run was saved "
+              f"to {out} first, nothing was lost", file=sys.stderr)
     return 0
 
 

@@ -56,6 +56,7 @@ from export.train import (
     TrainingInterrupted,
     TrainingTerminated,
     check_run_dir,
+    clear_run,
     save_run,
     sigterm_as_interrupt,
     train_model,
@@ -378,7 +379,10 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     -------
     SessionOutcome
         ``exit_code`` 0, or :data:`EXIT_REFUSED` when ``deploy`` was refused by the checks,
-        or the recording's exit code when it ended early.
+        or the recording's exit code when it ended early, or 130 / 143 when Ctrl-C / SIGTERM
+        stopped the training step (after its first epoch the run so far is kept in
+        ``OUT/run``; a SIGTERM after training had finished waits until the finished run is
+        saved, then stops the session before the bundle).
     """
     if not 0 < holdout <= 0.5:
         raise UserError(f"--holdout {holdout:g} must be a share of the recording in (0, 0.5], "
@@ -423,27 +427,35 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
         # every improving epoch: a SIGKILL or a power cut keeps the best weights so far
         save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
 
-    try:
-        with sigterm_as_interrupt():  # SIGTERM in the break ends training as Ctrl-C does
+    clear_run(out / "run")  # --force: no file of an older run stays beside the new checkpoints
+    # SIGTERM in the break ends training as Ctrl-C does; once the loop has ended it waits until
+    # the run is saved (export.train.loop, hold_sigterm), then the session stops there
+    with sigterm_as_interrupt() as sigterm:
+        try:
             trained = train_model(BANDS[bands],
                                   [(rec.emg[:, :cut], rec.angles[:, :cut], bad[:cut])], cfg,
                                   progress=progress, fs=rec.fs, joint_names=rec.joint_names,
                                   on_checkpoint=checkpoint)
-    except TrainingTerminated:
-        progress(f"training stopped by SIGTERM before its first epoch finished: no run kept; "
-                 f"train the recording later with: trr-export train --data {out} "
-                 f"--out {out / 'run'}")
+        except TrainingTerminated:  # raised only before an epoch finished: nothing written
+            progress(f"training stopped by SIGTERM before its first epoch finished: no run "
+                     f"kept; train the recording later with: trr-export train --data {out} "
+                     f"--out {out / 'run'}")
+            return SessionOutcome(143, out)
+        except TrainingInterrupted as exc:
+            save_run(exc.trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
+            h = exc.history
+            stopped = "SIGTERM" if exc.signal == "SIGTERM" else "Ctrl-C"
+            progress(f"training stopped by {stopped}: the best weights so far (epoch "
+                     f"{h['best_epoch']} of {h['epochs_run']} finished) are in {out / 'run'}, "
+                     f"marked interrupted; freeze them with: trr-export bundle --run "
+                     f"{out / 'run'} --out {out / 'bundle'}")
+            return SessionOutcome(143 if exc.signal == "SIGTERM" else 130, out)
+        save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
+    if sigterm.held:
+        progress(f"SIGTERM came after training had finished: the finished run is saved in "
+                 f"{out / 'run'}; the session stops before the bundle: freeze it with: "
+                 f"trr-export bundle --run {out / 'run'} --out {out / 'bundle'}")
         return SessionOutcome(143, out)
-    except TrainingInterrupted as exc:
-        save_run(exc.trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
-        h = exc.history
-        stopped = "SIGTERM" if exc.signal == "SIGTERM" else "Ctrl-C"
-        progress(f"training stopped by {stopped}: the best weights so far (epoch "
-                 f"{h['best_epoch']} of {h['epochs_run']} finished) are in {out / 'run'}, "
-                 f"marked interrupted; freeze them with: trr-export bundle --run {out / 'run'} "
-                 f"--out {out / 'bundle'}")
-        return SessionOutcome(143 if exc.signal == "SIGTERM" else 130, out)
-    save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
 
     progress("[3/6] freezing the bundle")
     write_bundle(out / "run", out / "bundle", progress=progress, overwrite=force)

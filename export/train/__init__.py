@@ -62,8 +62,9 @@ The parts (each imports its siblings directly; this package re-exports their nam
 
 Checkpoints and resuming (``trr-export train``): every epoch that improves the validation loss
 writes the run (``training.status`` ``"in progress"``) and the loop's resume state
-(``resume.pt``), atomically; Ctrl-C and SIGTERM (:func:`sigterm_as_interrupt`) keep the best
-weights, marked ``"interrupted"``; ``train_model(..., resume=state)`` goes on after the state's
+(``resume.pt``), atomically; Ctrl-C and SIGTERM (:func:`sigterm_as_interrupt`) keep the
+best weights, marked ``"interrupted"``, and a SIGTERM after the loop has ended waits until the
+run is saved; ``train_model(..., resume=state)`` goes on after the state's
 epoch exactly as if training had never stopped (:mod:`export.train.loop`).
 """
 
@@ -77,11 +78,13 @@ from export.train.config import (
 )
 from export.train.data import MIN_LABELLED_MINUTES
 from export.train.loop import (
+    SigtermGuard,
     TrainingInterrupted,
     TrainingTerminated,
     check_resume_state,
     contiguous_validation,
     fit_network,
+    hold_sigterm,
     seed_everything,
     sigterm_as_interrupt,
 )
@@ -123,11 +126,11 @@ __all__ = [
     "ARCH_DEFAULTS", "AUGMENTS", "CHECKPOINT", "COVARIANCE_KINDS", "FEATURE_NAMES",
     "LIMIT_MARGIN_DEG", "MIN_LABELLED_MINUTES", "MIN_SEQUENCES", "MODEL_KINDS",
     "PREDICT_BATCH", "RESUME", "ROTATION_SHIFTS", "RUN_FILE", "RUN_FILES", "STATUSES",
-    "VALIDATION", "FeatureMaker", "Sequences", "TrainConfig", "Trained", "TrainingInterrupted",
-    "TrainingTerminated", "augment_refusal", "build_net", "check_resume_state",
-    "check_run_dir", "clear_run", "contiguous_validation", "fit_network",
-    "labelled_sequences", "load_resume", "load_run", "raw_input_dict", "recording_shape",
-    "rotated_training_sequences", "save_resume", "save_run", "seed_everything",
-    "sigterm_as_interrupt", "split_part", "train_model", "training_settings",
+    "VALIDATION", "FeatureMaker", "Sequences", "SigtermGuard", "TrainConfig",
+    "Trained", "TrainingInterrupted", "TrainingTerminated", "augment_refusal", "build_net",
+    "check_resume_state", "check_run_dir", "clear_run", "contiguous_validation", "fit_network",
+    "hold_sigterm", "labelled_sequences", "load_resume", "load_run", "raw_input_dict",
+    "recording_shape", "rotated_training_sequences", "save_resume", "save_run",
+    "seed_everything", "sigterm_as_interrupt", "split_part", "train_model", "training_settings",
     "valid_targets",
 ]

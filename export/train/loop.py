@@ -6,7 +6,10 @@ a validation plateau, early stopping that restores the best weights (the setting
 by :func:`seed_everything`, the batch order by a generator seeded from the configuration.
 Ctrl-C after the first finished epoch keeps the best weights (:class:`TrainingInterrupted`);
 so does SIGTERM inside :func:`sigterm_as_interrupt` (the exception says which signal); a NaN
-or infinite train loss is a :class:`~edge.errors.UserError`.
+or infinite train loss is a :class:`~edge.errors.UserError`.  Once the loop has ended
+(finished, or stopped with a state to keep) a SIGTERM is held, not raised
+(:func:`hold_sigterm`): the caller saves the run whole, then sees it in the block's
+:class:`SigtermGuard`, so a :class:`TrainingTerminated` always means that no epoch finished.
 
 Contract
 --------
@@ -89,27 +92,60 @@ class TrainingTerminated(KeyboardInterrupt):
     code (143)."""
 
 
+class SigtermGuard:
+    """What :func:`sigterm_as_interrupt` yields: whether a SIGTERM came, and whether it was
+    held back because training had ended (:func:`hold_sigterm`)."""
+
+    def __init__(self):
+        self.received = False  # a SIGTERM came inside the block
+        self.held = False  # it came after hold(): not raised; the caller ends once it has saved
+        self._holding = False
+
+    def hold(self):
+        """From now on a SIGTERM is recorded in :attr:`held`, not raised."""
+        self._holding = True
+
+    def _handle(self, signum, frame):
+        if self.received:
+            return  # a second SIGTERM: the first one's saving must not be cut short
+        self.received = True
+        if self._holding:
+            self.held = True
+            return
+        raise TrainingTerminated("stopped by SIGTERM")
+
+
+_GUARDS = []  # the open sigterm_as_interrupt blocks of the main thread, the innermost last
+
+
 @contextmanager
 def sigterm_as_interrupt():
     """Within the block, the first SIGTERM raises :class:`TrainingTerminated` in the main
-    thread (later ones are ignored, so that saving the run is not cut short); the previous
-    handler is restored on exit.  Outside the main thread the block runs unchanged."""
+    thread until :func:`hold_sigterm` (training's loop has ended: what is left is saving it);
+    after that it is only recorded.  Later SIGTERMs are ignored, so that saving the run is
+    not cut short.  Yields a :class:`SigtermGuard` (its ``held`` says that a SIGTERM waits
+    for the caller: stop once the run is saved); the previous handler is restored on exit.
+    Outside the main thread the block runs unchanged."""
+    guard = SigtermGuard()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield guard
         return
-    fired = []
-
-    def handle(signum, frame):
-        if fired:
-            return
-        fired.append(signum)
-        raise TrainingTerminated("stopped by SIGTERM")
-
-    old = signal.signal(signal.SIGTERM, handle)
+    old = signal.signal(signal.SIGTERM, guard._handle)
+    _GUARDS.append(guard)
     try:
-        yield
+        yield guard
     finally:
+        _GUARDS.remove(guard)
         signal.signal(signal.SIGTERM, old)
+
+
+def hold_sigterm():
+    """Training's loop has ended (finished, or stopped with a state to save): a SIGTERM in the
+    innermost :func:`sigterm_as_interrupt` block is from now on recorded, not raised, so that
+    it cannot cut the saving of the run short or be taken for one before the first epoch.
+    Does nothing outside such a block or outside the main thread."""
+    if _GUARDS and threading.current_thread() is threading.main_thread():
+        _GUARDS[-1].hold()
 
 
 def check_resume_state(net, state):
@@ -246,9 +282,11 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None, on_imp
                              "status": "in progress"}, state)
             if stale >= cfg.patience and progress:
                 progress(f"early stop: no improvement for {cfg.patience} epochs")
+        hold_sigterm()  # the loop has ended: a SIGTERM from here on must not cut the save
     except KeyboardInterrupt as exc:
         if state is None:
             raise  # not one finished epoch: nothing worth keeping
+        hold_sigterm()  # the state below is saved by the caller: a SIGTERM must not cut it
         # the last finished epoch's state, whatever of the next one had been done
         best, best_epoch, history = state["best"], state["best_epoch"], {
             k: list(v) for k, v in state["history"].items()}

@@ -6,6 +6,9 @@ same clock (as in the record tests). About 40 s of wall time for the recording.
 """
 
 import json
+import os
+import signal
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -131,3 +134,65 @@ def test_session_flag_errors(tmp_path, capsys, args, words):
     err = capsys.readouterr().err
     assert code != 0 and words in err and "Traceback" not in err
     assert not (tmp_path / "s").exists()
+
+
+# --- SIGTERM during the session's training step
+
+
+def _recorded(monkeypatch, minutes=0.4):
+    """The recording step as a finished one (a synthetic recording in OUT): these tests are of
+    the training step, which reads OUT/recording.fif like any session's."""
+    import export.session
+
+    def record(out, **_):
+        write_recording(make_recording(seed=3, minutes=minutes), out / "recording.fif")
+        return SimpleNamespace(exit_code=0, status="finished", message="", summary={})
+
+    monkeypatch.setattr(export.session, "record", record)
+
+
+def test_a_sigterm_after_the_session_trained_keeps_the_finished_run_and_stops(tmp_path,
+                                                                               monkeypatch):
+    """The SIGTERM comes once training's loop has returned: the run is saved whole (not
+    "before its first epoch finished: no run kept"), and the session stops before the bundle."""
+    import export.train.model
+
+    _recorded(monkeypatch)
+    real = export.train.model.fit_network
+
+    def fit(*a, **k):
+        history = real(*a, **k)
+        os.kill(os.getpid(), signal.SIGTERM)  # handled here, as the loop has returned
+        return history
+
+    monkeypatch.setattr(export.train.model, "fit_network", fit)
+    before = signal.getsignal(signal.SIGTERM)
+    lines = []
+    outcome = run_session(tmp_path / "s", minutes=0.4, epochs=2, progress=lines.append)
+    text = "\n".join(lines)
+    assert outcome.exit_code == 143
+    assert "no run kept" not in text and "before its first epoch" not in text, text
+    assert "SIGTERM came after training had finished" in text
+    assert "trr-export bundle --run" in text
+    run = json.loads((tmp_path / "s" / "run" / "run.json").read_text())
+    assert run["training"]["status"] == "finished" and run["training"]["epochs_run"] == 2
+    assert not (tmp_path / "s" / "bundle").exists()
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_sigterm_in_the_sessions_first_epoch_keeps_no_run(tmp_path, monkeypatch):
+    import torch
+
+    _recorded(monkeypatch)
+    real = torch.optim.lr_scheduler.ReduceLROnPlateau.step
+
+    def step(self, *a, **k):  # the end of the first epoch, before it counts as finished
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.lr_scheduler.ReduceLROnPlateau, "step", step)
+    lines = []
+    outcome = run_session(tmp_path / "s", minutes=0.4, epochs=2, progress=lines.append)
+    assert outcome.exit_code == 143
+    assert "before its first epoch finished: no run kept" in "\n".join(lines)
+    assert not (tmp_path / "s" / "run" / "run.json").exists()

@@ -7,6 +7,7 @@ checkout), sent once its run directory holds a checkpoint (polled, no fixed slee
 uninterrupted run of the same command is the reference the resumed runs must equal.
 """
 
+import io
 import json
 import os
 import shutil
@@ -296,4 +297,55 @@ def test_sigterm_in_process_is_restored_and_before_the_first_epoch_keeps_nothing
     assert "Traceback" not in err
     assert "before the first epoch finished: nothing was kept" in err
     assert not (out / "run.json").exists()
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+# --- a SIGTERM once training has ended
+
+
+def _sigterm_after_the_loop(monkeypatch):
+    """SIGTERM as soon as the training loop has returned (before the run's last save)."""
+    import export.train.model
+
+    real = export.train.model.fit_network
+
+    def fit(*a, **k):
+        history = real(*a, **k)
+        os.kill(os.getpid(), signal.SIGTERM)  # handled here, before fit returns
+        return history
+
+    monkeypatch.setattr(export.train.model, "fit_network", fit)
+
+
+def _sigterm_while_writing_the_finished_run(monkeypatch):
+    """SIGTERM in the middle of the last save, just before the finished run.json is written."""
+    import export.train.runs
+
+    real = export.train.runs.write_durable
+
+    def write_durable(path, write):
+        buf = io.BytesIO()
+        write(buf)
+        if Path(path).name == "run.json" and b'"status": "finished"' in buf.getvalue():
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(path, write)
+
+    monkeypatch.setattr(export.train.runs, "write_durable", write_durable)
+
+
+@pytest.mark.parametrize("when", [_sigterm_after_the_loop, _sigterm_while_writing_the_finished_run])
+def test_a_sigterm_after_training_finished_waits_for_the_save_and_says_what_was_kept(
+        tmp_path, capsys, monkeypatch, data, when):
+    """Training has finished: the SIGTERM must neither cut the run's last save short nor be
+    reported as one before the first epoch (the run is whole: exit 0, a true line)."""
+    when(monkeypatch)
+    before = signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "run"
+    assert export_main(["train", "--data", str(data), "--out", str(out), "--epochs", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "nothing was kept" not in err, err
+    assert "SIGTERM came after training had finished" in err and str(out) in err, err
+    run, _, _ = load_run(out)
+    assert run["training"]["status"] == "finished" and run["training"]["epochs_run"] == 2
+    assert not (out / RESUME).exists()
     assert signal.getsignal(signal.SIGTERM) is before
