@@ -131,12 +131,11 @@ def _train(args, sigterm):
     from export.recordings import list_recordings, read_recording
     from export.synth import split_donned
     from export.train import (
+        RunWriter,
         TrainConfig,
         TrainingInterrupted,
         check_run_dir,
         clear_run,
-        save_resume,
-        save_run,
         train_model,
     )
     from export.train.data import (  # with the others above
@@ -203,24 +202,17 @@ def _train(args, sigterm):
              "labelled_minutes": round(total_minutes(used), 4),
              "data": {"dir": str(data_dir.resolve()), "recordings": [
                  {**p, **u.to_dict()} for p, u in zip(prints, used, strict=True)]}}
-    written = [bool(args.resume)]  # a resumed run has its validation block already
-
-    def checkpoint(trained, loop_state):
-        # resume.pt first: it stands on its own, run.json (written last) points at the weights
-        save_resume(out, {**loop_state, "kind": trained.kind})
-        save_run(trained, out, stems, cfg, extra=extra, overwrite=True,
-                 validation=not written[0])
-        written[0] = True
-
+    # a checkpoint that cannot be written is a warning and training goes on in memory; the
+    # last save that cannot be written is a UserError (export.train.runs, RunWriter)
+    writer = RunWriter(out, stems, cfg, extra=extra, progress=print,
+                       resumable=state["epoch"] if state is not None else None)
     try:
         trained = train_model(bands, parts, cfg, zscore=args.zscore, progress=print,
                               recentre=args.recentre == "on", augment=args.augment,
-                              fs=rates.pop(), joint_names=names, on_checkpoint=checkpoint,
+                              fs=rates.pop(), joint_names=names, on_checkpoint=writer.checkpoint,
                               resume=state)
     except TrainingInterrupted as exc:
-        save_resume(out, {**exc.state, "kind": exc.trained.kind})
-        save_run(exc.trained, out, stems, cfg, extra=extra, overwrite=True,
-                 validation=not written[0])
+        writer.save(exc.trained, exc.state)
         h = exc.history
         kept = (f"the best weights so far (epoch {h['best_epoch']} of {h['epochs_run']} "
                 f"finished, val loss {h['best_val_loss']:.4f}) saved to {out}, marked "
@@ -229,7 +221,7 @@ def _train(args, sigterm):
             print(f"{PROG}: terminated by SIGTERM: {kept}", file=sys.stderr)
             return 143
         raise KeyboardInterrupt(kept) from None
-    save_run(trained, out, stems, cfg, extra=extra, overwrite=True, validation=not written[0])
+    writer.save(trained)
     h = trained.history
     print(f"best epoch {h['best_epoch']} (val loss {h['best_val_loss']:.4f}); run saved to "
           f"{out}")

@@ -62,7 +62,9 @@ The parts (each imports its siblings directly; this package re-exports their nam
 
 Checkpoints and resuming (``trr-export train``): every epoch that improves the validation loss
 writes the run (``training.status`` ``"in progress"``) and the loop's resume state
-(``resume.pt``), atomically; Ctrl-C and SIGTERM (:func:`sigterm_as_interrupt`) keep the
+(``resume.pt``), atomically (:class:`RunWriter`: a checkpoint that cannot be written is a
+warning, training goes on in memory; the last save that cannot be written is a
+:class:`~edge.errors.UserError`); Ctrl-C and SIGTERM (:func:`sigterm_as_interrupt`) keep the
 best weights, marked ``"interrupted"``, and a SIGTERM after the loop has ended waits until the
 run is saved; ``train_model(..., resume=state)`` goes on after the state's
 epoch exactly as if training had never stopped (:mod:`export.train.loop`).
@@ -104,11 +106,13 @@ from export.train.runs import (
     RUN_FILES,
     STATUSES,
     VALIDATION,
+    RunWriter,
     check_run_dir,
     clear_run,
     load_resume,
     load_run,
     raw_input_dict,
+    run_bytes,
     save_resume,
     save_run,
 )
@@ -126,11 +130,11 @@ __all__ = [
     "ARCH_DEFAULTS", "AUGMENTS", "CHECKPOINT", "COVARIANCE_KINDS", "FEATURE_NAMES",
     "LIMIT_MARGIN_DEG", "MIN_LABELLED_MINUTES", "MIN_SEQUENCES", "MODEL_KINDS",
     "PREDICT_BATCH", "RESUME", "ROTATION_SHIFTS", "RUN_FILE", "RUN_FILES", "STATUSES",
-    "VALIDATION", "FeatureMaker", "Sequences", "SigtermGuard", "TrainConfig",
+    "VALIDATION", "FeatureMaker", "RunWriter", "Sequences", "SigtermGuard", "TrainConfig",
     "Trained", "TrainingInterrupted", "TrainingTerminated", "augment_refusal", "build_net",
     "check_resume_state", "check_run_dir", "clear_run", "contiguous_validation", "fit_network",
     "hold_sigterm", "labelled_sequences", "load_resume", "load_run", "raw_input_dict",
-    "recording_shape", "rotated_training_sequences", "save_resume", "save_run",
+    "recording_shape", "rotated_training_sequences", "run_bytes", "save_resume", "save_run",
     "seed_everything", "sigterm_as_interrupt", "split_part", "train_model", "training_settings",
     "valid_targets",
 ]

@@ -14,10 +14,16 @@ written during training: the best weights of the epochs finished so far), ``"int
 (Ctrl-C or SIGTERM; ``training.interrupted`` is then true) or ``"finished"``.  A run that is
 not finished also holds ``resume.pt`` (:func:`save_resume`): the training loop's state to go
 on from (``trr-export train --resume RUN``); it is removed once training finishes.
+
+:class:`RunWriter` writes one training's run: a checkpoint that cannot be written (a full
+disk, any OSError) is one warning and training goes on in memory, trying again at the next
+improving epoch; the last save that cannot be written is a :class:`~edge.errors.UserError`
+naming the fix and the checkpoint ``--resume`` goes on from.
 """
 
 import io
 import json
+import logging
 from dataclasses import asdict
 from pathlib import Path
 
@@ -29,7 +35,7 @@ from edge.joints import convention_of
 from edge.rawemg import ENVELOPE_HZ, ENVELOPE_ORDER
 from export import nets
 from export.kinds import MODEL_KINDS
-from export.labels.stream import write_durable
+from export.labels.stream import disk_full_message, is_disk_full, write_durable
 
 CHECKPOINT = "checkpoint.pt"
 RUN_FILE = "run.json"
@@ -163,3 +169,98 @@ def load_run(run_dir):
     with np.load(run_dir / VALIDATION) as v:
         val = (v["x"], v["y"])
     return run, net, val
+
+
+def run_bytes(trained):
+    """About what a checkpoint of ``trained`` takes on disk: the weights in ``checkpoint.pt``,
+    four times them in ``resume.pt`` (current and best weights, Adam's two moments), the
+    validation block and 64 kB for ``run.json``."""
+    weights = sum(v.numel() * v.element_size() for v in trained.net.state_dict().values())
+    return 5 * weights + trained.x_val.nbytes + trained.y_val_deg.nbytes + (1 << 16)
+
+
+class RunWriter:
+    """One training's run in ``out``: the checkpoint of every improving epoch, then the last
+    save.
+
+    :meth:`checkpoint` is ``train_model``'s ``on_checkpoint``: ``resume.pt``, then the run
+    (``run.json`` last).  An OSError there (a full disk, a read-only filesystem, a directory
+    where a file goes) is logged once, one line saying where, why and what to free, and
+    training goes on in memory: each later improving epoch tries again (the first that
+    succeeds says so) and :meth:`save` tries at the end.  Training is not stopped for it: the
+    run on disk stays the last one written either way, and the space may be freed before the
+    end.  :meth:`save` writes the finished run (or, with the loop's ``state``, the interrupted
+    one); an OSError there is a :class:`UserError` naming the fix and the epoch that
+    ``trr-export train --resume`` would go on from.
+
+    ``resumable`` is the epoch of the resume state already in ``out`` (a resumed run), None
+    for a new run.
+    """
+
+    def __init__(self, out, subjects, cfg, extra=None, resumable=None, progress=None):
+        self.out, self.subjects, self.cfg, self.extra = Path(out), subjects, cfg, extra
+        self.resumable = resumable  # the epoch of the resume.pt in out
+        self.progress = progress
+        self.failing = False  # the last checkpoint was not written
+        self.warned = False
+        self._validation = resumable is not None  # validation.npz is in out
+
+    def _write(self, trained, state):
+        if state is not None:
+            save_resume(self.out, {**state, "kind": trained.kind})
+            if self.resumable is not None:  # a run.json is in out: --resume takes this state
+                self.resumable = state["epoch"]
+        save_run(trained, self.out, self.subjects, self.cfg, extra=self.extra, overwrite=True,
+                 validation=not self._validation)
+        self._validation = True
+        if state is not None:
+            self.resumable = state["epoch"]
+
+    def _problem(self, exc, trained, then):
+        if is_disk_full(exc):
+            return disk_full_message(self.out, run_bytes(trained), then)
+        where = exc.filename or self.out
+        return (f"cannot write {where} ({exc.strerror or exc}): make {self.out} writable "
+                f"(move away what is in the way), then {then}")
+
+    def _on_disk(self):
+        return (f"{self.out} holds the checkpoint of epoch {self.resumable}"
+                if self.resumable is not None else f"no complete checkpoint is in {self.out}")
+
+    def checkpoint(self, trained, state):
+        """Write an improving epoch's run and resume state; an OSError is a warning (once)."""
+        try:
+            self._write(trained, state)
+        except OSError as exc:
+            if not self.warned:
+                self.warned = True
+                logging.getLogger(__name__).warning(
+                    "checkpoint of epoch %d not written: %s", state["epoch"], self._problem(
+                        exc, trained, "the next improving epoch writes it (training goes on "
+                        f"in memory; {self._on_disk()} until then)"))
+            self.failing = True
+            return
+        if self.failing and self.progress is not None:
+            self.progress(f"checkpoint of epoch {state['epoch']} written: {self.out} is up to "
+                          "date again")
+        self.failing = False
+
+    def save(self, trained, state=None):
+        """The last save: the finished run, or the interrupted one with the loop's ``state``.
+
+        Raises
+        ------
+        UserError
+            It could not be written (its weights are lost with the process).
+        """
+        try:
+            self._write(trained, state)
+        except OSError as exc:
+            what = "finished" if state is None else "interrupted"
+            then = (f"go on from the checkpoint of epoch {self.resumable} with: trr-export "
+                    f"train --resume {self.out}" if self.resumable is not None else
+                    f"train again with --out {self.out} --force (no complete checkpoint was "
+                    "written)")
+            raise UserError(f"the {what} run was not written: "
+                            f"{self._problem(exc, trained, then)}") from exc
+        return self.out

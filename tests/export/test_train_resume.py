@@ -7,8 +7,10 @@ checkout), sent once its run directory holds a checkpoint (polled, no fixed slee
 uninterrupted run of the same command is the reference the resumed runs must equal.
 """
 
+import errno
 import io
 import json
+import logging
 import os
 import shutil
 import signal
@@ -300,7 +302,7 @@ def test_sigterm_in_process_is_restored_and_before_the_first_epoch_keeps_nothing
     assert signal.getsignal(signal.SIGTERM) is before
 
 
-# --- a SIGTERM once training has ended
+# --- a SIGTERM once training has ended, and checkpoints that cannot be written
 
 
 def _sigterm_after_the_loop(monkeypatch):
@@ -349,3 +351,98 @@ def test_a_sigterm_after_training_finished_waits_for_the_save_and_says_what_was_
     assert run["training"]["status"] == "finished" and run["training"]["epochs_run"] == 2
     assert not (out / RESUME).exists()
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def _disk_full_for(monkeypatch, n):
+    """The first ``n`` files written through write_durable fail with ENOSPC (-1: all)."""
+    import export.train.runs
+
+    real = export.train.runs.write_durable
+    calls = [0]
+
+    def write_durable(path, write):
+        calls[0] += 1
+        if n < 0 or calls[0] <= n:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        return real(path, write)
+
+    monkeypatch.setattr(export.train.runs, "write_durable", write_durable)
+
+
+def test_a_full_disk_at_a_checkpoint_warns_once_and_training_goes_on(tmp_path, capsys, caplog,
+                                                                      monkeypatch, data):
+    _disk_full_for(monkeypatch, 1)  # the first checkpoint's resume.pt
+    out = tmp_path / "run"
+    with caplog.at_level(logging.WARNING):
+        assert export_main(["train", "--data", str(data), "--out", str(out),
+                            "--epochs", "3"]) == 0
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"
+              and "checkpoint" in r.getMessage()]
+    assert len(warned) == 1 and "\n" not in warned[0], warned
+    assert "checkpoint of epoch 1 not written" in warned[0] and "is full" in warned[0]
+    assert "free that space" in warned[0] and str(out) in warned[0]
+    assert "training goes on in memory" in warned[0]
+    stdout = capsys.readouterr().out
+    if sum(s.endswith("*") for s in stdout.splitlines()) > 1:  # a later checkpoint was written
+        assert f"{out} is up to date again" in stdout
+    run, _, _ = load_run(out)  # the last save wrote the whole run
+    assert run["training"]["status"] == "finished"
+
+
+def test_a_full_disk_at_the_end_too_is_one_line_saying_what_to_do(tmp_path, capsys,
+                                                                   monkeypatch, data):
+    _disk_full_for(monkeypatch, -1)
+    out = tmp_path / "run"
+    assert export_main(["train", "--data", str(data), "--out", str(out), "--epochs", "2"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    line = [s for s in err if "finished run was not written" in s]
+    assert len(line) == 1 and "Traceback" not in "\n".join(err), err
+    assert "is full" in line[0] and f"--out {out} --force" in line[0], line
+
+
+def test_a_checkpoint_blocked_on_disk_keeps_training_and_the_resumed_run_still_matches(
+        terminated, reference, tmp_path, capsys, caplog):
+    """A real write failure: a directory where resume.pt's temporary file goes. Every
+    checkpoint of the resumed training fails (one warning), the last save (which writes no
+    resume.pt) succeeds, and the weights are those of the run that was never stopped."""
+    out = tmp_path / "run"
+    shutil.copytree(terminated[0], out)
+    (out / ".resume.pt.tmp").mkdir()
+    with caplog.at_level(logging.WARNING):
+        assert export_main(["train", "--resume", str(out)]) == 0
+    warned = [r.getMessage() for r in caplog.records if "not written" in r.getMessage()]
+    # the epochs after the resumed one that improved (the reference's history) checkpointed
+    val = json.loads((reference / "run.json").read_text())["history"]["val_loss"]
+    stopped_at = load_resume(terminated[0])["epoch"]
+    improved = [k + 1 for k in range(stopped_at, len(val)) if val[k] < min(val[:k]) - 1e-7]
+    assert improved, "the reference run has no improving epoch after the resumed one"
+    assert len(warned) == 1, warned  # once, although every one of them failed
+    assert f"checkpoint of epoch {improved[0]} not written" in warned[0], warned
+    assert ".resume.pt.tmp" in warned[0] and f"holds the checkpoint of epoch {stopped_at}" \
+        in warned[0], warned
+    _assert_same_run(out, reference)
+
+
+def test_an_interrupted_save_that_fails_names_the_checkpoint_to_resume_from(
+        terminated, tmp_path, capsys, monkeypatch):
+    """Ctrl-C after a resumed epoch, on a disk that takes no more: the error names the
+    checkpoint on disk and --resume."""
+    out = tmp_path / "run"
+    shutil.copytree(terminated[0], out)
+    on_disk = load_resume(out)["epoch"]
+    _disk_full_for(monkeypatch, -1)
+    real = torch.optim.lr_scheduler.ReduceLROnPlateau.step
+    calls = [0]
+
+    def step(self, *a, **k):
+        calls[0] += 1
+        if calls[0] == 2:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.lr_scheduler.ReduceLROnPlateau, "step", step)
+    assert export_main(["train", "--resume", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    line = [s for s in err if "interrupted run was not written" in s]
+    assert len(line) == 1, err
+    assert f"checkpoint of epoch {on_disk}" in line[0] and f"--resume {out}" in line[0], line
