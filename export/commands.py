@@ -36,15 +36,22 @@ RESUMED = ("epochs", "seed", "zscore", "recentre", "augment", "until_annotation"
 def cmd_train(args):
     # each command loads its own modules (torch, mne, mediapipe behind them): the
     # others and --help stay fast
-    from export.train import TrainingTerminated, sigterm_as_interrupt
+    from pathlib import Path
 
-    # SIGTERM (a stopped service, a scheduler's time limit) ends training as Ctrl-C does
-    with sigterm_as_interrupt():
+    from export.train import RUN_FILE, TrainingTerminated, sigterm_as_interrupt
+
+    # SIGTERM (a stopped service, a scheduler's time limit) ends training as Ctrl-C does; once
+    # the loop has ended it waits until the run is saved (export.train.loop, hold_sigterm)
+    with sigterm_as_interrupt() as sigterm:
         try:
-            return _train(args)
+            return _train(args, sigterm)
         except TrainingTerminated:
+            # raised only before an epoch finished: no checkpoint of this training exists
             if args.resume:
                 kept = f"{args.resume} is as it was; resume it again with --resume"
+            elif args.out is not None and (Path(args.out) / RUN_FILE).is_file():
+                kept = (f"{args.out} holds a checkpoint marked in progress; go on with: "
+                        f"{PROG} train --resume {args.out}")
             else:
                 kept = f"nothing was kept (no run written to {args.out})"
             print(f"{PROG}: terminated by SIGTERM before the first epoch finished: {kept}",
@@ -96,8 +103,13 @@ def _resume_settings(args):
     for key, value in given.items():
         if value != args.train_defaults.get(key) and value != recorded[key]:
             flag = "--" + key.replace("_", "-")
-            was = ((f"with {flag}" if recorded[key] else f"without {flag}")
-                   if isinstance(value, bool) else f"with {flag} {recorded[key]}, not {value}")
+            if key == "model" and args.model is None:  # the kind came from --bands
+                was = f"as a {recorded[key]} run, not {value} (--bands {args.bands})"
+                flag = "--bands"
+            elif isinstance(value, bool):
+                was = f"with {flag}" if recorded[key] else f"without {flag}"
+            else:
+                was = f"with {flag} {recorded[key]}, not {value}"
             raise UserError(f"--resume {run_dir}: the run was trained {was}; leave out {flag} "
                             "(a resumed run keeps its settings)")
     subjects = _subjects(args.subjects)
@@ -110,7 +122,7 @@ def _resume_settings(args):
     return run_dir, run, state
 
 
-def _train(args):
+def _train(args, sigterm):
     # each command loads its own modules (torch, mne, mediapipe behind them): the
     # others and --help stay fast
     import logging
@@ -119,12 +131,11 @@ def _train(args):
     from export.recordings import list_recordings, read_recording
     from export.synth import split_donned
     from export.train import (
+        RunWriter,
         TrainConfig,
         TrainingInterrupted,
         check_run_dir,
         clear_run,
-        save_resume,
-        save_run,
         train_model,
     )
     from export.train.data import (  # with the others above
@@ -191,24 +202,17 @@ def _train(args):
              "labelled_minutes": round(total_minutes(used), 4),
              "data": {"dir": str(data_dir.resolve()), "recordings": [
                  {**p, **u.to_dict()} for p, u in zip(prints, used, strict=True)]}}
-    written = [bool(args.resume)]  # a resumed run has its validation block already
-
-    def checkpoint(trained, loop_state):
-        # resume.pt first: it stands on its own, run.json (written last) points at the weights
-        save_resume(out, {**loop_state, "kind": trained.kind})
-        save_run(trained, out, stems, cfg, extra=extra, overwrite=True,
-                 validation=not written[0])
-        written[0] = True
-
+    # a checkpoint that cannot be written is a warning and training goes on in memory; the
+    # last save that cannot be written is a UserError (export.train.runs, RunWriter)
+    writer = RunWriter(out, stems, cfg, extra=extra, progress=print,
+                       resumable=state["epoch"] if state is not None else None)
     try:
         trained = train_model(bands, parts, cfg, zscore=args.zscore, progress=print,
                               recentre=args.recentre == "on", augment=args.augment,
-                              fs=rates.pop(), joint_names=names, on_checkpoint=checkpoint,
+                              fs=rates.pop(), joint_names=names, on_checkpoint=writer.checkpoint,
                               resume=state)
     except TrainingInterrupted as exc:
-        save_resume(out, {**exc.state, "kind": exc.trained.kind})
-        save_run(exc.trained, out, stems, cfg, extra=extra, overwrite=True,
-                 validation=not written[0])
+        writer.save(exc.trained, exc.state)
         h = exc.history
         kept = (f"the best weights so far (epoch {h['best_epoch']} of {h['epochs_run']} "
                 f"finished, val loss {h['best_val_loss']:.4f}) saved to {out}, marked "
@@ -217,10 +221,14 @@ def _train(args):
             print(f"{PROG}: terminated by SIGTERM: {kept}", file=sys.stderr)
             return 143
         raise KeyboardInterrupt(kept) from None
-    save_run(trained, out, stems, cfg, extra=extra, overwrite=True, validation=not written[0])
+    writer.save(trained)
     h = trained.history
     print(f"best epoch {h['best_epoch']} (val loss {h['best_val_loss']:.4f}); run saved to "
           f"{out}")
+    if sigterm.held:
+        # training had finished: the run was saved whole, the work asked for is done (exit 0)
+        print(f"{PROG}: SIGTERM came after training had finished; the finished run was saved "
+              f"to {out} first, nothing was lost", file=sys.stderr)
     return 0
 
 
