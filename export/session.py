@@ -48,6 +48,7 @@ from edge.model import Model
 from export.bundle_writer import check_bundle_out, write_bundle
 from export.labels.record import check_session_dir, record
 from export.labels.stores import BAD_NO_HAND
+from export.labels.stream import disk_full_message, is_disk_full
 from export.labels.sync import BAD_SYNC, apply_offset, held_span
 from export.predict import predict_angles, score_prediction
 from export.recordings import read_recording, write_recording
@@ -62,6 +63,7 @@ from export.train import (
     train_model,
 )
 from export.train.data import MIN_LABELLED_MINUTES, labelled_data
+from export.train.runs import run_bytes
 
 log = logging.getLogger(__name__)
 
@@ -423,9 +425,29 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     extra = {"session": str(out), "heldout_from_sample": cut, "label_delay_ms": label_delay_ms,
              "labelled_minutes": round(labelled_min, 4)}
 
-    def checkpoint(trained, _loop_state):
-        # every improving epoch: a SIGKILL or a power cut keeps the best weights so far
-        save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
+    unwritten = []
+
+    def checkpoint(trained, loop_state):
+        # every improving epoch: a SIGKILL or a power cut keeps the best weights so far; one
+        # that cannot be written is a warning (once), training goes on and the end saves again
+        try:
+            save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
+        except OSError as exc:
+            if not unwritten:
+                log.warning("checkpoint of epoch %d not written to %s (%s); training goes on, "
+                            "the finished run is saved at the end", loop_state["epoch"],
+                            out / "run", exc.strerror or exc)
+            unwritten.append(loop_state["epoch"])
+
+    def save(trained):
+        try:
+            save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
+        except OSError as exc:
+            then = f"train the recording again with: trr-export train --data {out} --out RUN"
+            if is_disk_full(exc):
+                raise UserError(disk_full_message(out / "run", run_bytes(trained), then)) from exc
+            raise UserError(f"cannot write the run to {out / 'run'} ({exc.strerror or exc}): "
+                            f"make it writable, then {then}") from exc
 
     clear_run(out / "run")  # --force: no file of an older run stays beside the new checkpoints
     # SIGTERM in the break ends training as Ctrl-C does; once the loop has ended it waits until
@@ -442,7 +464,7 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
                      f"--out {out / 'run'}")
             return SessionOutcome(143, out)
         except TrainingInterrupted as exc:
-            save_run(exc.trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
+            save(exc.trained)
             h = exc.history
             stopped = "SIGTERM" if exc.signal == "SIGTERM" else "Ctrl-C"
             progress(f"training stopped by {stopped}: the best weights so far (epoch "
@@ -450,7 +472,7 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
                      f"marked interrupted; freeze them with: trr-export bundle --run "
                      f"{out / 'run'} --out {out / 'bundle'}")
             return SessionOutcome(143 if exc.signal == "SIGTERM" else 130, out)
-        save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
+        save(trained)
     if sigterm.held:
         progress(f"SIGTERM came after training had finished: the finished run is saved in "
                  f"{out / 'run'}; the session stops before the bundle: freeze it with: "

@@ -196,3 +196,49 @@ def test_a_sigterm_in_the_sessions_first_epoch_keeps_no_run(tmp_path, monkeypatc
     assert outcome.exit_code == 143
     assert "before its first epoch finished: no run kept" in "\n".join(lines)
     assert not (tmp_path / "s" / "run" / "run.json").exists()
+
+
+def test_a_checkpoint_the_disk_refuses_warns_once_and_the_session_goes_on(tmp_path,
+                                                                          monkeypatch, caplog):
+    """The first two improving epochs' checkpoints hit a full disk: one warning, training goes
+    on, and the finished run is saved at the end (the space came back)."""
+    import errno
+
+    import export.session
+
+    _recorded(monkeypatch)
+    real, calls = export.session.save_run, []
+
+    def save_run(*a, **k):
+        calls.append(1)
+        if len(calls) <= 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(*a, **k)
+
+    monkeypatch.setattr(export.session, "save_run", save_run)
+    lines = []
+    with caplog.at_level("WARNING", logger="export.session"):
+        outcome = run_session(tmp_path / "s", minutes=0.4, epochs=3, progress=lines.append)
+    warned = [r.getMessage() for r in caplog.records if "not written" in r.getMessage()]
+    assert len(warned) == 1 and "No space left" in warned[0], warned
+    assert len(calls) >= 3  # the later saves were tried and one went through
+    run = json.loads((tmp_path / "s" / "run" / "run.json").read_text())
+    assert run["training"]["status"] == "finished"
+    assert (tmp_path / "s" / "bundle").is_dir() and outcome.exit_code in (0, 1)
+
+
+def test_a_final_save_the_disk_refuses_is_one_line_saying_what_to_do(tmp_path, monkeypatch):
+    import errno
+
+    import export.session
+
+    _recorded(monkeypatch)
+
+    def save_run(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(export.session, "save_run", save_run)
+    with pytest.raises(UserError) as e:
+        run_session(tmp_path / "s", minutes=0.4, epochs=2, progress=quiet)
+    text = str(e.value)
+    assert "\n" not in text and "is full" in text and "trr-export train --data" in text, text
