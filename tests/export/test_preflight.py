@@ -147,6 +147,58 @@ def test_a_source_that_never_delivers(tmp_path):
     assert not any(line.startswith("pre-flight: EMG") for line in lines)
 
 
+class DeviceCapture:
+    """A camera device's capture (the ``capture=`` seam, ``camera="0"``): a frame every 30 ms
+    until it is released."""
+
+    def __init__(self):
+        self.opened = self.released = 0
+
+    def __call__(self, source):
+        self.opened += 1
+        return self
+
+    def isOpened(self):  # noqa: N802 (OpenCV's name)
+        return True
+
+    def grab(self):
+        time.sleep(0.03)
+        return True
+
+    def retrieve(self):
+        return True, np.zeros((8, 8, 3), np.uint8)
+
+    def release(self):
+        self.released += 1
+
+
+class ClosingTracker:
+    """The hand model's stand-in: no hand in any frame; counts its closes."""
+
+    closed = 0
+
+    def world_landmarks(self, rgb):
+        return None
+
+    def close(self):
+        self.closed += 1
+
+
+def test_a_failure_after_the_camera_and_model_opened_closes_them(tmp_path):
+    out = tmp_path / "s"
+    src, cap, tracker = NeverDelivers(), DeviceCapture(), ClosingTracker()
+    lines = []
+    with pytest.raises(UserError, match="no EMG from never within 0.3 s"):
+        record(out, minutes=1, source=src, camera="0", capture=cap, tracker=tracker,
+               progress=lines.append, first_samples_s=0.3, install_signals=False)
+    # the camera and the model passed their checks (they were open), the EMG failed
+    assert [line.split()[1] for line in lines] == ["output", "camera", "hand", "disk"]
+    assert cap.opened == 1 and cap.released == 1  # the grab thread released the device
+    assert tracker.closed == 1
+    assert src.stops >= 1
+    assert not out.exists() and listing(tmp_path) == []
+
+
 # --------------------------------------------------------------------------- the output
 
 
