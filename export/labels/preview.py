@@ -12,8 +12,11 @@ server's ``image_hz`` times a second).
 
 Snapshot fields (``mode: "record"``; ``docs/view.md`` lists them): ``joints``, ``hands``
 (``{"camera": [15 angles] or null}``), ``frames`` (labelled), ``frames_with_hand``,
-``hand_share``, ``camera_fps``, ``emg_samples``, ``packets_lost``, ``elapsed_s``,
-``seconds``, ``left_s``, ``coverage`` (``share`` per joint, ``total``, ``bins``,
+``hand_share``, ``camera_fps``, ``emg_samples``, ``packets_lost``, ``elapsed_s`` and
+``left_s`` (the EMG's own time: its samples, the reconnects' filled ones counted, / fs, by
+which the session ends; not the wall clock), ``seconds``, ``stage`` (``recording``, or
+``labelling the rest of the video`` once the EMG is complete and a video is still being
+labelled), ``coverage`` (``share`` per joint, ``total``, ``bins``,
 ``min_frames``, ``range`` per joint: :mod:`export.labels.coverage`), ``stream``
 (``streaming`` / ``no data``), ``stale``, ``safe_pose``, ``source``, ``uptime_s``; the server
 adds ``frame`` (the image it serves at ``/frame.jpg``: ``tag``, ``points``, ``size``).
@@ -71,9 +74,10 @@ class Preview:
 class RecordView:
     """The live view's snapshot of a session (``record(view=...)``), built in the view's own
     threads: the newest camera angles (NaN: no hand, drawn as none), the hand's share of the
-    frames, the EMG counters, the time left and the joints' coverage (see the module
-    docstring). The label store's lock is taken for a copy of one row (and of the rows new
-    since the last snapshot, for the coverage); the EMG loop is never waited for.
+    frames, the EMG counters, the time left (by the EMG's samples), the stage (:attr:`stage`,
+    set by the session) and the joints' coverage (see the module docstring). The label
+    store's lock is taken for a copy of one row (and of the rows new since the last
+    snapshot, for the coverage); the EMG loop is never waited for.
 
     Parameters
     ----------
@@ -91,6 +95,7 @@ class RecordView:
     def __init__(self, store, lstore, source, teleop=None, seconds=None, preview=None):
         self.store, self.lstore, self.source, self.teleop = store, lstore, source, teleop
         self.seconds, self.preview = seconds, preview
+        self.stage = "recording"  # the session sets what comes after the EMG
         self.coverage = Coverage()
         self._t0 = time.monotonic()
         self._last = (self._t0, 0)
@@ -119,13 +124,16 @@ class RecordView:
         cov = self.coverage.update(self.lstore)
         share = cov.shares()
         detected = int(self.lstore.detected)
-        elapsed = now - self._t0
+        elapsed = self.store.seconds()  # the EMG's own time: the session ends by it
+        if self.seconds is not None:
+            elapsed = min(elapsed, self.seconds)
         left = None if self.seconds is None else max(0.0, self.seconds - elapsed)
         return {"mode": "record", "joints": list(JOINT_NAMES), "hands": {"camera": hand},
                 "frames": int(n), "frames_with_hand": detected,
                 "hand_share": detected / n if n else None, "camera_fps": self._rate,
                 "emg_samples": int(self.store.n), "packets_lost": int(self.store.packets_lost),
                 "elapsed_s": elapsed, "seconds": self.seconds, "left_s": left,
+                "stage": self.stage,
                 "coverage": {"share": share.tolist(), "total": float(share.mean()),
                              "bins": cov.bins, "min_frames": cov.min_frames,
                              "range": cov.ranges.tolist()},
@@ -133,7 +141,7 @@ class RecordView:
                 "stream": "streaming" if streaming else "no data",
                 "safe_pose": self.teleop is not None and hand is None,
                 "stale": not streaming or hand is None,
-                "uptime_s": elapsed}
+                "uptime_s": now - self._t0}
 
     def image(self):
         """``(tag, jpeg bytes, {"points", "size"})`` of the newest camera frame, or None.

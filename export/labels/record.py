@@ -18,12 +18,17 @@ sample's time + ``t`` (the session's clock starts at its first sample).
 
 Length: ``minutes`` of EMG, counted in samples at the source's rate from the first one (the
 samples filled in for lost packets and reconnects count), so a session of ``minutes`` holds
-that many minutes whatever the source's start-up took (two minutes synchronise).  A video
-file shorter than that ends the session with it, unless ``loop`` plays it again (its times
-going on).  A video labelled slower than real time falls behind, never skips a frame: when
-the EMG is complete the rest of the video up to the EMG's end is labelled (a progress line
-says how much), so no tail of the recording is lost to the model's speed; ``session.json``
-says how far behind it fell (``camera.max_lag_s``).
+that many minutes whatever the source's start-up took (two minutes synchronise).  The EMG
+is cut at that count when written (the last chunk read goes beyond it; ``session.json``'s
+``emg.samples_cut`` says by how much).  A video file shorter than that ends the session with
+it, unless ``loop`` plays it again (its times going on): the EMG ends at the video's end,
+also when its header gives no length and the end is found only by labelling (the EMG
+beyond is cut: it would hold no label).  A video labelled slower than real time falls
+behind, never skips a frame: when the EMG is complete the rest of the video up to the EMG's
+end is labelled (a progress line says how much; the live view's stage says so), so no tail
+of the recording is lost to the model's speed; ``session.json`` says how far behind it fell
+(``labelling.max_lag_s``).  Elapsed and time left (the progress line, the live view) are the
+EMG's own time, its samples / fs, by which the session ends.
 The stores (:mod:`export.labels.stores`) hold both; at the end the angles are resampled onto
 the EMG sample times, no-hand stretches annotated ``BAD_no_hand``, lost samples
 ``BAD_packet_loss`` / ``BAD_emg_gap``, and synchronisation runs on recordings of two minutes
@@ -83,6 +88,7 @@ from .preview import Preview, RecordView
 from .session_writer import (
     EXIT_CODES,
     check_session_dir,
+    planned_samples,
     remove_old_session,
     session_info,
     write_session,
@@ -107,12 +113,8 @@ DROP_LIMIT_S = 10.0
 FIRST_SAMPLES_S = 5.0
 #: Labelling more than this far behind when the EMG is complete is said in a progress line.
 BEHIND_SAID_S = 1.0
-
-
-def planned_samples(minutes, fs):
-    """The EMG samples a session of ``minutes`` records at ``fs`` (its end is counted in
-    samples from the first one)."""
-    return int(math.ceil(float(minutes) * 60.0 * float(fs) - 1e-9))
+#: The live view's stage while a video is labelled after the EMG is complete.
+LABELLING_STAGE = "labelling the rest of the video"
 
 
 @dataclass
@@ -208,61 +210,65 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
                         loop=loop, camera_timeout_s=camera_timeout_s,
                         timeout_s=first_samples_s, progress=progress)
     labels = checked.labels
-    target = seconds
-    if checked.video_s is not None and checked.video_s < seconds:
-        target = checked.video_s
-        progress(f"the video is {target:.1f} s long: the session records {target:.1f} s of "
-                 "EMG (--loop plays it again)")
-    pv = Preview(preview, progress)
-
-    store = EmgStore(src.n_channels, src.fs, getattr(src, "package_modulo", 256),
-                     capacity=int((seconds + 30) * src.fs))
-    lstore = LabelStore()
-    info = session_info(src, source_text, labels, camera, hand, cfg)
-    # --- live view: built in the view's threads from the stores; the EMG loop does nothing
-    server = None
-    if view is not None:
-        try:
+    pv = server = rv = stream = None
+    try:
+        # what opens from here to the session's start is closed again by anything that ends
+        # it (a user error, Ctrl-C, a bug): the source, the camera and the model with
+        # checked.close(), and no partial/ is left to refuse the next try
+        target = seconds
+        if checked.video_s is not None and checked.video_s < seconds:
+            target = checked.video_s
+            progress(f"the video is {target:.1f} s long: the session records {target:.1f} s "
+                     "of EMG (--loop plays it again)")
+        pv = Preview(preview, progress)
+        store = EmgStore(src.n_channels, src.fs, getattr(src, "package_modulo", 256),
+                         capacity=int((seconds + 30) * src.fs))
+        lstore = LabelStore()
+        info = session_info(src, source_text, labels, camera, hand, cfg)
+        # --- live view: built in the view's threads from the stores; the EMG loop does nothing
+        if view is not None:
             rv = RecordView(store, lstore, source_text, teleop, target, pv)
             server = ViewServer(view, rv, where="--view", trace=rv.trace,
                                 image=rv.image if isinstance(labels, CameraLabels) else None
                                 ).start()
-        except UserError:
-            checked.close()
-            pv.close()
-            raise
-    # --- end live view
-    try:
+        # --- end live view
         if force:
             remove_old_session(out)  # before anything new is written: never two sessions mixed
         info["seconds"] = target
         stream = SessionStream(Path(out) / PARTIAL_DIR, {"format": STREAM_FORMAT, **info},
                                store, lstore, teleop, stream_every_s, src).open()
-    except UserError:
+        start_mono, start_unix = time.monotonic(), time.time()
+        info.update(start_monotonic=start_mono, start_unix=start_unix)
+        for chunk, t_arr, ts, pk in checked.first:  # the pre-flight's samples are the first
+            store.add(chunk, t_arr, ts, pk)
+        stream.begin(start_mono, start_unix)
+    except BaseException:
         checked.close()
-        pv.close()
+        if pv is not None:
+            pv.close()
         if server is not None:  # live view
             server.close()
+        if stream is not None:  # the session did not begin: its partial/ goes
+            if stream.is_alive():
+                stream.close()
+            stream.remove()
         raise
-    start_mono, start_unix = time.monotonic(), time.time()
-    info.update(start_monotonic=start_mono, start_unix=start_unix)
-    for chunk, t_arr, ts, pk in checked.first:  # the pre-flight's samples are the first
-        store.add(chunk, t_arr, ts, pk)
-    stream.begin(start_mono, start_unix)
     signals = _Signals(install_signals)
     status, message = "complete", ""
     lt = None
+    n_keep = None  # the planned samples, once the EMG loop knows them: the EMG is cut there
     try:
         if sink is not None:
             sink.open()
         lt = LabelThread(labels, lstore, checked.origin, teleop, pv)
         lt.start()
-        status, message, until = _emg_loop(src, store, lstore, lt, signals, cfg, start_mono,
-                                           target, drop_limit_s, progress, progress_every_s,
-                                           stream, checked.origin, target < seconds)
+        status, message, until, n_keep = _emg_loop(
+            src, store, lstore, lt, signals, cfg, start_mono, target, drop_limit_s, progress,
+            progress_every_s, stream, checked.origin, target < seconds)
         if until is not None:
             status, message = _finish_labels(lt, src, until, signals, status, message,
-                                             progress, progress_every_s)
+                                             progress, progress_every_s, stream, rv)
+            n_keep, message = _video_end(lt, checked.origin, src.fs, n_keep, status, message)
     except Exception as exc:
         # a bug or a user error mid-session: keep what was recorded, then report it
         status, message = "fault", f"{exc}"
@@ -290,13 +296,14 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     partial = Path(out) / PARTIAL_DIR
     then = (f"run 'trr-export recover --input {partial} --out DIR' to write the session from what "
             "reached the disk")
-    summary = write_session(out, store, lstore, info, status, message, progress, then=then)
+    summary = write_session(out, store, lstore, info, status, message, progress, then=then,
+                            n_samples=n_keep)
     stream.remove()  # the session's files hold everything it streamed
     return SessionResult(status, message, out, summary)
 
 
 def _labelling_doc(lt, labels):
-    """How the labelling kept up, for session.json's ``camera``."""
+    """How the labelling kept up, for session.json's top-level ``labelling``."""
     if lt is None:
         return {}
     doc = {"frames_labelled": lt.labelled, "max_lag_s": round(lt.max_lag_s, 3)}
@@ -310,12 +317,17 @@ def _labelling_doc(lt, labels):
     return doc
 
 
-def _finish_labels(lt, src, until, signals, status, message, progress, every):
+def _finish_labels(lt, src, until, signals, status, message, progress, every, stream=None,
+                   view=None):
     """The EMG is complete: a video file is labelled up to its end (``until``); a camera or
-    other labels stop now.  Returns the session's (status, message)."""
+    other labels stop now.  Returns the session's (status, message); the stream failing
+    meanwhile (a full disk) ends it as in the EMG loop.  ``view``: the live view
+    (:class:`~export.labels.preview.RecordView`), told the stage."""
     lt.until = until
     if getattr(lt.labels, "kind", None) != "file" or lt.done.is_set():
         return status, message
+    if view is not None:  # live view
+        view.stage = LABELLING_STAGE
     t0 = time.monotonic()
     last = lt.last_t if lt.last_t is not None else lt.start_t
     behind = until - last
@@ -339,6 +351,9 @@ def _finish_labels(lt, src, until, signals, status, message, progress, every):
             lt.after_s = time.monotonic() - t0
             return (("interrupted" if name == "SIGINT" else "terminated"),
                     f"stopped by {name} with the last {left:.0f} s of video not labelled")
+        if stream is not None and stream.error is not None:
+            lt.after_s = time.monotonic() - t0
+            return "fault", _stream_failed(stream, 0.0)
         if time.monotonic() >= next_progress:
             next_progress += every
             left = until - (lt.last_t if lt.last_t is not None else lt.start_t)
@@ -347,6 +362,20 @@ def _finish_labels(lt, src, until, signals, status, message, progress, every):
     if lt.error is not None:
         return "fault", f"{lt.error}"
     return status, message
+
+
+def _video_end(lt, origin, fs, n_keep, status, message):
+    """A video whose length its header did not give may end before the planned EMG: the EMG
+    is cut at the video's end (it would hold no label) -> (samples to keep, message)."""
+    end = getattr(lt.labels, "video_end", None)
+    if n_keep is None or not lt.ended or end is None:
+        return n_keep, message
+    n_video = planned_samples((end - origin) / 60.0, fs)
+    if n_video >= n_keep:
+        return n_keep, message
+    if status == "complete":
+        message = f"the video ended after {n_video / fs:.1f} s"
+    return n_video, message
 
 
 def _close(src, lt, sink, pv, signals):
@@ -365,8 +394,10 @@ def _close(src, lt, sink, pv, signals):
 
 def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s, progress,
               every, stream, origin, video_ends=False):
-    """Until ``seconds`` of EMG are in (by sample count) -> (status, message, until): ``until``
-    the session-clock time to label a video up to, None when the session ended otherwise."""
+    """Until ``seconds`` of EMG are in (by sample count) -> (status, message, until, need):
+    ``until`` the session-clock time to label a video up to, None when the session ended
+    otherwise; ``need`` the planned samples (the reconnects' filled ones counted), at which
+    the EMG is cut (the last chunk goes beyond)."""
     stall_s = cfg.stream.stall_ms / 1000.0
     delay = cfg.stream.reconnect_min_s
     last_data = time.monotonic()
@@ -375,31 +406,29 @@ def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s
     reconnects = 0
     fs = float(src.fs)
     need = planned_samples(seconds / 60.0, fs)
-    filled = 0  # samples a reconnect's gap will be filled with (assemble_emg inserts them)
     gap_from = None  # arrival of the last chunk before a reconnect
     video_ended = False  # the label thread read the video's end
     while True:
         if signals.received is not None:
             name = "SIGINT" if signals.received == signal.SIGINT else "SIGTERM"
             return (("interrupted" if name == "SIGINT" else "terminated"),
-                    f"stopped by {name}", None)
+                    f"stopped by {name}", None, need)
         if stream.error is not None:
-            return "fault", _stream_failed(stream, store, lstore, seconds, start), None
+            return "fault", _stream_failed(stream, seconds), None, need
         if lt.done.is_set() and not video_ended:
             if lt.error is not None:
-                return "fault", f"{lt.error}", None
+                return "fault", f"{lt.error}", None, need
             end = getattr(lt.labels, "video_end", None)
             if not lt.ended or end is None:
-                return "complete", "the labels ended", None
+                return "complete", "the labels ended", None, need
             # the video is over: the EMG goes on to the video's end, then the session ends
             video_ended = True
             need = min(need, planned_samples((end - origin) / 60.0, fs))
-        if store.n + filled >= need:
-            if video_ended:
-                return "complete", f"the video ended after {need / fs:.1f} s", None
-            done = (f"the video ended after {need / fs:.1f} s" if video_ends
+        if store.n + store.gap_samples >= need:
+            done = (f"the video ended after {need / fs:.1f} s" if video_ends or video_ended
                     else f"{seconds / 60:g} minutes recorded")
-            return "complete", done, origin + need / fs
+            # a video is labelled up to the EMG's end (labelling may be behind)
+            return "complete", done, origin + need / fs, need
         err = None
         try:
             chunk = src.read()
@@ -412,17 +441,18 @@ def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s
             src.take_gap()  # the gap is placed from the package numbers themselves
             if gap_from is not None:
                 # the samples of the silence are filled in at the end: they count now
-                filled += max(0, int(round((t_arr - chunk.shape[1] / fs - gap_from) * fs)))
+                store.gap_samples += max(0, int(round((t_arr - chunk.shape[1] / fs - gap_from)
+                                                      * fs)))
                 gap_from = None
             store.add(chunk, t_arr, ts, pk)
             last_data, delay = t_arr, cfg.stream.reconnect_min_s
             next_reconnect = t_arr + stall_s
         elif src.finished:
-            return "complete", "the EMG source ended", None
+            return "complete", "the EMG source ended", None, need
         elif t_arr - last_data > drop_limit_s:
             why = f" ({err})" if err is not None else ""
             return "fault", (f"no EMG for {t_arr - last_data:.1f} s{why}: the armband dropped; "
-                             f"{exit_hint(src)}"), None
+                             f"{exit_hint(src)}"), None, need
         elif t_arr >= next_reconnect:
             # as the daemon: a silent source reconnects, with back-off
             log.warning("no EMG for %.0f ms%s: reconnecting", 1000 * (t_arr - last_data),
@@ -441,19 +471,25 @@ def _emg_loop(src, store, lstore, lt, signals, cfg, start, seconds, drop_limit_s
             time.sleep(0.01)  # a failing read must not spin
         if t_arr >= next_progress:
             next_progress += every
-            progress(_progress_line(t_arr - start, seconds, store, lstore))
+            # the EMG's own time (samples / fs), by which the session ends
+            progress(_progress_line(store.seconds(), need / fs, store, lstore))
 
 
-def _stream_failed(stream, store, lstore, seconds, start):
+def _stream_failed(stream, seconds):
+    """The line of a stream that could not be written; ``seconds`` the session's planned
+    EMG (0 once it is complete: only the final files are still to come)."""
     exc = stream.error
+    store, lstore = stream.store, stream.lstore
     partial = stream.directory
     if not is_disk_full(exc):
         return f"cannot stream the session to {partial}: {exc.strerror or exc}"
     # what the whole session would still need: the rest of its stream and its final files
-    left = max(0.0, seconds - (time.monotonic() - start))
+    done = store.seconds()
+    left = max(0.0, seconds - done)
     fs, ch = store.fs, store.n_channels
-    frame_rate = lstore.n / max(1e-3, time.monotonic() - start)
-    need = (final_bytes(int(fs * seconds), ch, int(frame_rate * seconds))
+    frame_rate = lstore.n / max(1e-3, done)
+    total = max(seconds, done)
+    need = (final_bytes(int(fs * total), ch, int(frame_rate * total))
             + stream_bytes(int(left * fs), ch, int(left * frame_rate)))
     # the session's files are written next; if they do not fit either, that line says so
     return disk_full_message(partial.parent, need, "record again")

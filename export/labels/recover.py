@@ -8,7 +8,10 @@ into the session's stores and writes the same files a normal end writes
 (:func:`export.labels.session_writer.write_session`: ``recording.fif``, ``landmarks.npz``,
 ``emg_clock.npz``, ``session.json``, synchronised on the same terms), with ``"status":
 "interrupted"`` and a ``recovery`` section in ``session.json`` (where from, the chunks, the
-EMG samples and seconds, the frames recovered).  The partial directory is only read: remove
+EMG samples and seconds, the frames recovered).  A stream that holds more than the planned
+EMG (``seconds`` of its ``meta.json``) is cut there, as a normal end cuts it (a session whose
+video, without a length in its header, ended earlier is cut at the video's end only by the
+session itself).  The partial directory is only read: remove
 it once the recovered session is checked.
 """
 
@@ -20,7 +23,7 @@ import numpy as np
 from edge.cliutil import output_dir
 from edge.errors import UserError
 
-from .session_writer import SESSION_FILES, write_session
+from .session_writer import SESSION_FILES, planned_samples, write_session
 from .stores import EmgStore, LabelStore
 from .stream import PARTIAL_DIR, is_partial, read_chunks, read_meta
 
@@ -111,6 +114,10 @@ def recover(partial, out, force=False, progress=print):
                 "planned_seconds": meta.get("seconds")}
     message = (f"recovered from {partial}: the session did not end; {seconds:.1f} s of EMG "
                "reached the disk")
+    # a stream beyond the planned length (the EMG was complete) is cut there, as the
+    # session's own end cuts it
+    planned = planned_samples(float(meta["seconds"]) / 60.0, fs) if meta.get("seconds") else None
     return write_session(out_path, store, lstore, info, "interrupted", message, progress,
                          extra={"recovery": recovery},
-                         then="run 'trr-export recover' again (or choose another --out)")
+                         then="run 'trr-export recover' again (or choose another --out)",
+                         n_samples=planned)

@@ -24,7 +24,8 @@ without a hand, ``detected``), ``emg_clock.npz`` (``arrival_t``, ``arrival_n``,
 packet loss, detection rate, fps, duration, ``hand_seen_s`` (the duration less the no-hand
 spans), how the labelling kept up (``labelling``, from the session), the sync report, how the
 session ended).  The last progress line says the minutes of EMG and those with the hand seen.
-:func:`sync_too_short` is the length rule of synchronisation.
+:func:`sync_too_short` is the length rule of synchronisation, :func:`planned_samples` the
+length of a session in samples: the EMG is cut there (the last chunk read goes beyond it).
 
 :func:`check_session_dir` refuses a directory that holds a session (or the ``partial/``
 data of one that did not end) without ``force``; :func:`remove_old_session` removes them
@@ -33,6 +34,7 @@ of a session besides the data.
 """
 
 import json
+import math
 import os
 import shutil
 from importlib.metadata import PackageNotFoundError, version
@@ -127,6 +129,12 @@ def _version(dist):
         return None
 
 
+def planned_samples(minutes, fs):
+    """The EMG samples a session of ``minutes`` records at ``fs`` (its end is counted in
+    samples from the first one)."""
+    return int(math.ceil(float(minutes) * 60.0 * float(fs) - 1e-9))
+
+
 def sync_too_short(n_samples, fs):
     """Why a recording of ``n_samples`` at ``fs`` is too short to synchronise, or None."""
     need = N_SEGMENTS * MIN_SEGMENT_S
@@ -137,20 +145,23 @@ def sync_too_short(n_samples, fs):
 
 
 def write_session(out, store, lstore, info, status, message, progress, extra=None,
-                  then="run the command again"):
+                  then="run the command again", n_samples=None):
     """Write a session's files into ``out`` from its stores (the end of
     :func:`export.labels.record.record`, and :func:`export.labels.recover.recover`) -> the
     ``session.json`` document.
 
     ``info`` is :func:`session_info` with ``start_monotonic``, ``start_unix`` and, known at
-    the end, ``source_dropped`` and ``targets``; ``extra`` is added to ``session.json``.  A
-    failed write leaves nothing under the final names and raises :class:`UserError` (a full
-    disk: how much space is needed), which ends with what to do ``then``.
+    the end, ``source_dropped`` and ``targets``; ``extra`` is added to ``session.json``.
+    ``n_samples``: the session's planned length in samples (the reconnects' filled samples
+    counted); the EMG beyond it (the rest of the last chunk) is cut, with its arrival points
+    and filled spans, and ``emg.samples_cut`` says how many samples went.  A failed write
+    leaves nothing under the final names and raises :class:`UserError` (a full disk: how
+    much space is needed), which ends with what to do ``then``.
     """
     staging = Path(out) / f"{STAGING_PREFIX}{os.getpid()}"
     try:
         return _write_session(out, staging, store, lstore, info, status, message, progress,
-                              extra)
+                              extra, n_samples)
     except OSError as exc:
         shutil.rmtree(staging, ignore_errors=True)
         if is_disk_full(exc):
@@ -160,7 +171,31 @@ def write_session(out, store, lstore, info, status, message, progress, extra=Non
                         f"writable, then {then}") from exc
 
 
-def _write_session(out, staging, store, lstore, info, status, message, progress, extra):
+def _cut(n_keep, emg, times, spans, sdk_t, pkg, arrivals):
+    """The EMG up to FIF sample ``n_keep``: the samples, their times, stamps and package
+    numbers, the filled spans inside, and the arrival points of what is kept (``arrivals``
+    count the samples received, the reconnects' filled ones not among them: the cut sample's
+    position there is ``n_keep`` less the filled samples before it).  A chunk cut through
+    keeps one point: its samples up to the cut had arrived by the chunk's arrival."""
+    n_keep = max(0, min(int(n_keep), emg.shape[1]))
+    gap_before = sum(max(0, min(e, n_keep) - s) for s, e, d in spans if d == BAD_EMG_GAP)
+    keep_n = n_keep - gap_before  # the cut, counted in received samples
+    a_n, a_t, a_seg = arrivals["n"], arrivals["t"], arrivals["seg"]
+    kept = a_n <= keep_n
+    a_n, a_t, a_seg = a_n[kept], a_t[kept], a_seg[kept]
+    cut_through = np.flatnonzero(~kept)
+    if len(cut_through) and (not len(a_n) or a_n[-1] < keep_n):
+        i = cut_through[0]
+        a_n = np.append(a_n, keep_n)
+        a_t = np.append(a_t, arrivals["t"][i])
+        a_seg = np.append(a_seg, arrivals["seg"][i])
+    spans = [(s, min(e, n_keep), d) for s, e, d in spans if s < n_keep]
+    return (emg[:, :n_keep], times[:n_keep], spans, sdk_t[:n_keep], pkg[:n_keep],
+            {"n": a_n, "t": a_t, "seg": a_seg})
+
+
+def _write_session(out, staging, store, lstore, info, status, message, progress, extra,
+                   n_samples=None):
     frame_t, lm, ang = lstore.snapshot()
     detected = np.isfinite(ang).all(axis=1)
     start_mono, start_unix = info["start_monotonic"], info["start_unix"]
@@ -170,6 +205,12 @@ def _write_session(out, staging, store, lstore, info, status, message, progress,
     written = []
     if store.n:
         emg, times, fit, spans, sdk_t, pkg = assemble_emg(store)
+        arrivals = {k: store.arrivals[k] for k in ("n", "t", "seg")}
+        cut = 0
+        if n_samples is not None and emg.shape[1] > n_samples > 0:
+            cut = emg.shape[1] - int(n_samples)  # the rest of the last chunk: not planned
+            emg, times, spans, sdk_t, pkg, arrivals = _cut(n_samples, emg, times, spans,
+                                                           sdk_t, pkg, arrivals)
         t0 = float(times[0])  # the recording start: the time of FIF sample 0
         angles, no_hand = resample_angles(frame_t, ang, detected, times)
         n = emg.shape[1]
@@ -204,8 +245,8 @@ def _write_session(out, staging, store, lstore, info, status, message, progress,
         rec.annotations = sorted(ann)
         write_recording(rec, staging / "recording.fif")
         written.append("recording.fif")
-        _savez(staging / "emg_clock.npz", arrival_t=store.arrivals["t"] - t0,
-               arrival_n=store.arrivals["n"], arrival_segment=store.arrivals["seg"],
+        _savez(staging / "emg_clock.npz", arrival_t=arrivals["t"] - t0,
+               arrival_n=arrivals["n"], arrival_segment=arrivals["seg"],
                sdk_timestamp=sdk_t, package=pkg)
         written.append("emg_clock.npz")
         b = fit.seconds_per_sample
@@ -223,7 +264,8 @@ def _write_session(out, staging, store, lstore, info, status, message, progress,
                       "samples_filled_reconnect": int(sum(e - s for s, e, d in spans
                                                           if d == BAD_EMG_GAP)),
                       "reconnects": len(fit.intercepts) - 1,
-                      "source_dropped": int(info.get("source_dropped") or 0)}
+                      "source_dropped": int(info.get("source_dropped") or 0),
+                      "samples_cut": cut}
         doc["duration_s"] = dur
         doc["sync"] = sync_doc
         doc["annotations"] = {d: sum(1 for *_, x in rec.annotations if x == d)

@@ -87,10 +87,17 @@ class EmgStore:
         self.lost_spans = []  # (start, stop) sample indices inserted for lost packets
         self.packets_lost = 0
         self._last_pkg = None
+        #: samples of the reconnects' silences, counted by the session's EMG loop as it
+        #: reconnects (:func:`assemble_emg` inserts them at the end)
+        self.gap_samples = 0
 
     @property
     def n(self):
         return self.samples.n
+
+    def seconds(self):
+        """The EMG's own time so far: its samples with the silences' to be filled, / fs."""
+        return (self.n + self.gap_samples) / float(self.fs)
 
     def new_segment(self):
         """The stream restarted (a reconnect): the next chunk does not follow the last."""

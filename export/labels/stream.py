@@ -176,9 +176,11 @@ class SessionStream(threading.Thread):
         try:
             write_durable(self.directory / META,
                           lambda f: f.write((json.dumps(self.meta, indent=2) + "\n").encode()))
-        except OSError as exc:
+        except BaseException as exc:  # a full disk, or Ctrl-C: no half-made partial/ stays
             shutil.rmtree(self.directory, ignore_errors=True)  # made just now, by this session
-            raise self._cannot_write(exc) from exc
+            if isinstance(exc, OSError):
+                raise self._cannot_write(exc) from exc
+            raise
         fsync_dir(self.directory.parent)
         return self
 

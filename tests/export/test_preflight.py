@@ -18,6 +18,7 @@ from testkit import GIF, needs_model, user_error
 import export.labels.preflight as preflight
 from edge.errors import UserError
 from edge.sources import Source
+from edge.sources.synthetic import SyntheticSource
 from export.cli import main
 from export.labels.labelling import PacedAngles
 from export.labels.record import planned_samples, record
@@ -197,6 +198,45 @@ def test_a_failure_after_the_camera_and_model_opened_closes_them(tmp_path):
     assert tracker.closed == 1
     assert src.stops >= 1
     assert not out.exists() and listing(tmp_path) == []
+
+
+class CountingSynthetic(SyntheticSource):
+    stops = 0
+
+    def stop(self):
+        self.stops += 1
+        super().stop()
+
+
+def _raise(exc):
+    def fail(*args, **kwargs):
+        raise exc
+    return fail
+
+
+@pytest.mark.parametrize("where, exc", [
+    ("Preview", RuntimeError("a bug")),
+    ("remove_old_session", KeyboardInterrupt()),
+    ("begin", KeyboardInterrupt()),
+], ids=["a-bug-in-the-preview", "ctrl-c-in-force", "ctrl-c-as-the-stream-begins"])
+def test_an_end_between_the_pre_flight_and_the_session_closes_everything(
+        tmp_path, monkeypatch, where, exc):
+    import export.labels.record as record_mod
+    from export.labels.stream import SessionStream
+
+    if where == "begin":
+        monkeypatch.setattr(SessionStream, "begin", _raise(exc))  # partial/ is made by then
+    else:
+        monkeypatch.setattr(record_mod, where, _raise(exc))
+    out = tmp_path / "s"
+    src, cap, tracker = CountingSynthetic(), DeviceCapture(), ClosingTracker()
+    with pytest.raises(type(exc)):
+        record(out, minutes=1, source=src, camera="0", capture=cap, tracker=tracker,
+               force=True, progress=quiet, install_signals=False)
+    assert cap.released == 1 and tracker.closed == 1 and src.stops >= 1
+    # no partial/ left to refuse the next try, nothing else either
+    assert listing(tmp_path) in ([], ["s"])
+    assert not (out / "partial").exists()
 
 
 # --------------------------------------------------------------------------- the output

@@ -22,6 +22,7 @@ from edge.errors import UserError
 from edge.recordings import bad_mask, read_recording
 from edge.sources import Source
 from edge.sources.recording_file import write_playback_file
+from edge.sources.synthetic import SyntheticSource
 from export.labels.clock import fit_clock
 from export.labels.labelling import PacedAngles
 from export.labels.record import record
@@ -428,8 +429,39 @@ def test_minutes_are_counted_in_samples_from_the_first_one(tmp_path):
                     progress=quiet, install_signals=False)
     assert result.status == "complete" and "minutes recorded" in result.message
     rec = read_recording(out / "recording.fif")
-    # at least the 1000 samples of 2 s at 500 Hz, and not more than the last chunk beyond
-    assert 1000 <= rec.n_times < 1000 + 50
+    # the 1000 samples of 2 s at 500 Hz exactly: the rest of the last chunk read is cut
+    assert rec.n_times == 1000
+    doc = json.loads((out / "session.json").read_text())
+    assert doc["emg"]["samples"] == 1000 and 0 <= doc["emg"]["samples_cut"] < 50
+    clock = np.load(out / "emg_clock.npz")
+    assert len(clock["sdk_timestamp"]) == len(clock["package"]) == 1000
+    # the arrival points count what is kept: the last one is the cut's
+    assert clock["arrival_n"][-1] == 1000 and (np.diff(clock["arrival_n"]) > 0).all()
+
+
+class FastSource(SyntheticSource):
+    """Synthetic EMG delivered at twice real time: its samples run ahead of the wall clock."""
+
+    def __init__(self):
+        super().__init__(clock=lambda: 2.0 * time.monotonic())
+
+
+def test_elapsed_and_left_are_the_emgs_own_time(tmp_path):
+    out = tmp_path / "s"
+    lines = []
+    result = record(out, minutes=4 / 60, source=FastSource(), labels=_flat_labels(60),
+                    progress=lines.append, progress_every_s=0.25, install_signals=False)
+    assert result.status == "complete"
+    rows = [line for line in lines if " left): " in line]
+    assert len(rows) >= 3, lines
+    for line in rows:
+        elapsed = float(line.split(" s of ")[0])
+        samples = int(line.split("EMG ")[1].split(" samples")[0])
+        left = float(line.split("(")[1].split(" s left")[0])
+        # the session ends by samples: its time is theirs (here twice the wall clock's)
+        assert abs(elapsed - samples / 500.0) <= 0.51, line
+        assert abs(left - (4.0 - samples / 500.0)) <= 0.51, line
+    assert read_recording(out / "recording.fif").n_times == 2000
 
 
 # --------------------------------------------------------------------------- video files
@@ -495,6 +527,46 @@ def test_a_video_labelled_slower_than_real_time_is_labelled_to_the_end(tmp_path)
     assert lab["labelled_fps"] < 8.0 and lab["max_lag_s"] > 0.5
     assert lab["labelled_after_recording_s"] > 0.5
     assert lines[-1] == "complete: 0.1 min of EMG, 0.1 min with the hand seen"
+
+
+class HeaderlessVideo(SlowVideo):
+    """A video file whose header gives no frame count (as some containers): its length is
+    known only when its end is read."""
+
+    def get(self, prop):
+        return 0.0 if prop == 7 else super().get(prop)
+
+
+class SlowerTracker(FakeTracker):
+    """A hand in every frame, found at about 3.3 frames/s: a third of the 10 fps video."""
+
+    def world_landmarks(self, rgb):
+        time.sleep(0.3)
+        return self.hand
+
+
+@pytest.mark.parametrize("tracker, minutes", [
+    (SlowTracker, 6 / 60),    # the labels reach the video's end while the EMG goes on
+    (SlowerTracker, 3 / 60),  # the EMG's minutes are in first: the rest is labelled after
+], ids=["video-ends-during-emg", "video-ends-while-labelling-after"])
+def test_a_video_without_a_length_ends_the_emg_at_its_end(tmp_path, tracker, minutes):
+    video = tmp_path / "clip.avi"
+    video.write_bytes(b"stand-in")
+    out = tmp_path / "s"
+    lines = []
+    result = record(out, minutes=minutes, source="synthetic", camera=str(video),
+                    capture=HeaderlessVideo(20), tracker=tracker(), progress=lines.append,
+                    install_signals=False)
+    assert result.status == "complete", result.message
+    # the video is 2 s long (20 frames at 10 fps): so is the recording, and the message
+    assert result.message == "the video ended after 2.0 s"
+    rec = read_recording(out / "recording.fif")
+    assert rec.n_times == 1000
+    doc = json.loads((out / "session.json").read_text())
+    assert doc["camera"]["frames"] == 20 and doc["emg"]["samples_cut"] > 0
+    # every frame labelled, none skipped, and no unlabelled tail after the video's end
+    assert not [a for a in rec.annotations if a[2] == BAD_NO_HAND]
+    assert doc["hand_seen_s"] == pytest.approx(2.0)
 
 
 def test_a_looped_video_goes_on_with_its_times(tmp_path):

@@ -22,6 +22,7 @@ from edge.errors import UserError
 from edge.recordings import read_recording
 from edge.sources import Source
 from edge.sources.recording_file import write_playback_file
+from edge.sources.synthetic import SyntheticSource
 from export.cli import main
 from export.labels.labelling import PacedAngles
 from export.labels.record import record
@@ -238,14 +239,12 @@ def test_a_normal_end_removes_the_stream(tmp_path):
 # --------------------------------------------------------------------------- a full disk
 
 
-@pytest.fixture
-def small_disk(tmp_path):
-    """A real 192 kB filesystem (tmpfs), mounted for the test."""
-    where = tmp_path / "small"
+def _tmpfs(where, size):
+    """A real filesystem of ``size`` (tmpfs) mounted at ``where`` for a test."""
     where.mkdir()
     if shutil.which("mount") is None:
         pytest.skip("no mount command: a small filesystem cannot be made here")
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=192k", "tmpfs", str(where)],
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
                           capture_output=True, text=True)
     if proc.returncode != 0:
         pytest.skip(f"cannot mount a small tmpfs here (needs root or CAP_SYS_ADMIN): "
@@ -254,6 +253,18 @@ def small_disk(tmp_path):
         yield where
     finally:
         subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 192 kB filesystem (tmpfs), mounted for the test."""
+    yield from _tmpfs(tmp_path / "small", "192k")
+
+
+@pytest.fixture
+def disk_of_8_mb(tmp_path):
+    """A real 8 MB filesystem (tmpfs), mounted for the test."""
+    yield from _tmpfs(tmp_path / "disk", "8m")
 
 
 @pytest.fixture
@@ -313,6 +324,87 @@ def test_a_full_disk_at_the_start_is_one_clear_error(small_disk):
     with pytest.raises(UserError, match="is full"):
         record(small_disk / "s", minutes=0.05, source="synthetic", labels=flat_labels(5),
                progress=quiet, install_signals=False)
+
+
+class SlowVideo:
+    """A video file's capture: ``n`` frames at 10 fps, each frame's time from its position."""
+
+    def __init__(self, n):
+        self.n, self.i = n, 0
+
+    def __call__(self, source):
+        self.i = 0
+        return self
+
+    def isOpened(self):  # noqa: N802 (OpenCV's name)
+        return True
+
+    def read(self):
+        if self.i >= self.n:
+            return False, None
+        self.i += 1
+        return True, np.zeros((8, 8, 3), np.uint8)
+
+    def get(self, prop):
+        return {0: (self.i - 1) * 100.0, 5: 10.0, 7: float(self.n)}[prop]
+
+    def release(self):
+        pass
+
+
+class SlowTracker:
+    """A hand in every frame, found at about 3.3 frames/s: a third of the 10 fps video."""
+
+    def world_landmarks(self, rgb):
+        time.sleep(0.3)
+        return np.random.default_rng(0).normal(0, 0.05, (21, 3))
+
+    def close(self):
+        pass
+
+
+class FillsTheDiskWhenStopped(SyntheticSource):
+    """Synthetic EMG whose first stop (the EMG complete, the video's rest still to be
+    labelled) comes with the disk filling up, as when another program fills it; its next
+    (the session ending) with the room back, so the session's files can be written."""
+
+    def __init__(self, disk):
+        super().__init__()
+        self.disk, self.stops = disk, 0
+
+    def stop(self):
+        self.stops += 1
+        filler = self.disk / "filler"
+        if self.stops == 1:
+            with open(filler, "wb", buffering=0) as f:
+                try:
+                    while f.write(b"\0" * 65536):
+                        pass
+                except OSError:
+                    pass  # full
+        else:
+            filler.unlink(missing_ok=True)
+        super().stop()
+
+
+def test_a_full_disk_while_the_video_is_labelled_after_the_emg_ends_the_session(
+        tmp_path, disk_of_8_mb, room_claimed):
+    video = tmp_path / "clip.avi"
+    video.write_bytes(b"stand-in")  # the capture stand-in reads it
+    out = disk_of_8_mb / "s"
+    lines = []
+    src = FillsTheDiskWhenStopped(disk_of_8_mb)
+    result = record(out, minutes=3 / 60, source=src, camera=str(video),
+                    capture=SlowVideo(30), tracker=SlowTracker(), progress=lines.append,
+                    stream_every_s=0.2, install_signals=False)
+    assert any(line.startswith("labelling the last") for line in lines), lines
+    assert src.stops >= 2  # the disk filled while labelling, and had room again at the end
+    # the stream could not be written: the session ends then, not at the video's end
+    assert result.status == "fault", result.message
+    assert f"the disk holding {out} is full" in result.message
+    doc = json.loads((out / "session.json").read_text())
+    assert doc["status"] == "fault" and doc["camera"]["frames"] < 30
+    assert doc["emg"]["samples"] == 1500
 
 
 # --------------------------------------------------------------------------- --force
@@ -467,5 +559,7 @@ def test_a_slow_disk_holds_up_neither_the_emg_nor_the_session(tmp_path, monkeypa
     # is written after the pre-flight read the first samples, before the loop)
     assert gaps[1:].max() < 1.0
     assert "the disk is slow" in caplog.text
-    # what reached the disk late is whole: the stream holds the session
-    assert on_disk(out / "partial")[0] == rec.n_times
+    # what reached the disk late is whole: the stream holds the session (and the rest of
+    # its last chunk, which the session's files cut at the planned samples)
+    cut = json.loads((out / "session.json").read_text())["emg"]["samples_cut"]
+    assert on_disk(out / "partial")[0] == rec.n_times + cut

@@ -227,6 +227,26 @@ def test_record_view_encodes_the_newest_camera_frame():
     assert s["hand_share"] is None and len(s["coverage"]["share"]) == 15
 
 
+def test_the_views_time_is_the_emgs_and_it_says_when_labelling_goes_on():
+    from export.labels.preview import RecordView
+    from export.labels.record import LABELLING_STAGE
+
+    store, lstore = EmgStore(8, 500.0), LabelStore()
+    rv = RecordView(store, lstore, "synthetic", seconds=60.0)
+    s = rv()
+    assert s["elapsed_s"] == 0.0 and s["left_s"] == 60.0 and s["stage"] == "recording"
+    store.add(np.zeros((8, 5000)), time.monotonic())  # 10 s of samples, at once
+    store.gap_samples = 2500  # and 5 s of a reconnect's silence, to be filled
+    s = rv()
+    # the session ends by samples: its elapsed and left are theirs, not the wall clock's
+    assert s["elapsed_s"] == pytest.approx(15.0) and s["left_s"] == pytest.approx(45.0)
+    store.add(np.zeros((8, 25000)), time.monotonic())
+    rv.stage = LABELLING_STAGE  # the EMG is complete, the video's rest is labelled
+    s = rv()
+    assert s["elapsed_s"] == 60.0 and s["left_s"] == 0.0
+    assert s["stage"] == "labelling the rest of the video"
+
+
 # ----------------------------------------------------------------------------- session
 
 

@@ -275,9 +275,11 @@ function secs(v) { return v === null || v === undefined ? "-" : `${Math.round(v)
 // A recording session: no model runs; the camera, the counters and the coverage.
 function updateRecord(s) {
   drawFrame(s.frame);
-  const left = s.left_s === null || s.left_s === undefined ? "" : `, ${secs(s.left_s)} left`;
+  const after = s.stage && s.stage !== "recording";  // the EMG is complete
+  const left = after ? `, ${s.stage}` : s.left_s === null || s.left_s === undefined ? ""
+    : `, ${secs(s.left_s)} left`;
   el("rec-time").textContent = s.seconds ? `${secs(s.elapsed_s)} of ${secs(s.seconds)}${left}`
-    : secs(s.elapsed_s);
+    : secs(s.elapsed_s) + (after ? `, ${s.stage}` : "");
   const share = s.hand_share === null || s.hand_share === undefined ? "-"
     : `${Math.round(100 * s.hand_share)} %`;
   const found = el("hand-found");
@@ -294,7 +296,8 @@ function updateRecord(s) {
   banner.setAttribute("data-stale", String(!!s.stale));
   document.body.setAttribute("data-safe", String(!!s.safe_pose));
   const time = s.seconds ? `${secs(s.elapsed_s)} of ${secs(s.seconds)}` : secs(s.elapsed_s);
-  banner.textContent = s.stream !== "streaming" ? `NO EMG YET from ${s.source ?? "the source"}`
+  banner.textContent = after ? `EMG complete (${time}): ${s.stage}`
+    : s.stream !== "streaming" ? `NO EMG YET from ${s.source ?? "the source"}`
     : !s.hands || !s.hands.camera ? "NO HAND IN VIEW: show the whole hand to the camera"
       : `recording ${time}: the camera sees the hand`;
 }
