@@ -425,18 +425,19 @@ def test_sigint_ends_a_running_session_with_everything_written(tmp_path):
 
 def test_minutes_are_counted_in_samples_from_the_first_one(tmp_path):
     out = tmp_path / "s"
-    result = record(out, minutes=2 / 60, source="synthetic", labels=_flat_labels(60),
+    # 2.01 s: 1005 samples at 500 Hz, not a whole number of the source's 10-sample chunks
+    result = record(out, minutes=2.01 / 60, source="synthetic", labels=_flat_labels(60),
                     progress=quiet, install_signals=False)
     assert result.status == "complete" and "minutes recorded" in result.message
     rec = read_recording(out / "recording.fif")
-    # the 1000 samples of 2 s at 500 Hz exactly: the rest of the last chunk read is cut
-    assert rec.n_times == 1000
+    # the 1005 samples exactly: the rest of the last chunk read is cut
+    assert rec.n_times == 1005
     doc = json.loads((out / "session.json").read_text())
-    assert doc["emg"]["samples"] == 1000 and 0 <= doc["emg"]["samples_cut"] < 50
+    assert doc["emg"]["samples"] == 1005 and 0 < doc["emg"]["samples_cut"] < 50
     clock = np.load(out / "emg_clock.npz")
-    assert len(clock["sdk_timestamp"]) == len(clock["package"]) == 1000
+    assert len(clock["sdk_timestamp"]) == len(clock["package"]) == 1005
     # the arrival points count what is kept: the last one is the cut's
-    assert clock["arrival_n"][-1] == 1000 and (np.diff(clock["arrival_n"]) > 0).all()
+    assert clock["arrival_n"][-1] == 1005 and (np.diff(clock["arrival_n"]) > 0).all()
 
 
 class FastSource(SyntheticSource):
