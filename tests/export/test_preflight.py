@@ -18,6 +18,7 @@ from testkit import GIF, needs_model, user_error
 import export.labels.preflight as preflight
 from edge.errors import UserError
 from edge.sources import Source
+from edge.sources.synthetic import SyntheticSource
 from export.cli import main
 from export.labels.labelling import PacedAngles
 from export.labels.record import planned_samples, record
@@ -145,6 +146,97 @@ def test_a_source_that_never_delivers(tmp_path):
     assert src.starts == 1 and src.stops >= 1  # started by the check, stopped again
     assert not out.exists() and listing(tmp_path) == []
     assert not any(line.startswith("pre-flight: EMG") for line in lines)
+
+
+class DeviceCapture:
+    """A camera device's capture (the ``capture=`` seam, ``camera="0"``): a frame every 30 ms
+    until it is released."""
+
+    def __init__(self):
+        self.opened = self.released = 0
+
+    def __call__(self, source):
+        self.opened += 1
+        return self
+
+    def isOpened(self):  # noqa: N802 (OpenCV's name)
+        return True
+
+    def grab(self):
+        time.sleep(0.03)
+        return True
+
+    def retrieve(self):
+        return True, np.zeros((8, 8, 3), np.uint8)
+
+    def release(self):
+        self.released += 1
+
+
+class ClosingTracker:
+    """The hand model's stand-in: no hand in any frame; counts its closes."""
+
+    closed = 0
+
+    def world_landmarks(self, rgb):
+        return None
+
+    def close(self):
+        self.closed += 1
+
+
+def test_a_failure_after_the_camera_and_model_opened_closes_them(tmp_path):
+    out = tmp_path / "s"
+    src, cap, tracker = NeverDelivers(), DeviceCapture(), ClosingTracker()
+    lines = []
+    with pytest.raises(UserError, match="no EMG from never within 0.3 s"):
+        record(out, minutes=1, source=src, camera="0", capture=cap, tracker=tracker,
+               progress=lines.append, first_samples_s=0.3, install_signals=False)
+    # the camera and the model passed their checks (they were open), the EMG failed
+    assert [line.split()[1] for line in lines] == ["output", "camera", "hand", "disk"]
+    assert cap.opened == 1 and cap.released == 1  # the grab thread released the device
+    assert tracker.closed == 1
+    assert src.stops >= 1
+    assert not out.exists() and listing(tmp_path) == []
+
+
+class CountingSynthetic(SyntheticSource):
+    stops = 0
+
+    def stop(self):
+        self.stops += 1
+        super().stop()
+
+
+def _raise(exc):
+    def fail(*args, **kwargs):
+        raise exc
+    return fail
+
+
+@pytest.mark.parametrize("where, exc", [
+    ("Preview", RuntimeError("a bug")),
+    ("remove_old_session", KeyboardInterrupt()),
+    ("begin", KeyboardInterrupt()),
+], ids=["a-bug-in-the-preview", "ctrl-c-in-force", "ctrl-c-as-the-stream-begins"])
+def test_an_end_between_the_pre_flight_and_the_session_closes_everything(
+        tmp_path, monkeypatch, where, exc):
+    import export.labels.record as record_mod
+    from export.labels.stream import SessionStream
+
+    if where == "begin":
+        monkeypatch.setattr(SessionStream, "begin", _raise(exc))  # partial/ is made by then
+    else:
+        monkeypatch.setattr(record_mod, where, _raise(exc))
+    out = tmp_path / "s"
+    src, cap, tracker = CountingSynthetic(), DeviceCapture(), ClosingTracker()
+    with pytest.raises(type(exc)):
+        record(out, minutes=1, source=src, camera="0", capture=cap, tracker=tracker,
+               force=True, progress=quiet, install_signals=False)
+    assert cap.released == 1 and tracker.closed == 1 and src.stops >= 1
+    # no partial/ left to refuse the next try, nothing else either
+    assert listing(tmp_path) in ([], ["s"])
+    assert not (out / "partial").exists()
 
 
 # --------------------------------------------------------------------------- the output
