@@ -9,6 +9,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 #: The repository's root; CI lays a read-only copy of shared/ beside the clone.
@@ -73,3 +74,30 @@ def count_fused(features):
 
     features._fast = spy
     return calls
+
+
+class SlowVideo:
+    """A video file's capture: ``n`` frames at 10 fps, each frame's time from its position."""
+
+    def __init__(self, n):
+        self.n, self.i, self.opened = n, 0, 0
+
+    def __call__(self, source):
+        self.i = 0
+        self.opened += 1
+        return self
+
+    def isOpened(self):  # noqa: N802 (OpenCV's name)
+        return True
+
+    def read(self):
+        if self.i >= self.n:
+            return False, None
+        self.i += 1
+        return True, np.full((8, 8, 3), self.i % 256, np.uint8)
+
+    def get(self, prop):
+        return {0: (self.i - 1) * 100.0, 5: 10.0, 7: float(self.n)}[prop]
+
+    def release(self):
+        pass

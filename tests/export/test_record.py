@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from testkit import GIF, ROOT, needs_model
+from testkit import GIF, ROOT, SlowVideo, needs_model
 
 from edge.errors import UserError
 from edge.recordings import bad_mask, read_recording
@@ -466,33 +466,6 @@ def test_elapsed_and_left_are_the_emgs_own_time(tmp_path):
 
 
 # --------------------------------------------------------------------------- video files
-
-
-class SlowVideo:
-    """A video file's capture: ``n`` frames at 10 fps, each frame's time from its position."""
-
-    def __init__(self, n):
-        self.n, self.i, self.opened = n, 0, 0
-
-    def __call__(self, source):
-        self.i = 0
-        self.opened += 1
-        return self
-
-    def isOpened(self):  # noqa: N802 (OpenCV's name)
-        return True
-
-    def read(self):
-        if self.i >= self.n:
-            return False, None
-        self.i += 1
-        return True, np.full((8, 8, 3), self.i % 256, np.uint8)
-
-    def get(self, prop):
-        return {0: (self.i - 1) * 100.0, 5: 10.0, 7: float(self.n)}[prop]
-
-    def release(self):
-        pass
 
 
 class SlowTracker(FakeTracker):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from testkit import GIF, ROOT, needs_model, user_error
+from testkit import GIF, ROOT, SlowVideo, needs_model, user_error
 
 from edge.errors import UserError
 from edge.recordings import read_recording
@@ -324,32 +324,6 @@ def test_a_full_disk_at_the_start_is_one_clear_error(small_disk):
     with pytest.raises(UserError, match="is full"):
         record(small_disk / "s", minutes=0.05, source="synthetic", labels=flat_labels(5),
                progress=quiet, install_signals=False)
-
-
-class SlowVideo:
-    """A video file's capture: ``n`` frames at 10 fps, each frame's time from its position."""
-
-    def __init__(self, n):
-        self.n, self.i = n, 0
-
-    def __call__(self, source):
-        self.i = 0
-        return self
-
-    def isOpened(self):  # noqa: N802 (OpenCV's name)
-        return True
-
-    def read(self):
-        if self.i >= self.n:
-            return False, None
-        self.i += 1
-        return True, np.zeros((8, 8, 3), np.uint8)
-
-    def get(self, prop):
-        return {0: (self.i - 1) * 100.0, 5: 10.0, 7: float(self.n)}[prop]
-
-    def release(self):
-        pass
 
 
 class SlowTracker:

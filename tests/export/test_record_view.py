@@ -58,6 +58,19 @@ def fetch(url, timeout=3.0):
 # ----------------------------------------------------------------------------- coverage
 
 
+
+def gif_frames(cv2):
+    """The shared real-hand GIF's frames, BGR as OpenCV reads them."""
+    cap = cv2.VideoCapture(str(GIF))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    cap.release()
+    return frames
+
 def test_expected_ranges_are_interior_angles_up_to_straight():
     assert EXPECTED_RANGE.shape == (15, 2)
     assert (EXPECTED_RANGE[:, 1] == 180).all() and (EXPECTED_RANGE[:, 0] >= 0).all()
@@ -275,14 +288,7 @@ def looping_video(path, loops=2):
     """The shared GIF played forward and back ``loops`` times, each frame twice, as an MP4
     at 10 fps (the hand moves at half its speed: a frame with a hand stays a while)."""
     cv2 = pytest.importorskip("cv2")
-    cap = cv2.VideoCapture(str(GIF))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        frames.append(f)
-    cap.release()
+    frames = gif_frames(cv2)
     h, w = frames[0].shape[:2]
     out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, (w, h))
     for _ in range(loops):
@@ -407,13 +413,7 @@ def test_the_tracker_gives_image_landmarks_beside_the_world_ones():
     pytest.importorskip("mediapipe")
     from export.labels.hands import HandTracker
 
-    cap = cv2.VideoCapture(str(GIF))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        frames.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+    frames = [cv2.cvtColor(f, cv2.COLOR_BGR2RGB) for f in gif_frames(cv2)]
     found = 0
     with HandTracker(static_image_mode=True) as tracker:
         for rgb in frames[::4]:
