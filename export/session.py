@@ -40,8 +40,8 @@ import shutil
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from edge.bundle import load_bundle
-from edge.bundle.deploy import deploy_bundle
+from edge.bundle import MANIFEST, load_bundle
+from edge.bundle.deploy import check_device_dir, deploy_bundle
 from edge.cliutil import output_dir
 from edge.errors import UserError
 from edge.model import Model
@@ -392,14 +392,20 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     if bands not in BANDS:
         raise UserError(f"--bands must be one of {', '.join(BANDS)}, got {bands!r}")
     _check_limits(deploy, deploy_anyway, label_delay_ms, max_nmse, min_labelled_minutes)
-    if deploy is not None:
-        deploy = Path(deploy)
-        if deploy.exists() and not deploy.is_dir():
-            raise UserError(f"--deploy {deploy} is not a directory; give the device's bundle "
-                            "directory, e.g. /var/lib/trr-edge")
+    if deploy is not None:  # the device's directory too, before the recording
+        try:
+            deploy = check_device_dir(deploy)
+        except UserError as exc:
+            raise UserError(f"--deploy: {exc}") from None
     out = _check_outputs(out, force)
-    if force:  # an old verdict must not stand for a new session that ends early
+    if force:
+        # nothing of an older session may stand beside this one: its verdict, its run, its
+        # bundle (a session that ends early would leave them, and the commands it prints
+        # would be refused)
         (out / VERDICT).unlink(missing_ok=True)
+        clear_run(out / "run")
+        if (out / "bundle" / MANIFEST).is_file():
+            shutil.rmtree(out / "bundle")
 
     progress(f"[1/6] recording {minutes:g} min into {out}")
     result = record(out, minutes=minutes, force=force, progress=progress, **record_options)
@@ -472,6 +478,11 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
                      f"marked interrupted; freeze them with: trr-export bundle --run "
                      f"{out / 'run'} --out {out / 'bundle'}")
             return SessionOutcome(143 if exc.signal == "SIGTERM" else 130, out)
+        except KeyboardInterrupt:  # Ctrl-C before the first epoch finished: nothing written
+            progress(f"training stopped by Ctrl-C before its first epoch finished: no run kept; "
+                     f"train the recording later with: trr-export train --data {out} "
+                     f"--out {out / 'run'}")
+            return SessionOutcome(130, out)
         save(trained)
     if sigterm.held:
         progress(f"SIGTERM came after training had finished: the finished run is saved in "
@@ -543,7 +554,12 @@ def decide_deployment(out, verdict, deploy, deploy_anyway=False, score=None, pro
         return SessionOutcome(EXIT_REFUSED, out, bundle_dir, score, None, verdict)
     deployed = None
     if deploy is not None:
-        deployed = deploy_bundle(bundle_dir, deploy)
+        try:
+            deployed = deploy_bundle(bundle_dir, deploy)
+        except UserError as exc:  # the verdict must not say done for a deploy that failed
+            doc.update(exit_code=1, deploy_error=str(exc))
+            _write_json(out / VERDICT, doc)
+            raise
         doc["deployed"] = str(deployed.bundle_dir)
         _write_json(out / VERDICT, doc)
         progress(f"deployed to {deployed.bundle_dir}; {deployed.current} -> {deployed.target}. "

@@ -105,6 +105,29 @@ def _remove(path):
         pass
 
 
+def check_device_dir(device_dir):
+    """The device's bundle directory as a Path, if a deploy can switch its ``current`` there;
+    else :class:`UserError` naming the fix: ``device_dir`` is a file, its ``current`` is not a
+    symbolic link, or neither it nor its nearest existing parent may be written by this user.
+    What :func:`deploy_bundle` checks first, for a caller to check before long work."""
+    device = Path(device_dir)
+    if device.exists() and not device.is_dir():
+        raise UserError(f"{device} is not a directory; give the device's bundle directory, "
+                        "e.g. /var/lib/trr-edge")
+    current = device / CURRENT
+    if os.path.lexists(current) and not stat.S_ISLNK(os.lstat(current).st_mode):
+        raise UserError(f"{current} is not a symbolic link; deploy only switches a "
+                        f"'{CURRENT}' link: move it away (e.g. into {device / BUNDLES}/) and "
+                        "deploy again")
+    where = device
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    if not where.is_dir() or not os.access(where, os.W_OK | os.X_OK):
+        raise UserError(f"cannot write {where} (for {device}): run as a user who may write "
+                        "there (sudo), or give another directory")
+    return device
+
+
 def deploy_bundle(src_bundle_dir, device_dir, name=None, now=None):
     """Copy a verified bundle into ``device_dir/bundles/NAME`` and point ``current`` at it.
 
@@ -135,17 +158,11 @@ def deploy_bundle(src_bundle_dir, device_dir, name=None, now=None):
     load_bundle(src)  # refuse a bad bundle before anything is written
     name = default_name(src, now) if name is None else name
     _check_name(name)
-    device = Path(device_dir)
+    device = check_device_dir(device_dir)
     bundles = device / BUNDLES
     final = bundles / name
     current = device / CURRENT
     target = f"{BUNDLES}/{name}"
-    if current.exists() or current.is_symlink():
-        mode = os.lstat(current).st_mode
-        if not stat.S_ISLNK(mode):
-            raise UserError(f"{current} is not a symbolic link; deploy only switches a "
-                            f"'{CURRENT}' link: move it away (e.g. into {bundles}/) and "
-                            "deploy again")
     if os.path.lexists(final):
         raise UserError(f"{final} already exists; a deployed bundle is never replaced: "
                         "choose another --name (or wait a second for a new time stamp)")

@@ -12,6 +12,7 @@ import json
 import numpy as np
 import pytest
 
+from edge.errors import UserError
 from edge.recordings import Recording
 from export.cli import build_parser
 from export.cli import main as export_main
@@ -256,3 +257,55 @@ def test_deploy_anyway_deploys_a_refused_model_with_a_warning(tmp_path):
     doc = json.loads((tmp_path / "s" / "verdict.json").read_text())
     assert doc["deploy_anyway"] and not doc["passed"]
     assert doc["deployed"] == str(outcome.deployed.bundle_dir)
+
+
+def test_a_deploy_that_fails_after_the_checks_passed_says_so_in_the_verdict(tmp_path,
+                                                                           monkeypatch):
+    import export.session
+
+    def refuse(bundle, device):
+        raise UserError(f"cannot create {device}/bundles: Permission denied; run as a user "
+                        "who may write there (sudo)")
+
+    monkeypatch.setattr(export.session, "deploy_bundle", refuse)
+    v = deployment_checks(score(0.3), OK_SYNC, 6.0, 1.6)
+    assert v.passed
+    with pytest.raises(UserError, match="Permission denied"):
+        decide_deployment(tmp_path, v, tmp_path / "device", progress=lambda *_: None)
+    doc = json.loads((tmp_path / "verdict.json").read_text())
+    assert doc["exit_code"] == 1 and doc["deployed"] is None
+    assert "Permission denied" in doc["deploy_error"]
+
+
+def test_a_device_directory_that_cannot_take_the_bundle_is_refused_before_recording(
+        tmp_path, capsys):
+    device = tmp_path / "device"
+    device.mkdir()
+    (device / "current").write_text("not a link\n")
+    code = export_main(["session", "--out", str(tmp_path / "s"), "--source", "synthetic",
+                        "--deploy", str(device)])
+    err = capsys.readouterr().err
+    assert code == 1 and "current is not a symbolic link" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "s").exists()  # refused before anything was recorded
+
+
+def test_force_removes_the_older_sessions_run_and_bundle_before_recording(tmp_path,
+                                                                          monkeypatch):
+    """A session run again with --force that ends early leaves no run or bundle of the older
+    session beside its recording (the commands it prints would be refused)."""
+    import types
+
+    import export.session
+
+    out = tmp_path / "s"
+    (out / "run").mkdir(parents=True)
+    for name in ("checkpoint.pt", "run.json", "validation.npz"):
+        (out / "run" / name).write_text("old")
+    (out / "bundle").mkdir()
+    (out / "bundle" / "manifest.json").write_text("{}")
+    monkeypatch.setattr(export.session, "record", lambda out, **_: types.SimpleNamespace(
+        exit_code=130, status="interrupted", message="stopped by SIGINT", summary={}))
+    outcome = run_session(out, force=True, progress=lambda *_: None)
+    assert outcome.exit_code == 130
+    assert not any((out / "run").iterdir()) and not (out / "bundle").exists()
