@@ -41,7 +41,8 @@ from edge.model import Model, int8_difference
 from edge.rawemg import INPUTS as RAW_INPUTS
 from export import nets
 from export.kinds import COVARIANCE_KINDS, FEATURE_NAMES, MODEL_KINDS
-from export.train import load_run
+from export.labels.stream import disk_full_message, is_disk_full
+from export.train import CHECKPOINT, load_run
 
 log = logging.getLogger(__name__)
 
@@ -294,6 +295,14 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False
             shutil.rmtree(out_dir)
         out_dir.parent.mkdir(parents=True, exist_ok=True)
         tmp.rename(out_dir)
+    except OSError as exc:  # a full disk or a directory that cannot be written: one line
+        then = f"run 'trr-export bundle --run {run_dir} --out {out_dir}' again"
+        if is_disk_full(exc):
+            # the float model and its int8 copy are about the checkpoint's size and a quarter
+            need = 2 * (run_dir / CHECKPOINT).stat().st_size
+            raise UserError(disk_full_message(out_dir.parent, need, then)) from exc
+        raise UserError(f"cannot write the bundle to {out_dir} ({exc.strerror or exc}); make "
+                        f"{out_dir.parent} writable, then {then}") from exc
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -240,3 +240,21 @@ def test_leave_one_subject_out_protocol(tmp_path):
     assert subjects == {"Subject_01", "Subject_02", "Subject_03"}
     assert {r.split(",")[1] for r in rows} == {"trr-simplified", "mean"}
     assert "leave-one-subject-out" in (out / "report.md").read_text()
+
+
+def test_a_bundle_the_disk_refuses_is_one_line_and_leaves_nothing(tiny_bundle, tmp_path,
+                                                                   capsys, monkeypatch):
+    import errno
+
+    import export.bundle_writer
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(export.bundle_writer, "write_manifest", full)
+    out = tmp_path / "b"
+    code = export_main(["bundle", "--run", str(tiny_bundle / "run"), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "is full" in err and "trr-export bundle --run" in err
+    assert not out.exists() and not list(tmp_path.glob(".bundle-*"))
