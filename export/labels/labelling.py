@@ -133,6 +133,10 @@ class LabelThread(threading.Thread):
         super().__init__(name="record-labels", daemon=True)
         self.labels, self.store, self.start_t = labels, store, start_t
         self.teleop, self.preview = teleop, preview
+        # set when the EMG is complete: frames labelled after it are not sent to the hand
+        # (they are the past); the hand gets the safe pose instead, from this thread
+        self.teleop_off = threading.Event()
+        self._safe_sent = False
         self.stop_event = threading.Event()
         self.done = threading.Event()
         self.error = None
@@ -161,7 +165,11 @@ class LabelThread(threading.Thread):
                 self.first_wall = now if self.first_wall is None else self.first_wall
                 self.last_wall = now
                 if self.teleop is not None:
-                    self.teleop.update(f.t, f.angles)
+                    if not self.teleop_off.is_set():
+                        self.teleop.update(f.t, f.angles)
+                    elif not self._safe_sent:  # the session is over: no more past targets
+                        self.teleop.sink.safe_pose()
+                        self._safe_sent = True
                 if self.preview is not None:
                     self.preview.show(f.image, bool(np.isfinite(f.angles).all()), f.points)
             self.ended = not (self.stop_event.is_set() or reached_until)

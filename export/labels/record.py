@@ -326,6 +326,7 @@ def _finish_labels(lt, src, until, signals, status, message, progress, every, st
     lt.until = until
     if getattr(lt.labels, "kind", None) != "file" or lt.done.is_set():
         return status, message
+    lt.teleop_off.set()  # a teleoperated hand does not replay the video labelled from now on
     if view is not None:  # live view
         view.stage = LABELLING_STAGE
     t0 = time.monotonic()

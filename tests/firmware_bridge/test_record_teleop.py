@@ -6,12 +6,16 @@ The camera is a label stand-in (:class:`export.labels.labelling.PacedAngles`), s
 no hand model; the hand is a real pseudo-terminal decoded frame by frame.
 """
 
+import json
+import time
+
 import numpy as np
+from testkit import SlowVideo
 
 from edge.guard import Guard
 from export.labels.labelling import PacedAngles
 from export.labels.record import record
-from firmware_bridge.protocol import MSG_JOINT_TARGETS, MSG_SAFE_POSE
+from firmware_bridge.protocol import MSG_HEARTBEAT, MSG_JOINT_TARGETS, MSG_SAFE_POSE
 
 FPS = 30.0
 PIP = 4  # Index_PIP in the bundle's joint order
@@ -74,3 +78,42 @@ def test_the_hand_follows_the_guarded_camera_angles(tmp_path, pty_hand_cls):
     k_before = msgs.index(targets[first_after - 1])
     assert MSG_SAFE_POSE in kinds[k_before:k_after]
     assert kinds[-1] == MSG_SAFE_POSE
+
+
+class SlowTracker:
+    """A hand in every frame, found at about 6.7 frames/s: slower than the 10 fps video."""
+
+    def world_landmarks(self, rgb):
+        time.sleep(0.15)
+        return np.random.default_rng(0).normal(0, 0.05, (21, 3))
+
+    def close(self):
+        pass
+
+
+def test_video_labelled_after_the_emg_is_not_replayed_on_the_hand(tmp_path, pty_hand_cls):
+    """A video labelled slower than real time is labelled to its end after the EMG is
+    complete; those frames are the past: the hand gets the safe pose, not their targets."""
+    hand = pty_hand_cls()
+    video = tmp_path / "clip.avi"
+    video.write_bytes(b"stand-in")  # the capture stand-in reads it
+    out = tmp_path / "s"
+    result = record(out, minutes=3 / 60, source="synthetic", camera=str(video),
+                    capture=SlowVideo(60), tracker=SlowTracker(),
+                    hand=f"serial:{hand.slave_path}", progress=lambda line: None,
+                    install_signals=False)
+    assert result.status == "complete"
+    assert hand.wait_for(lambda ms: ms and ms[-1].msg_type == MSG_SAFE_POSE, timeout=3)
+    doc = json.loads((out / "session.json").read_text())
+    labelled = doc["labelling"]["frames_labelled"]
+    assert doc["labelling"]["labelled_after_recording_s"] > 0.5
+    # only the frames labelled while the EMG ran went to the hand (about 20 of 30)
+    sent = doc["hand"]["targets"]
+    assert 5 <= sent <= labelled - 5, (sent, labelled)
+    msgs = hand.snapshot()
+    targets = [m for m in msgs if m.msg_type == MSG_JOINT_TARGETS]
+    assert 0 < len(targets) <= sent
+    last = msgs.index(targets[-1])
+    after = [m.msg_type for m in msgs[last + 1:]]
+    # after the last target: the safe pose (and the link's heartbeats), nothing else
+    assert MSG_SAFE_POSE in after and set(after) <= {MSG_SAFE_POSE, MSG_HEARTBEAT}, after
