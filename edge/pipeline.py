@@ -18,8 +18,12 @@ time), the sample clock (window end / fs) in an offline replay. :meth:`Pipeline.
 the only way the rest of the program tells the guard that the hand went to its safe pose, so
 no caller can hand it a time from another clock. With ``stale_s`` set, a prediction whose
 newest sample is older than that when its chunk is pushed (a backlog after the process was
-frozen, a catch-up burst) updates the windows and sequences but is neither computed nor sent:
-it is counted in ``Monitor.stale_predictions``.
+frozen, a catch-up burst) updates the windows and sequences but is neither computed nor sent,
+and one whose chunk arrived more than that long ago by the time the model has answered (the
+process frozen while it computed) is not sent: both are counted in
+``Monitor.stale_predictions``. What no process can rule out is being frozen between that last
+look at the clock and the write itself; the one target then sent late is the one the hand was
+about to get, a speed-limited step from the last it had.
 """
 
 import logging
@@ -112,6 +116,7 @@ class Pipeline:
         self.on_prediction = on_prediction
         self.clock = clock
         self.guard_clock = guard_clock
+        self.stale_s = None if stale_s is None else float(stale_s)
         self.stale_samples = None if stale_s is None else float(stale_s) * self.spec.fs
         self.budget_ms = 1000.0 * self.step / self.spec.fs
         self._seq = np.zeros((self.spec.seq_len, self.spec.n_features), dtype=np.float32)
@@ -194,7 +199,13 @@ class Pipeline:
             self.sequences.sequence(self._seq)
             t1 = self.clock()
             raw = self.model.predict_one(self._seq)
-            inf_ms = 1000.0 * (self.clock() - t1)
+            t2 = self.clock()
+            inf_ms = 1000.0 * (t2 - t1)
+            if self.stale_s is not None and t2 - arrival > self.stale_s:
+                # frozen while it computed: the answer is as old as its chunk, the hand not
+                if self.monitor is not None:
+                    self.monitor.stale_predictions += 1
+                continue
             t = self.base + end
             guarded = raw if self.guard is None else \
                 self.guard.apply(raw, self.guard_time(t))

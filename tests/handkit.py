@@ -178,9 +178,10 @@ def offline_guarded(bundle_dir, cfg, emg, step, chunk=10):
 class Running:
     """The daemon in a thread, stopped (and joined) on exit."""
 
-    def __init__(self, cfg, source, hand, duration_s=120.0):
+    def __init__(self, cfg, source, hand, duration_s=120.0, model=None):
         bundle = load_bundle(cfg.bundle)
-        self.daemon = Daemon(cfg, bundle, Model(bundle), source=source, sink=hand)
+        model = Model(bundle) if model is None else model(bundle)
+        self.daemon = Daemon(cfg, bundle, model, source=source, sink=hand)
         hand.newest = lambda: self.daemon.pipeline.n_samples
         self.thread = threading.Thread(target=self.daemon.run,
                                        kwargs={"duration_s": duration_s}, daemon=True)

@@ -38,6 +38,7 @@ from handkit import (
 )
 
 from edge.bundle.deploy import deploy_bundle
+from edge.model import Model
 
 FS = 500
 CONTEXT = 600  # samples behind the first prediction of a fresh pipeline (1.2 s)
@@ -168,6 +169,46 @@ def test_a_frozen_loop_sends_no_backlog_and_follows_again(bundle, rate):
         assert np.abs(e[3] - SAFE).max() <= cfg.guard.max_speed_dps * (e[1] - first[1] + 0.1) \
             + cfg.guard.max_speed_dps * 0.1 + 1e-6
     assert_tracks(hand, cfg, bundle, src.samples(), step, stop + int(SETTLE_S * FS))
+
+
+class FreezesOnce(Model):
+    """The model, but the process freezes for 0.6 s inside its 200th answer (a SIGSTOP or a
+    swap storm while it computes)."""
+
+    calls, frozen_at = 0, None
+
+    def predict_one(self, seq):
+        out = super().predict_one(seq)
+        FreezesOnce.calls += 1
+        if FreezesOnce.calls == 200:
+            FreezesOnce.frozen_at = time.monotonic()
+            time.sleep(0.6)
+        return out
+
+
+def test_a_loop_frozen_while_the_model_computes_does_not_send_that_answer(bundle):
+    """The answer computed across a 0.6 s freeze is as old as its chunk when it comes back:
+    it never reaches the hand; the hand goes safe, ramps from the safe pose, and then gets
+    the offline angles again."""
+    FreezesOnce.calls, FreezesOnce.frozen_at = 0, None
+    cfg = config(bundle)
+    src, hand = FaultySynthetic(seed=9), HandTape()
+    with Running(cfg, src, hand, model=FreezesOnce) as d:
+        wait_until(lambda: FreezesOnce.frozen_at is not None, what="the freeze")
+        n_at = src.n
+        wait_until(lambda: max(hand.targets()) >= n_at + SETTLE_S * FS + 500,
+                   what="targets well after the freeze")
+    assert d.monitor.stale_predictions >= 1
+    before = [e for e in hand.events if e[0] == "angles" and e[1] < FreezesOnce.frozen_at]
+    first = first_after(hand, FreezesOnce.frozen_at)
+    gap_s = (first[2] - before[-1][2]) / FS
+    print(f"frozen inside the model: {d.monitor.stale_predictions} stale predictions not "
+          f"sent; the first target after the freeze is {gap_s:.3f} s of signal after the last "
+          f"before it")
+    # the answer computed across the freeze (one step after the last target) is not sent
+    assert gap_s >= 0.6 - cfg.guard.safe_after_ms / 1000.0, gap_s
+    assert_ramps_from_safe(first, cfg)
+    assert_tracks(hand, cfg, bundle, src.samples(), 50, n_at + int(SETTLE_S * FS))
 
 
 def test_a_huge_spike_without_the_saturation_check_then_the_model_again(bundle):
@@ -310,12 +351,22 @@ def test_sigcont_after_sigstop_sends_no_backlog(bundle, no_gate_config):
     # paced, so sample t exists at t0 + t / fs; t0 from the freshest target
     t0 = min(arrival - t / FS for arrival, t, _ in got)
     ages = np.array([arrival - t / FS - t0 for arrival, t, _ in got])
-    after = [g for g in got if g[0] >= t_cont]
-    late = int((ages[len(got) - len(after):] > 0.5).sum())
-    print(f"SIGCONT: {len(after)} targets after it, {late} older than 0.5 s, oldest "
-          f"{ages[len(got) - len(after):].max():.3f} s")
-    assert late == 0, f"{late} targets older than 0.5 s reached the hand after SIGCONT"
+    n_before = sum(g[0] < t_cont for g in got)
+    after = got[n_before:]
+    late = ages[n_before:] > 0.5
+    print(f"SIGCONT: {len(after)} targets after it, {int(late.sum())} older than 0.5 s, "
+          f"oldest {ages[n_before:].max():.3f} s")
     cfg = config(bundle)
+    # No process can rule out being stopped between its last look at the clock and the write
+    # itself: then the one target it was writing arrives after SIGCONT. It may be the first,
+    # and it is the target the hand was about to get: one speed-limited step (50 Hz) from the
+    # last one before the stop. None of the backlog is sent.
+    if late[0]:
+        step = np.abs(after[0][2] - got[n_before - 1][2]).max()
+        assert step <= cfg.guard.max_speed_dps / 50 + 0.01, step
+        after, late = after[1:], late[1:]
+    assert not late.any(), f"{int(late.sum())} targets older than 0.5 s reached the hand " \
+                           "after SIGCONT"
     assert np.abs(after[0][2] - SAFE).max() <= cfg.guard.max_speed_dps * 0.1 + 0.01
     received = {t: a for _, t, a in got}
     emg = synthetic_signal(max(received) + 1, seed=9)
