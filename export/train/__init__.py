@@ -53,6 +53,9 @@ The parts (each imports its siblings directly; this package re-exports their nam
     the training loop, :func:`fit_network`, and the validation block;
 :mod:`export.train.model`
     :func:`train_model` and its result, :class:`Trained`;
+:mod:`export.train.finetune`
+    calibration: :func:`finetune` of an existing run on a person's recordings, the schedule
+    :data:`CALIBRATION`, :func:`check_init`, :func:`load_trained`;
 :mod:`export.train.runs`
     a run on disk: :func:`save_run`, :func:`load_run`, :func:`check_run_dir`, the resume
     state (:func:`save_resume`, :func:`load_resume`);
@@ -79,6 +82,16 @@ from export.train.config import (
     training_settings,
 )
 from export.train.data import MIN_LABELLED_MINUTES
+from export.train.finetune import (
+    CALIBRATION,
+    LAYERS,
+    Calibration,
+    check_init,
+    finetune,
+    init_info,
+    load_trained,
+    read_init,
+)
 from export.train.loop import (
     SigtermGuard,
     TrainingInterrupted,
@@ -127,14 +140,15 @@ from export.train.sequences import (
 )
 
 __all__ = [
-    "ARCH_DEFAULTS", "AUGMENTS", "CHECKPOINT", "COVARIANCE_KINDS", "FEATURE_NAMES",
-    "LIMIT_MARGIN_DEG", "MIN_LABELLED_MINUTES", "MIN_SEQUENCES", "MODEL_KINDS",
-    "PREDICT_BATCH", "RESUME", "ROTATION_SHIFTS", "RUN_FILE", "RUN_FILES", "STATUSES",
-    "VALIDATION", "FeatureMaker", "RunWriter", "Sequences", "SigtermGuard", "TrainConfig",
-    "Trained", "TrainingInterrupted", "TrainingTerminated", "augment_refusal", "build_net",
-    "check_resume_state", "check_run_dir", "clear_run", "contiguous_validation", "fit_network",
-    "hold_sigterm", "labelled_sequences", "load_resume", "load_run", "raw_input_dict",
-    "recording_shape", "rotated_training_sequences", "run_bytes", "save_resume", "save_run",
-    "seed_everything", "sigterm_as_interrupt", "split_part", "train_model", "training_settings",
-    "valid_targets",
+    "ARCH_DEFAULTS", "AUGMENTS", "CALIBRATION", "CHECKPOINT", "COVARIANCE_KINDS",
+    "FEATURE_NAMES", "LAYERS", "LIMIT_MARGIN_DEG", "MIN_LABELLED_MINUTES", "MIN_SEQUENCES",
+    "MODEL_KINDS", "PREDICT_BATCH", "RESUME", "ROTATION_SHIFTS", "RUN_FILE", "RUN_FILES",
+    "STATUSES", "VALIDATION", "Calibration", "FeatureMaker", "RunWriter", "Sequences",
+    "SigtermGuard", "TrainConfig", "Trained", "TrainingInterrupted", "TrainingTerminated",
+    "augment_refusal", "build_net", "check_init", "check_resume_state", "check_run_dir",
+    "clear_run", "contiguous_validation", "finetune", "fit_network", "hold_sigterm",
+    "init_info", "labelled_sequences", "load_resume", "load_run", "load_trained",
+    "raw_input_dict", "read_init", "recording_shape", "rotated_training_sequences", "run_bytes",
+    "save_resume", "save_run", "seed_everything", "sigterm_as_interrupt", "split_part",
+    "train_model", "training_settings", "valid_targets",
 ]

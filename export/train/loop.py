@@ -179,8 +179,16 @@ def _snapshot(net, opt, sched, gen, epoch, best, best_epoch, best_state, stale, 
     }
 
 
+def _val_loss(net, loss_fn, xv, yv):
+    """The mean loss of ``net`` (put in eval mode) on the validation block."""
+    net.eval()
+    with torch.no_grad():
+        return sum(loss_fn(net(xv[i : i + 2048]), yv[i : i + 2048]).item()
+                   * len(xv[i : i + 2048]) for i in range(0, len(xv), 2048)) / len(xv)
+
+
 def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None, on_improved=None,
-                resume=None):
+                resume=None, keep_initial=False):
     """Train ``net`` in place with early stopping; the best weights are restored.
 
     Parameters
@@ -193,6 +201,11 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None, on_imp
         (the module's Contract); ``history`` has ``status="in progress"``.
     resume : dict, optional
         A ``state`` of an earlier call on the same data and settings: go on after its epoch.
+    keep_initial : bool
+        The weights ``net`` starts with are epoch 0: their validation loss is the one to beat
+        and they are the best weights until an epoch beats it (fine-tuning: never worse on
+        the validation block than the model it started from; ``best_epoch`` 0 when no epoch
+        did).  The history then also holds ``initial_val_loss``.
 
     Returns
     -------
@@ -220,6 +233,12 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None, on_imp
     best, best_state, best_epoch, stale = math.inf, None, 0, 0
     history = {"train_loss": [], "val_loss": [], "lr": []}
     epoch, state = 0, None
+    if keep_initial and resume is None:
+        best = _val_loss(net, loss_fn, xv, yv)
+        best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        history["initial_val_loss"] = [best]
+        if progress:
+            progress(f"epoch   0/{cfg.epochs}  val {best:.4f} (the initial weights)")
     if resume is not None:
         check_resume_state(net, resume)
         net.load_state_dict(resume["net"])
@@ -255,10 +274,7 @@ def fit_network(net, x_tr, y_tr, x_val, y_val, cfg, batch, progress=None, on_imp
                     f"training diverged: the train loss of epoch {epoch} is {train_loss} "
                     "(NaN or infinite); check the recordings for huge angle or EMG values "
                     "outside BAD_* spans, or train with a lower learning rate")
-            net.eval()
-            with torch.no_grad():
-                val_loss = sum(loss_fn(net(xv[i : i + 2048]), yv[i : i + 2048]).item()
-                               * len(xv[i : i + 2048]) for i in range(0, len(xv), 2048)) / len(xv)
+            val_loss = _val_loss(net, loss_fn, xv, yv)
             sched.step(val_loss)
             lr = opt.param_groups[0]["lr"]
             history["train_loss"].append(train_loss)

@@ -168,20 +168,9 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     if augment == "rotate" and maker.info["features"] != "cmts":
         raise augment_refusal(kind)
     maker.fit([split_part(p)[0] for p in train_parts], groups)
-    seqs = labelled_sequences(maker, train_parts, training=True)
+    seqs = training_sequences(maker, train_parts)
     x_all, y_all = seqs.x, seqs.y
     spec = maker.spec
-    if len(x_all) < MIN_SEQUENCES:
-        seconds = sum(split_part(p)[0].shape[1] for p in train_parts) / spec.fs
-        need = (spec.context + (MIN_SEQUENCES - 1) * spec.hop) / spec.fs
-        bad = (f" ({seqs.n_left_out} more left out: their target sample lies in a BAD_* span "
-               "or has a NaN angle)" if seqs.n_left_out else "")
-        raise UserError(
-            f"only {len(x_all)} training sequences with a valid label{bad} from "
-            f"{seconds:.1f} s of recording in {len(train_parts)} part(s); training needs at "
-            f"least {MIN_SEQUENCES} (at least {need:.1f} s of labelled recording; a sequence "
-            f"spans {spec.context / spec.fs:g} s): use longer recordings"
-            f"{' or fewer BAD_* spans' if seqs.n_left_out else ''}")
     if val_parts:
         val = labelled_sequences(maker, val_parts)
         if not len(val.x):
@@ -191,8 +180,7 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
                 "another recording")
         x_tr, y_tr, x_val, y_val = x_all, y_all, val.x, val.y
     else:
-        rng = np.random.default_rng(cfg.seed)
-        tr, va = contiguous_validation(len(x_all), cfg.val_fraction, rng, maker.spec.seq_len)
+        tr, va = validation_block(len(x_all), cfg, maker.spec)
         x_tr, y_tr, x_val, y_val = x_all[tr], y_all[tr], x_all[va], y_all[va]
     if augment == "rotate":
         # the rotated copies of the training sequences only (never of the validation block)
@@ -208,15 +196,73 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
         net.inputs.mean.copy_(torch.from_numpy(last.mean(0)))
         net.inputs.std.copy_(torch.from_numpy(np.maximum(last.std(0), 1e-6)))
     batch, lr = training_settings(kind, cfg)
+    return fit_trained(kind, net, maker, (x_tr, y_tr, x_val, y_val), y_mean, y_std,
+                       joint_limits(y_all, joint_names), joint_names, replace(cfg, lr=lr),
+                       batch, progress, on_checkpoint, resume,
+                       {"n_bad": seqs.n_left_out, "recentre": maker.recentre,
+                        "augment": augment})
+
+
+def training_sequences(maker, train_parts):
+    """The labelled sequences of the training parts for a fitted ``maker``
+    (:func:`labelled_sequences` with ``training=True``).
+
+    Raises
+    ------
+    UserError
+        Fewer than :data:`MIN_SEQUENCES` have a valid label.
+    """
+    seqs = labelled_sequences(maker, train_parts, training=True)
+    spec = maker.spec
+    if len(seqs.x) < MIN_SEQUENCES:
+        seconds = sum(split_part(p)[0].shape[1] for p in train_parts) / spec.fs
+        need = (spec.context + (MIN_SEQUENCES - 1) * spec.hop) / spec.fs
+        bad = (f" ({seqs.n_left_out} more left out: their target sample lies in a BAD_* span "
+               "or has a NaN angle)" if seqs.n_left_out else "")
+        raise UserError(
+            f"only {len(seqs.x)} training sequences with a valid label{bad} from "
+            f"{seconds:.1f} s of recording in {len(train_parts)} part(s); training needs at "
+            f"least {MIN_SEQUENCES} (at least {need:.1f} s of labelled recording; a sequence "
+            f"spans {spec.context / spec.fs:g} s): use longer recordings"
+            f"{' or fewer BAD_* spans' if seqs.n_left_out else ''}")
+    return seqs
+
+
+def validation_block(n, cfg, spec):
+    """``(train_idx, val_idx)``: the contiguous validation block of ``n`` training sequences
+    (:func:`contiguous_validation`, seeded by ``cfg.seed``, a margin of one sequence)."""
+    return contiguous_validation(n, cfg.val_fraction, np.random.default_rng(cfg.seed),
+                                 spec.seq_len)
+
+
+def joint_limits(y, joint_names, lower=None, upper=None):
+    """The joint limits a bundle stores: the range of the angles ``y`` (n, n_joints), widened
+    by :data:`LIMIT_MARGIN_DEG`, joined with ``lower``/``upper`` when given (a calibrated
+    model keeps its init's range), clamped into the convention's physical range."""
+    lo = np.floor(y.min(axis=0) - LIMIT_MARGIN_DEG)
+    hi = np.ceil(y.max(axis=0) + LIMIT_MARGIN_DEG)
+    if lower is not None:
+        lo, hi = np.minimum(lo, lower), np.maximum(hi, upper)
+    return physical_limits(lo, hi, convention_of(joint_names))
+
+
+def fit_trained(kind, net, maker, data, y_mean, y_std, limits, joint_names, cfg, batch,
+                progress=None, on_checkpoint=None, resume=None, facts=None, keep_initial=False):
+    """Run the loop on standardised angles and wrap the result as :class:`Trained`.
+
+    ``data`` is ``(x_tr, y_tr, x_val, y_val)`` in degrees, ``limits`` ``(lower, upper)``,
+    ``cfg`` the configuration with its final learning rate, ``facts`` what the history adds
+    for the run (``n_bad``, ``recentre``, ``augment``, ...); ``keep_initial`` as
+    :func:`fit_network`'s.  Checkpoints, resuming and :class:`TrainingInterrupted` (its
+    ``trained`` set) as :func:`train_model`'s.
+    """
+    x_tr, y_tr, x_val, y_val = data
 
     def trained(history):
-        history.update(n_train=len(x_tr), n_val=len(x_val), n_bad=seqs.n_left_out,
-                       recentre=maker.recentre, augment=augment, batch=batch, initial_lr=lr)
+        history.update(n_train=len(x_tr), n_val=len(x_val), batch=batch, initial_lr=cfg.lr,
+                       **(facts or {}))
         return Trained(kind, net, maker, y_mean.astype(np.float32), y_std.astype(np.float32),
-                       history, x_val, y_val.astype(np.float32),
-                       *physical_limits(np.floor(y_all.min(axis=0) - LIMIT_MARGIN_DEG),
-                                        np.ceil(y_all.max(axis=0) + LIMIT_MARGIN_DEG),
-                                        convention_of(joint_names)),
+                       history, x_val, y_val.astype(np.float32), *limits,
                        joint_names=joint_names)
 
     def improved(history, state):
@@ -224,8 +270,9 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
 
     try:
         history = fit_network(net, x_tr, (y_tr - y_mean) / y_std, x_val,
-                              (y_val - y_mean) / y_std, replace(cfg, lr=lr), batch, progress,
-                              on_improved=improved if on_checkpoint else None, resume=resume)
+                              (y_val - y_mean) / y_std, cfg, batch, progress,
+                              on_improved=improved if on_checkpoint else None, resume=resume,
+                              keep_initial=keep_initial)
     except TrainingInterrupted as exc:
         exc.trained = trained(exc.history)
         raise

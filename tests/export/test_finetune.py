@@ -1,0 +1,119 @@
+"""Calibration (export.train.finetune): a run fine-tuned on a person's recordings starts from
+its weights and standardisation, learns from the new data, is deterministic for a seed, and
+an init of another shape is refused in one line before any training."""
+
+import numpy as np
+import pytest
+import torch
+
+from edge.errors import UserError
+from export.synth import make_recording
+from export.train import (
+    TrainConfig,
+    check_init,
+    finetune,
+    init_info,
+    load_trained,
+    save_run,
+    train_model,
+)
+
+
+def _part(rec):
+    return rec.emg, rec.angles, rec.bad_mask()
+
+
+@pytest.fixture(scope="module")
+def init():
+    torch.set_num_threads(1)
+    rec = make_recording(seed=0, subject=1, minutes=0.5)
+    return train_model("trr", [_part(rec)], TrainConfig(epochs=2, seed=0))
+
+
+@pytest.fixture(scope="module")
+def person():
+    return [_part(make_recording(seed=0, subject=2, minutes=0.5))]
+
+
+def _weights(net):
+    return {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+
+def _largest_change(a, b):
+    return max(float((a[k] - b[k]).abs().max()) for k in a)
+
+
+def test_it_starts_from_the_init_and_learns_from_the_new_data(init, person):
+    before = _weights(init.net)
+    still = finetune(init, person, TrainConfig(epochs=1, lr=0.0, seed=0))
+    # nothing learnt: the init's weights are the best (epoch 0), returned unchanged
+    assert still.history["best_epoch"] == 0
+    assert _largest_change(_weights(still.net), before) == 0.0
+    assert still.history["initial_val_loss"][0] == pytest.approx(still.history["best_val_loss"])
+    moved = finetune(init, person, TrainConfig(epochs=3, lr=1e-3, seed=0))
+    assert moved.history["best_epoch"] >= 1
+    assert moved.history["best_val_loss"] < moved.history["initial_val_loss"][0]
+    assert _largest_change(_weights(moved.net), before) > 1e-4
+    # the init itself is left as it was, and the outputs keep the init's standardisation
+    assert _largest_change(_weights(init.net), before) == 0.0
+    np.testing.assert_array_equal(moved.y_mean, init.y_mean)
+    np.testing.assert_array_equal(moved.y_std, init.y_std)
+    # the person's own re-centred state, the union of the joint limits
+    assert moved.maker.recentre and moved.maker.state is not init.maker.state
+    assert (moved.lower <= init.lower).all() and (moved.upper >= init.upper).all()
+
+
+def test_head_only_trains_the_layers_after_the_grus(init, person):
+    before = _weights(init.net)
+    head = finetune(init, person, TrainConfig(epochs=2, lr=1e-3, seed=0), layers="head")
+    after = _weights(head.net)
+    changed = {k for k in after if not torch.equal(after[k], before[k])}
+    assert changed and all(k.startswith(("dense_mid.", "out.")) for k in changed)
+    assert all(p.requires_grad for p in head.net.parameters())  # an ordinary network again
+
+
+def test_it_is_deterministic_for_a_seed(init, person):
+    cfg = TrainConfig(epochs=2, lr=1e-3, seed=3)
+    a, b = finetune(init, person, cfg), finetune(init, person, cfg)
+    assert _largest_change(_weights(a.net), _weights(b.net)) == 0.0
+    assert a.history["val_loss"] == b.history["val_loss"]
+
+
+def test_a_run_directory_is_an_init_as_the_model_itself(init, person, tmp_path):
+    save_run(init, tmp_path / "pop", ["Subject_01"], TrainConfig(epochs=2))
+    loaded = load_trained(tmp_path / "pop")
+    x = init.x_val[:50]
+    np.testing.assert_allclose(loaded.predict_sequences(x), init.predict_sequences(x),
+                               atol=1e-5)
+    cfg = TrainConfig(epochs=2, lr=1e-3, seed=0)
+    from_dir, from_model = finetune(tmp_path / "pop", person, cfg), finetune(init, person, cfg)
+    np.testing.assert_allclose(from_dir.history["val_loss"], from_model.history["val_loss"],
+                               rtol=1e-5)
+
+
+@pytest.mark.parametrize(("change", "words"), [
+    ({"n_channels": 6}, "was trained on 8 EMG channels; these recordings have 6"),
+    ({"joint_names": tuple(f"j{i}" for i in range(10))},
+     "predicts 15 joints; these recordings have 10"),
+    ({"bands": "simplified"}, "uses the paper bands, not simplified"),
+    ({"kind": "mlp-cmts"}, "is a trr model, not mlp-cmts"),
+    ({"fs": 2000.0}, "was trained at 500 Hz; these recordings are at 2000 Hz"),
+])
+def test_an_init_of_another_shape_is_refused_in_one_line(init, change, words):
+    info = init_info(init)
+    with pytest.raises(UserError, match=words) as exc:
+        check_init(info, **change, name="--init runs/pop")
+    assert "\n" not in str(exc.value) and "--init runs/pop" in str(exc.value)
+
+
+@pytest.mark.parametrize("kind", ["mlp-tdf", "crnn-raw"])
+def test_kinds_without_covariance_features_cannot_be_fine_tuned(init, kind):
+    with pytest.raises(UserError, match="cannot be fine-tuned"):
+        check_init({**init_info(init), "kind": kind})
+
+
+def test_recordings_of_another_armband_are_refused_before_training(init):
+    rec = make_recording(seed=0, subject=2, minutes=0.5)
+    six = [(rec.emg[:6], rec.angles, rec.bad_mask())]
+    with pytest.raises(UserError, match="8 EMG channels; these recordings have 6"):
+        finetune(init, six, TrainConfig(epochs=1))
