@@ -42,6 +42,19 @@ Re-donned session (``donned=True``)
     motion and noise (other posture sequence).  Its extra parameters come from their own
     random stream, so the first session is bit for bit what it was without the option.
 
+Population (``population=True``)
+    People of one population, as a cross-person evaluation needs: by default every subject
+    number draws an anatomy of its own (other muscle roles' gains, positions, spectra), so two
+    subjects share little but the plan of the forearm. In population mode the muscles' layout
+    and roles (the drive matrix, the muscles' angles, spreads and depths, the spectra, the
+    reference pickup) are drawn once from the seed's population stream, and each person
+    perturbs them from a stream of their own: muscle gains ×0.85–1.15 per drive entry, muscle
+    positions ±0.12 rad, spectra ×0.9–1.1 overall and ×0.95–1.05 per muscle, forearm size
+    ×0.85–1.15 (spreads narrower and depth gains smaller on a thicker forearm, plus ×0.8–1.2 per
+    muscle), the ring's placement (its rotation, ±π/8), contact gains, joint ranges, amplitude,
+    noise, powerline and drift. Motion is each person's own. A re-donned session of a person
+    works as for any subject.
+
 IMU
     Three gyroscope (deg/s) and three accelerometer (g) channels from a slowly
     wandering forearm orientation.
@@ -93,6 +106,9 @@ class SyntheticSubject:
         Constant lag of the stored angles behind the EMG (>= 0).
     donned : bool
         The re-donned session of this subject (module docstring).
+    population : bool
+        A person of the seed's population (module docstring): the shared anatomy with
+        personal perturbations, instead of an anatomy of their own.
 
     Attributes
     ----------
@@ -106,11 +122,12 @@ class SyntheticSubject:
     n_emg = 8
     n_muscles = 14
 
-    def __init__(self, seed=0, subject=1, fs=500.0, offset_ms=0.0, donned=False):
+    def __init__(self, seed=0, subject=1, fs=500.0, offset_ms=0.0, donned=False,
+                 population=False):
         if offset_ms < 0:
             raise ValueError(f"offset_ms must be >= 0, got {offset_ms}")
         self.seed, self.subject, self.fs = int(seed), int(subject), float(fs)
-        self.donned = bool(donned)
+        self.donned, self.population = bool(donned), bool(population)
         self.offset_samples = int(round(offset_ms * self.fs / 1000.0))
         anat = np.random.default_rng([self.seed, self.subject, 1])
         # the first session's streams keep their seeds; a donned session's motion, noise
@@ -123,7 +140,13 @@ class SyntheticSubject:
             don = np.random.default_rng([self.seed, self.subject, 5])
             self.ring_shift = float(don.choice([-1.0, 1.0]) * don.uniform(0.8, 1.2))
             self.contact_change = don.uniform(0.7, 1.4, self.n_emg)
-        self._draw_anatomy(anat)
+        if self.population:
+            # the layout and roles every person shares, then this person's own variation
+            self._draw_anatomy(np.random.default_rng([self.seed, 0, 7]))
+            self._personalise(np.random.default_rng([self.seed, self.subject, 6]))
+        else:
+            self._draw_anatomy(anat)
+        self._mix()
         self._init_state()
 
     # ------------------------------------------------------------------ parameters
@@ -154,23 +177,16 @@ class SyntheticSubject:
         centre = np.where(self.extensor, rng.uniform(75, 120, m), rng.uniform(35, 75, m))
         centre *= rng.uniform(0.9, 1.1)
         self.centre_hz = centre
-        self._src = [
-            SosFilter(butter_sos(2, [c * 0.6, min(c * 1.5, 0.45 * self.fs)], self.fs,
-                                 "bandpass"), 1)
-            for c in centre
-        ]
+        self._source_filters()
         # geometry: muscle angle around the forearm (rad), spread, depth gain
         phi = np.linspace(0, 2 * np.pi, m, endpoint=False) + rng.normal(0, 0.15, m)
         phi[self.extensor] += np.pi  # extensors on the dorsal side
-        spread = rng.uniform(0.45, 0.9, m)
-        depth_gain = rng.uniform(0.4, 1.0, m)
-        rotation = rng.uniform(-np.pi / 8, np.pi / 8)
-        theta = 2 * np.pi * (np.arange(k) + self.ring_shift) / k + rotation
-        d = np.angle(np.exp(1j * (theta[:, None] - phi[None, :])))
-        mix = depth_gain * np.exp(-(d**2) / (2 * spread**2))
-        ref = rng.uniform(0.05, 0.15, m) * depth_gain  # common reference pickup
-        contact = rng.uniform(0.7, 1.3, k) * self.contact_change
-        self.mixing = contact[:, None] * (mix - ref[None, :])
+        self.phi = phi
+        self.spread = rng.uniform(0.45, 0.9, m)
+        self.depth_gain = rng.uniform(0.4, 1.0, m)
+        self.ring_rotation = rng.uniform(-np.pi / 8, np.pi / 8)
+        self.ref_pickup = rng.uniform(0.05, 0.15, m)  # common reference, times the depth gain
+        self.contact = rng.uniform(0.7, 1.3, k)
         self.amplitude_uv = 60.0 * rng.uniform(0.7, 1.3)
         self.noise_uv = rng.uniform(2.0, 4.0)
         self.line_uv = rng.uniform(5.0, 30.0, k)
@@ -179,6 +195,48 @@ class SyntheticSubject:
         self._act = SosFilter(butter_sos(1, 1.0 / (2 * np.pi * 0.030), self.fs), m)
         self._drift = SosFilter(butter_sos(1, 0.3, self.fs), k)
         self._orient = SosFilter(butter_sos(2, 0.5, self.fs), 3)
+
+    def _personalise(self, rng):
+        """Population mode: this person's perturbations of the shared anatomy (drawn into it
+        by :meth:`_draw_anatomy` from the population's stream), from their own stream."""
+        m, k = self.n_muscles, self.n_emg
+        self.range_mcp = 85.0 * rng.uniform(0.85, 1.1)
+        self.range_pip = 100.0 * rng.uniform(0.85, 1.1)
+        self.range_thumb = np.array([40.0, 55.0, 70.0]) * rng.uniform(0.85, 1.15, 3)
+        self.drive = self.drive * rng.uniform(0.85, 1.15, self.drive.shape)  # muscle gains
+        self.phi = self.phi + rng.normal(0, 0.12, m)  # muscle positions
+        self.centre_hz = (self.centre_hz * rng.uniform(0.9, 1.1)  # spectra
+                          * rng.uniform(0.95, 1.05, m))
+        self._source_filters()
+        size = rng.uniform(0.85, 1.15)  # forearm size: a thicker one spreads a muscle less
+        self.spread = self.spread / size
+        self.depth_gain = self.depth_gain * rng.uniform(0.8, 1.2, m) / size
+        self.ring_rotation = rng.uniform(-np.pi / 8, np.pi / 8)  # where the ring sits
+        self.contact = rng.uniform(0.7, 1.3, k)
+        self.amplitude_uv = 60.0 * rng.uniform(0.7, 1.3)
+        self.noise_uv = rng.uniform(2.0, 4.0)
+        self.line_uv = rng.uniform(5.0, 30.0, k)
+        self.line_phase = rng.uniform(0, 2 * np.pi, (3, k))
+        self.drift_uv = rng.uniform(50.0, 200.0, k)
+
+    def _source_filters(self):
+        self._src = [
+            SosFilter(butter_sos(2, [c * 0.6, min(c * 1.5, 0.45 * self.fs)], self.fs,
+                                 "bandpass"), 1)
+            for c in self.centre_hz
+        ]
+
+    def _mix(self):
+        """The electrodes' mixing matrix from the geometry, the reference and the contacts
+        (the ring shifted by :attr:`ring_shift` and the contacts changed for a donned
+        session)."""
+        k = self.n_emg
+        theta = 2 * np.pi * (np.arange(k) + self.ring_shift) / k + self.ring_rotation
+        d = np.angle(np.exp(1j * (theta[:, None] - self.phi[None, :])))
+        mix = self.depth_gain * np.exp(-(d**2) / (2 * self.spread**2))
+        ref = self.ref_pickup * self.depth_gain
+        contact = self.contact * self.contact_change
+        self.mixing = contact[:, None] * (mix - ref[None, :])
 
     def _init_state(self):
         self.n_generated = 0
@@ -309,8 +367,9 @@ class SyntheticSubject:
 
 
 def synthetic_recording(seed=0, subject=1, minutes=1.0, fs=500.0, offset_ms=0.0,
-                        chunk=5000, donned=False):
-    """Generate a whole recording (``donned``: the subject's re-donned session).
+                        chunk=5000, donned=False, population=False):
+    """Generate a whole recording (``donned``: the subject's re-donned session;
+    ``population``: a person of the seed's population).
 
     Returns
     -------
@@ -318,7 +377,7 @@ def synthetic_recording(seed=0, subject=1, minutes=1.0, fs=500.0, offset_ms=0.0,
     imu : ndarray, shape (6, n_times)
     angles : ndarray, shape (15, n_times)
     """
-    gen = SyntheticSubject(seed, subject, fs, offset_ms, donned)
+    gen = SyntheticSubject(seed, subject, fs, offset_ms, donned, population)
     total = int(round(minutes * 60 * fs))
     parts = [gen.generate(min(chunk, total - i)) for i in range(0, total, chunk)]
     if not parts:

@@ -112,6 +112,11 @@ def build_parser():
                    help="also write each subject's re-donned session, Subject_XX_donned.fif "
                    "(ring rotated by about one electrode, new contact gains, new motion); "
                    "train and evaluate use it only when named with --subjects")
+    s.add_argument("--population", action="store_true",
+                   help="people of one population: the muscles' layout and roles shared, "
+                   "with personal gains, positions, spectra, forearm size and ring placement "
+                   "(for cross-person evaluation and population models); without it every "
+                   "subject has an unrelated anatomy")
     add_force(s, "existing Subject_XX.fif files in --out")
     s.set_defaults(func=cmd_synth)
 

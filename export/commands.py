@@ -21,8 +21,10 @@ def cmd_synth(args):
 
     output_dir(args.out, args.force, synthetic_names(args.count, args.donned))
     paths = write_synthetic(args.out, args.count, args.minutes, args.seed, args.offset_ms,
-                            progress=print, overwrite=args.force, donned=args.donned)
-    print(f"{len(paths)} synthetic recording(s) in {args.out}")
+                            progress=print, overwrite=args.force, donned=args.donned,
+                            population=args.population)
+    kind = " of one population" if args.population else ""
+    print(f"{len(paths)} synthetic recording(s){kind} in {args.out}")
 
 
 def _subjects(text):

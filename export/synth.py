@@ -20,15 +20,17 @@ log = logging.getLogger(__name__)
 DONNED_SUFFIX = "_donned"
 
 
-def make_recording(seed=0, subject=1, minutes=2.0, fs=500.0, offset_ms=0.0, donned=False):
+def make_recording(seed=0, subject=1, minutes=2.0, fs=500.0, offset_ms=0.0, donned=False,
+                   population=False):
     """One synthetic subject as a :class:`~export.recordings.Recording`.
 
     A "model trained" annotation marks the middle, as the dataset's marks the
     end of the first half.  ``donned``: the subject's re-donned session, named
-    ``Subject_XX_donned``.
+    ``Subject_XX_donned``.  ``population``: a person of the seed's population
+    (:mod:`edge.synthetic`), named as any subject.
     """
     emg, imu, angles = synthetic_recording(seed, subject, minutes, fs, offset_ms,
-                                           donned=donned)
+                                           donned=donned, population=population)
     half = emg.shape[1] / 2 / fs
     return Recording(
         emg=emg, angles=angles, fs=fs, imu=imu,
@@ -85,10 +87,12 @@ def split_donned(files, subjects=None):
 
 
 def write_synthetic(out_dir, subjects=1, minutes=2.0, seed=0, offset_ms=0.0, fs=500.0,
-                    progress=None, overwrite=True, donned=False):
+                    progress=None, overwrite=True, donned=False, population=False):
     """Write ``Subject_01.fif`` ... into ``out_dir``; returns the paths.
 
     ``donned``: also ``Subject_01_donned.fif`` ..., each subject's re-donned session.
+    ``population``: people of one population (the shared anatomy with personal variation)
+    instead of unrelated anatomies.
     These are the names of the real EMG-FK files: with ``overwrite=False`` an existing one
     is a :class:`~edge.errors.UserError` raised before anything is written.
     """
@@ -104,7 +108,7 @@ def write_synthetic(out_dir, subjects=1, minutes=2.0, seed=0, offset_ms=0.0, fs=
     paths = []
     for s in range(1, subjects + 1):
         for d in ((False, True) if donned else (False,)):
-            rec = make_recording(seed, s, minutes, fs, offset_ms, donned=d)
+            rec = make_recording(seed, s, minutes, fs, offset_ms, donned=d, population=population)
             path = write_recording(rec, out_dir / f"{rec.name}.fif")
             paths.append(path)
             if progress:

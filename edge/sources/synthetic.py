@@ -32,6 +32,8 @@ class SyntheticSource(Source):
     ----------
     seed, subject : int
         As for :class:`edge.synthetic.SyntheticSubject`.
+    population : bool
+        A person of the seed's population (:class:`edge.synthetic.SyntheticSubject`).
     chunk_ms : float
         Delivery period (the armband's packets are a few ms apart).
     clock : callable
@@ -40,9 +42,10 @@ class SyntheticSource(Source):
 
     name = "synthetic"
 
-    def __init__(self, seed=0, subject=1, chunk_ms=20.0, clock=time.monotonic):
+    def __init__(self, seed=0, subject=1, chunk_ms=20.0, clock=time.monotonic,
+                 population=False):
         super().__init__()
-        self.seed, self.subject = seed, subject
+        self.seed, self.subject, self.population = seed, subject, bool(population)
         self.chunk_s = chunk_ms / 1000.0
         self.clock = clock
         self._gen = None
@@ -51,7 +54,8 @@ class SyntheticSource(Source):
 
     def start(self):
         if self._gen is None:
-            self._gen = SyntheticSubject(self.seed, self.subject, self.fs)
+            self._gen = SyntheticSubject(self.seed, self.subject, self.fs,
+                                         population=self.population)
         self._t0 = self.clock() - self._sent / self.fs
 
     def _top_up(self, n):
@@ -83,6 +87,7 @@ class SyntheticConfig:
     seed: int = 0
     subject: int = 1
     chunk_ms: float = 20.0
+    population: bool = False
 
 
 class SyntheticKind(Kind):
@@ -98,7 +103,8 @@ class SyntheticKind(Kind):
 
     def open(self, endpoint, config, bundle, role):
         s = section_of(config, self)
-        return SyntheticSource(seed=s.seed, subject=s.subject, chunk_ms=s.chunk_ms)
+        return SyntheticSource(seed=s.seed, subject=s.subject, chunk_ms=s.chunk_ms,
+                               population=s.population)
 
 
 KINDS = (SyntheticKind(),)

@@ -49,6 +49,27 @@ def test_synthetic_source_synthesises_ahead_and_streams_the_same_samples(monkeyp
     assert len(calls) <= got.shape[1] // block + 2 and min(calls) >= block
 
 
+def test_the_synthetic_source_streams_a_population_person_from_the_config(tmp_path):
+    """``synthetic.population: true`` in the config: the live source streams the person
+    ``trr-export synth --population`` writes."""
+    from edge.config import load_config  # the config path only this test needs
+    from edge.endpoints.build import open_source
+
+    path = tmp_path / "config.yaml"
+    path.write_text("synthetic:\n  seed: 3\n  subject: 2\n  population: true\n")
+    cfg = load_config(path)
+    src = open_source(cfg.source, cfg)
+    src.clock = Clock(0.05)
+    src.start()
+    got = np.concatenate([src.read() for _ in range(40)], axis=1)
+    src.stop()
+    want = synthetic_recording(seed=3, subject=2, minutes=got.shape[1] / 30000,
+                               population=True)[0]
+    np.testing.assert_array_equal(got, want[:, :got.shape[1]])
+    assert not np.array_equal(got, synthetic_recording(seed=3, subject=2,
+                                                       minutes=got.shape[1] / 30000)[0])
+
+
 @pytest.fixture(scope="module")
 def playback(tmp_path_factory):
     path = tmp_path_factory.mktemp("play") / "session.csv"

@@ -22,6 +22,32 @@ def test_seeds_and_subjects_differ():
     assert not np.allclose(a, c)
 
 
+def test_population_people_share_the_layout_and_differ_in_their_own_ways():
+    """Population mode: the muscles' angles and spectra of two people stay within their
+    personal perturbations of one layout, where two default subjects do not; each person
+    is still their own (other mixing, other signal), and generation stays chunk-invariant."""
+    a, b = (SyntheticSubject(seed=0, subject=s, population=True) for s in (1, 2))
+    u, v = (SyntheticSubject(seed=0, subject=s) for s in (1, 2))
+
+    def apart(x, y):
+        ratio = np.abs(np.log(x.centre_hz / y.centre_hz)).max()
+        angle = np.abs(np.angle(np.exp(1j * (x.phi - y.phi)))).max()
+        return ratio, angle
+
+    ratio, angle = apart(a, b)
+    assert ratio < np.log(1.1 * 1.05) * 2 + 1e-9 and angle < 0.12 * 6, (ratio, angle)
+    ratio_u, angle_u = apart(u, v)
+    assert ratio_u > 0.3 or angle_u > 1.0, (ratio_u, angle_u)
+    assert not np.allclose(a.mixing, b.mixing)
+    assert a.range_mcp != b.range_mcp
+    whole = SyntheticSubject(seed=0, subject=2, population=True).generate(3000)
+    gen = SyntheticSubject(seed=0, subject=2, population=True)
+    parts = [gen.generate(n) for n in (7, 993, 2000)]
+    for w, p in zip(whole, zip(*parts, strict=True), strict=True):
+        np.testing.assert_allclose(np.concatenate(p, axis=1), w, rtol=0, atol=1e-9)
+    assert not np.allclose(whole[0], SyntheticSubject(seed=0, subject=2).generate(3000)[0])
+
+
 def test_ranges_and_shapes(synth_subject):
     emg, imu, angles = synth_subject
     assert emg.shape[0] == 8 and imu.shape[0] == 6 and angles.shape[0] == len(JOINT_NAMES)

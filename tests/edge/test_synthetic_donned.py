@@ -73,3 +73,19 @@ def test_synth_cli_donned_and_train_leaves_them_out(tmp_path):
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["training"]["subjects"] == ["Subject_01"]
     assert export_main(["synth", "--out", str(data), "--count", "1", "--donned"]) == 1
+
+
+def test_synth_cli_population_writes_people_of_one_population(tmp_path, capsys):
+    """``synth --population``: the files hold the population's people (with ``--donned``
+    their re-donned sessions too), not the default unrelated anatomies."""
+    data = tmp_path / "data"
+    assert export_main(["synth", "--out", str(data), "--count", "2", "--minutes", "0.05",
+                        "--population", "--donned", "--seed", "3"]) == 0
+    assert "of one population" in capsys.readouterr().out
+    for name, donned in (("Subject_02", False), ("Subject_02_donned", True)):
+        rec = read_recording(data / f"{name}.fif")
+        want = synthetic_recording(seed=3, subject=2, minutes=0.05, donned=donned,
+                                   population=True)[0]
+        np.testing.assert_allclose(rec.emg, want, rtol=1e-6, atol=1e-3)
+        other = synthetic_recording(seed=3, subject=2, minutes=0.05, donned=donned)[0]
+        assert np.abs(rec.emg - other).max() > 1.0
