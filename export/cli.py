@@ -134,6 +134,11 @@ def build_parser():
     t.add_argument("--resume", metavar="RUN",
                    help="go on with the interrupted (or killed) run in RUN from its last "
                    "finished epoch, on its recordings with its settings (default: a new run)")
+    t.add_argument("--init", metavar="RUN",
+                   help="calibrate: fine-tune the run in RUN (e.g. a population model) on the "
+                   "recordings of --data with the calibration schedule (its kind, bands and "
+                   "armband; --epochs overrides the schedule's 60) instead of training from "
+                   "scratch (default: from scratch); see docs/train.md")
     t.add_argument("--bands", choices=["paper", "simplified"], default="paper",
                    help="TRR with three bands (paper) or one (simplified)")
     t.add_argument("--model", choices=list(MODEL_KINDS), default=None,

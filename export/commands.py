@@ -124,6 +124,29 @@ def _resume_settings(args):
     return run_dir, run, state
 
 
+def _init_settings(args):
+    """``(init run dir, its run.json)`` of ``train --init RUN``, with the options that
+    contradict a calibration refused (each one line) before any recording is read."""
+    from pathlib import Path
+
+    from export.train import check_init, init_info, read_init  # torch behind: train runs
+
+    init_dir, flag = Path(args.init), f"--init {args.init}"
+    if args.recentre != "on":
+        raise UserError(f"{flag} calibrates on the person's own re-centred features; leave "
+                        "out --recentre off")
+    if args.augment is not None:
+        raise UserError(f"{flag}: a calibration does not augment; leave out --augment")
+    run = read_init(init_dir, flag)
+    # --bands is checked when given other than its default (the init's bands are used)
+    check_init(init_info(run), kind=args.model,
+               bands=None if args.bands == "paper" else args.bands, name=flag)
+    if args.zscore != run.get("zscore", "pooled"):
+        raise UserError(f"{flag} was trained with --zscore {run.get('zscore', 'pooled')}; "
+                        "leave out --zscore (the init's is used)")
+    return init_dir, run
+
+
 def _train(args, sigterm):
     # each command loads its own modules (torch, mne, mediapipe behind them): the
     # others and --help stay fast
@@ -133,11 +156,13 @@ def _train(args, sigterm):
     from export.recordings import list_recordings, read_recording
     from export.synth import split_donned
     from export.train import (
+        CALIBRATION,
         RunWriter,
         TrainConfig,
         TrainingInterrupted,
         check_run_dir,
         clear_run,
+        finetune,
         train_model,
     )
     from export.train.data import (  # with the others above
@@ -149,20 +174,36 @@ def _train(args, sigterm):
         total_minutes,
     )
 
+    if args.resume and args.init is not None:
+        raise UserError(f"--resume goes on with a run in its own settings; --init {args.init} "
+                        "starts a new calibration: give one of them (a calibrated run resumes "
+                        "with --resume alone)")
+    init_dir, init = None, None  # a calibration: the init run and what run.json says of it
     if args.resume:
         out, run, state = _resume_settings(args)
+        init = run["training"].get("init")  # a calibrated run goes on as a calibration
+        init_dir = Path(init["run"]) if init else None
         subjects = run["training"]["subjects"]
         data_dir = Path(args.data or run["training"]["data"]["dir"])
         if args.data is None and not data_dir.is_dir():
             raise UserError(f"--resume {out}: its recordings were in {data_dir}, which is not "
                             "a directory (any more): give their place with --data DIR")
         bands = run["kind"]
+        if init_dir is not None and not (init_dir / "run.json").is_file():
+            raise UserError(f"--resume {out}: it calibrates {init_dir}, which holds no run "
+                            "(any more): put the init run back there, or calibrate again "
+                            f"with --init RUN --out {out} --force")
         print(f"resuming {out} after epoch {state['epoch']} of {args.epochs} (best epoch "
               f"{state['best_epoch']}, val loss {state['best']:.4f})")
     else:
         if args.out is None or args.data is None:
             raise UserError("train needs --data DIR and --out RUN (a new run), or --resume RUN "
                             "(to go on with an interrupted one)")
+        if args.init is not None:
+            init_dir, init_run = _init_settings(args)
+            init = {"run": str(init_dir.resolve()),
+                    "people": list(init_run.get("training", {}).get("subjects", [])),
+                    "layers": CALIBRATION.layers}
         out, state, data_dir = check_run_dir(args.out, args.force), None, Path(args.data)
         subjects = _subjects(args.subjects)
         bands = {"paper": "trr", "simplified": "trr-simplified"}[args.bands]
@@ -171,6 +212,10 @@ def _train(args, sigterm):
                 raise UserError(f"--bands {args.bands} chooses the TRR kind {bands}; with "
                                 f"--model {args.model} leave out --bands")
             bands = args.model
+        if init_dir is not None:
+            bands = init_run["kind"]
+            print(f"calibrating {init_dir} ({bands}, trained on "
+                  f"{', '.join(init['people']) or 'recordings it does not name'})")
     files = split_donned(list_recordings(data_dir, subjects), subjects)
     parts, rates, names, used, prints = [], set(), None, [], []
     for f in files:
@@ -196,6 +241,11 @@ def _train(args, sigterm):
     if args.resume:
         check_same_data(run["training"]["data"]["recordings"], prints, out, data_dir)
         cfg = TrainConfig(**run["training"]["config"])
+    elif init_dir is not None:
+        # the calibration schedule; --epochs, when given, overrides its epochs
+        cfg = CALIBRATION.train_config(seed=args.seed, epochs=None if args.epochs ==
+                                       args.train_defaults["epochs"] else args.epochs)
+        clear_run(out)
     else:
         cfg = TrainConfig(epochs=args.epochs, seed=args.seed)
         clear_run(out)  # --force: no file of an older run stays beside the new checkpoints
@@ -203,16 +253,23 @@ def _train(args, sigterm):
     extra = {"until_annotation": bool(args.until_annotation),
              "labelled_minutes": round(total_minutes(used), 4),
              "data": {"dir": str(data_dir.resolve()), "recordings": [
-                 {**p, **u.to_dict()} for p, u in zip(prints, used, strict=True)]}}
+                 {**p, **u.to_dict()} for p, u in zip(prints, used, strict=True)]},
+             **({"init": init} if init is not None else {})}
     # a checkpoint that cannot be written is a warning and training goes on in memory; the
     # last save that cannot be written is a UserError (export.train.runs, RunWriter)
     writer = RunWriter(out, stems, cfg, extra=extra, progress=print,
                        resumable=state["epoch"] if state is not None else None)
+    fs = rates.pop()
     try:
-        trained = train_model(bands, parts, cfg, zscore=args.zscore, progress=print,
-                              recentre=args.recentre == "on", augment=args.augment,
-                              fs=rates.pop(), joint_names=names, on_checkpoint=writer.checkpoint,
-                              resume=state)
+        if init_dir is not None:
+            trained = finetune(init_dir, parts, cfg, fs=fs, joint_names=names, progress=print,
+                               on_checkpoint=writer.checkpoint, resume=state,
+                               layers=init["layers"])
+        else:
+            trained = train_model(bands, parts, cfg, zscore=args.zscore, progress=print,
+                                  recentre=args.recentre == "on", augment=args.augment, fs=fs,
+                                  joint_names=names, on_checkpoint=writer.checkpoint,
+                                  resume=state)
     except TrainingInterrupted as exc:
         writer.save(exc.trained, exc.state)
         h = exc.history

@@ -2,11 +2,19 @@
 its weights and standardisation, learns from the new data, is deterministic for a seed, and
 an init of another shape is refused in one line before any training."""
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
+from testkit import user_error
 
 from edge.errors import UserError
+from export.cli import main as export_main
+from export.recordings import write_recording
 from export.synth import make_recording
 from export.train import (
     TrainConfig,
@@ -17,6 +25,8 @@ from export.train import (
     save_run,
     train_model,
 )
+
+ROOT = Path(__file__).resolve().parents[2]  # the subprocess runs this checkout's code
 
 
 def _part(rec):
@@ -117,3 +127,107 @@ def test_recordings_of_another_armband_are_refused_before_training(init):
     six = [(rec.emg[:6], rec.angles, rec.bad_mask())]
     with pytest.raises(UserError, match="8 EMG channels; these recordings have 6"):
         finetune(init, six, TrainConfig(epochs=1))
+
+
+# --- trr-export train --init
+
+
+@pytest.fixture(scope="module")
+def runs(init, tmp_path_factory):
+    """A data directory of one new person, the population run ``pop`` (8 channels, 15
+    joints, trr) and runs of another shape: 6 channels, 10 joints."""
+    d = tmp_path_factory.mktemp("calibrate")
+    write_recording(make_recording(seed=0, subject=2, minutes=0.5), d / "me" / "Subject_02.fif")
+    cfg = TrainConfig(epochs=1, seed=0)
+    save_run(init, d / "pop", ["Subject_01"], cfg)
+    rec = make_recording(seed=0, subject=1, minutes=0.5)
+    six = train_model("trr", [(rec.emg[:6], rec.angles)], cfg)
+    save_run(six, d / "six", ["Subject_01"], cfg)
+    ten = train_model("trr", [(rec.emg, rec.angles[:10])], cfg,
+                      joint_names=tuple(f"joint_{i:02d}" for i in range(10)))
+    save_run(ten, d / "ten", ["Subject_01"], cfg)
+    return d
+
+
+def _train(runs, which, out, *extra):
+    return ["train", "--data", str(runs / "me"), "--init", str(runs / which), "--out",
+            str(out), *extra]
+
+
+@pytest.mark.parametrize(("which", "extra", "words"), [
+    ("six", (), ["--init", "six was trained on 6 EMG channels; these recordings have 8",
+                 "calibrate a run of the same armband"]),
+    ("ten", (), ["predicts 10 joints; these recordings have 15"]),
+    ("pop", ("--bands", "simplified"), ["uses the paper bands, not simplified"]),
+    ("pop", ("--model", "mlp-cmts"), ["is a trr model, not mlp-cmts", "leave out --model"]),
+    ("pop", ("--recentre", "off"), ["leave out --recentre off"]),
+    ("pop", ("--augment", "rotate"), ["leave out --augment"]),
+    ("missing", (), ["--init", "missing: no such directory"]),
+    ("me", (), ["is not a training run", "run.json"]),
+])
+def test_train_init_that_does_not_fit_is_one_line(runs, tmp_path, capsys, which, extra, words):
+    user_error(export_main, capsys, _train(runs, which, tmp_path / "r", *extra), *words)
+    assert not (tmp_path / "r" / "run.json").exists()
+
+
+def test_train_init_refuses_resume(runs, tmp_path, capsys):
+    user_error(export_main, capsys, ["train", "--resume", str(runs / "pop"), "--init",
+                                     str(runs / "pop")], "--resume", "--init", "give one")
+
+
+def test_the_command_line_error_has_no_traceback(runs, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "export.cli", *_train(runs, "six",
+                                                                         tmp_path / "r")],
+                          capture_output=True, text=True, cwd=str(ROOT))
+    assert done.returncode != 0
+    errors = [line for line in done.stderr.splitlines() if "error" in line.lower()]
+    assert len(errors) == 1 and "6 EMG channels" in errors[0], done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_train_init_writes_a_run_that_bundles_and_predicts(runs, tmp_path, capsys):
+    out = tmp_path / "mine"
+    assert export_main(_train(runs, "pop", out, "--epochs", "2", "--seed", "1")) == 0
+    printed = capsys.readouterr().out
+    assert "calibrating" in printed and "epoch   0/2" in printed
+    run = json.loads((out / "run.json").read_text())
+    training = run["training"]
+    assert training["init"]["run"] == str((runs / "pop").resolve())
+    assert training["init"]["people"] == ["Subject_01"]
+    assert training["status"] == "finished" and training["config"]["epochs"] == 2
+    assert training["config"]["lr"] == pytest.approx(1e-3)  # the calibration schedule's
+    pop = json.loads((runs / "pop" / "run.json").read_text())
+    assert run["y_mean"] == pop["y_mean"] and run["y_std"] == pop["y_std"]
+    assert export_main(["bundle", "--run", str(out), "--out", str(tmp_path / "b")]) == 0
+    assert export_main(["predict", "--bundle", str(tmp_path / "b"), "--input",
+                        str(runs / "me" / "Subject_02.fif"), "--out",
+                        str(tmp_path / "p.npz")]) == 0
+    with np.load(tmp_path / "p.npz") as p:
+        assert p["angles"].shape[1] == 15 and np.isfinite(p["angles"]).all()
+
+
+def test_an_interrupted_calibration_resumes_to_the_uninterrupted_weights(runs, tmp_path, capsys,
+                                                                          monkeypatch):
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert export_main(_train(runs, "pop", whole, "--epochs", "3")) == 0
+    real = torch.optim.lr_scheduler.ReduceLROnPlateau.step
+    calls = [0]
+
+    def step(self, *a, **k):  # Ctrl-C in the second epoch: the first one is kept
+        calls[0] += 1
+        if calls[0] == 2:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.lr_scheduler.ReduceLROnPlateau, "step", step)
+    assert export_main(_train(runs, "pop", cut, "--epochs", "3")) == 130
+    assert json.loads((cut / "run.json").read_text())["training"]["status"] == "interrupted"
+    monkeypatch.setattr(torch.optim.lr_scheduler.ReduceLROnPlateau, "step", real)
+    capsys.readouterr()
+    assert export_main(["train", "--resume", str(cut)]) == 0
+    assert "resuming" in capsys.readouterr().out
+    a = torch.load(whole / "checkpoint.pt", weights_only=True)
+    b = torch.load(cut / "checkpoint.pt", weights_only=True)
+    assert _largest_change(a, b) == 0.0
+    assert json.loads((cut / "run.json").read_text())["training"]["init"]["people"] == [
+        "Subject_01"]
