@@ -65,10 +65,12 @@ def _add_recentre(p):
                    "behaviour before re-centring)")
 
 
-def _add_record_args(p, record_only=False):
-    """The options of record and session; ``record_only``: those only record has (none now)."""
-    p.add_argument("--minutes", type=positive_float, default=8.0,
-                   help="minutes of EMG to record, counted from the first sample")
+def _add_record_args(p, record_only=False, minutes_help=None):
+    """The options of record and session; ``record_only``: those only record has (none now);
+    ``minutes_help``: --minutes has no fixed default and this help (session's)."""
+    p.add_argument("--minutes", type=positive_float, default=None if minutes_help else 8.0,
+                   help=minutes_help or "minutes of EMG to record, counted from the first "
+                   "sample")
     p.add_argument("--source", default="mindrove",
                    help="EMG source: mindrove, playback:FILE.csv, synthetic or replay:REC.fif")
     p.add_argument("--camera", default="0",
@@ -308,14 +310,22 @@ def build_parser():
                      "recording starts. See docs/record.md.")
     se.add_argument("--out", required=True, help="session directory to write (recording, "
                     "run/, bundle/)")
-    _add_record_args(se)
+    _add_record_args(se, minutes_help="minutes of EMG to record, counted from the first "
+                     "sample: 8, or with --init 2 minutes of training data plus the held-out "
+                     "part (2.5 at --holdout 0.2: a population model needs no more)")
     se.add_argument("--holdout", type=positive_float, default=0.2,
                     help="share of the recording, at its end, kept out of training to report "
                     "the error (at most 0.5)")
     se.add_argument("--bands", choices=["paper", "simplified"], default="paper",
                     help="three bands (the paper's) or one (simplified)")
-    se.add_argument("--epochs", type=positive_int, default=200, help="maximum epochs")
+    se.add_argument("--epochs", type=positive_int, help="maximum epochs: 200, or with --init "
+                    "the calibration schedule's 60")
     se.add_argument("--seed", type=int, default=0, help="random seed")
+    se.add_argument("--init", metavar="RUN",
+                    help="calibrate the run in RUN (a population model, trained on many "
+                    "people) on the session instead of training from scratch, as 'trr-export "
+                    "train --init'; checked against the armband before recording (default: "
+                    "from scratch)")
     se.add_argument("--deploy", help="the device's bundle directory (e.g. /var/lib/trr-edge): "
                     "deploy the new bundle there when every check passes (held-out error, "
                     "sync, labelled minutes); refused: exit 1, the bundle kept")

@@ -506,7 +506,8 @@ def cmd_session(args):
                           max_nmse=args.max_nmse,
                           min_labelled_minutes=args.min_labelled_minutes,
                           source=args.source, camera=args.camera, hand=args.hand,
-                          preview=args.preview, view=args.view, loop=args.loop)
+                          preview=args.preview, view=args.view, loop=args.loop,
+                          init=args.init)
     if outcome.exit_code == 130:
         raise KeyboardInterrupt(f"the session so far is in {outcome.out}")
     return outcome.exit_code

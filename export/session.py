@@ -8,7 +8,11 @@
    person's known delay replaces the estimate (:func:`apply_label_delay`, written back to
    ``recording.fif``, noted in ``session.json`` under ``label_delay``);
 2. train TRR with the paper's recipe on the first part of the recording (``1 - holdout``;
-   ``BAD_*`` spans left out) -> ``OUT/run/``;
+   ``BAD_*`` spans left out) -> ``OUT/run/``; with ``init`` (a population run), calibrate it
+   instead (:func:`export.train.finetune`, the calibration schedule): the init is checked in
+   the pre-flight (a run of a kind that can be fine-tuned, the armband's channels and rate)
+   and recorded in ``session.json``, ``run.json`` and ``verdict.json``, and the planned length
+   is :data:`INIT_TRAINING_MINUTES` of training data besides the held-out part;
 3. freeze the bundle -> ``OUT/bundle/`` (ONNX, verified against PyTorch by the writer);
 4. check it as the device does (``trr-edge check``: hashes, meaning, model session);
 5. predict the whole recording with the bundle and score only the held-out part (predictions
@@ -45,6 +49,7 @@ from edge.bundle.deploy import check_device_dir, deploy_bundle
 from edge.cliutil import output_dir
 from edge.errors import UserError
 from edge.model import Model
+from edge.synthetic import JOINT_NAMES
 from export.bundle_writer import check_bundle_out, write_bundle
 from export.labels.record import check_session_dir, record
 from export.labels.stores import BAD_NO_HAND
@@ -53,11 +58,16 @@ from export.labels.sync import BAD_SYNC, apply_offset, held_span
 from export.predict import predict_angles, score_prediction
 from export.recordings import read_recording, write_recording
 from export.train import (
+    CALIBRATION,
     TrainConfig,
     TrainingInterrupted,
     TrainingTerminated,
+    check_init,
     check_run_dir,
     clear_run,
+    finetune,
+    init_info,
+    read_init,
     save_run,
     sigterm_as_interrupt,
     train_model,
@@ -83,6 +93,11 @@ MAX_NMSE = 0.8
 MIN_HELDOUT_PREDICTIONS = 50
 # A label delay is tens to hundreds of milliseconds (sync searches -400 ... +1000 ms).
 MAX_LABEL_DELAY_MS = 5000.0
+# Minutes a session records without --minutes: from scratch 8; calibrating a population model
+# (--init) the 2 minutes of training data that docs/train.md measured, plus the held-out part
+# (2.5 min at --holdout 0.2), so that the labelled-minutes check can pass.
+SCRATCH_MINUTES = 8.0
+INIT_TRAINING_MINUTES = 2.0
 
 
 @dataclass
@@ -345,22 +360,51 @@ def heldout_score(bundle, rec, cut):
     return score_prediction(rec, t[keep], angles[keep], bundle.joints.names)
 
 
-def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0,
+def planned_minutes(minutes, holdout, init):
+    """The session's length: ``minutes``, or without it :data:`SCRATCH_MINUTES` (from
+    scratch) or :data:`INIT_TRAINING_MINUTES` of training data plus the held-out part (with
+    ``init``)."""
+    if minutes is not None:
+        return minutes
+    return INIT_TRAINING_MINUTES / (1.0 - holdout) if init is not None else SCRATCH_MINUTES
+
+
+def check_session_init(init, bands):
+    """The pre-flight of ``session --init RUN`` before the source opens: RUN holds a run of a
+    kind that can be fine-tuned, with the ``bands`` asked (``"paper"``: any).  Returns
+    ``(init_dir, its check_init info, what the session records of it)``."""
+    init_dir = Path(init)
+    flag = f"--init {init}"
+    run = read_init(init_dir, flag)
+    info = init_info(run)
+    check_init(info, bands=None if bands == "paper" else bands, name=flag)
+    doc = {"run": str(init_dir.resolve()), "kind": info["kind"],
+           "people": list(run.get("training", {}).get("subjects", [])),
+           "layers": CALIBRATION.layers}
+    return init_dir, info, doc
+
+
+def run_session(out, minutes=None, holdout=0.2, epochs=None, bands="paper", seed=0,
                 deploy=None, force=False, progress=print, deploy_anyway=False,
                 label_delay_ms=None, max_nmse=MAX_NMSE,
-                min_labelled_minutes=MIN_LABELLED_MINUTES, **record_options):
+                min_labelled_minutes=MIN_LABELLED_MINUTES, init=None, **record_options):
     """Record, synchronise, train, bundle, check, score and deploy when the checks pass.
 
     Parameters
     ----------
     out : path
         The session directory.
-    minutes : float
-        Length of the recording.
+    minutes : float, optional
+        Length of the recording (default :func:`planned_minutes`: 8, or with ``init`` 2 minutes
+        of training data plus the held-out part).
     holdout : float
         Share of the recording (its end) kept out of training to report the error, in (0, 0.5].
     epochs, bands, seed
-        As for ``trr-export train``.
+        As for ``trr-export train`` (``epochs`` None: 200, or with ``init`` the calibration
+        schedule's).
+    init : path, optional
+        A run (a population model) to calibrate on the session instead of training from
+        scratch (``trr-export train --init``).
     deploy : path, optional
         The device's bundle directory (e.g. ``/var/lib/trr-edge``); the bundle is deployed
         there only when every deployment check passes.
@@ -392,6 +436,21 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     if bands not in BANDS:
         raise UserError(f"--bands must be one of {', '.join(BANDS)}, got {bands!r}")
     _check_limits(deploy, deploy_anyway, label_delay_ms, max_nmse, min_labelled_minutes)
+    init_dir = init_doc = None
+    later = ""  # how to train the recording later
+    if init is not None:
+        init_dir, info, init_doc = check_session_init(init, bands)
+        later = f" --init {init}"
+
+        def check_source(src):  # after the pre-flight, before anything is recorded
+            check_init(info, n_channels=src.n_channels, joint_names=JOINT_NAMES, fs=src.fs,
+                       name=f"--init {init}")
+            progress(f"pre-flight: init ok ({init_doc['kind']} run {init_dir}, "
+                     f"{info['n_channels']} channels at {info['fs']:g} Hz, trained on "
+                     f"{len(init_doc['people'])} recording(s))")
+
+        record_options["check_source"] = check_source
+    minutes = planned_minutes(minutes, holdout, init)
     if deploy is not None:  # the device's directory too, before the recording
         try:
             deploy = check_device_dir(deploy)
@@ -412,10 +471,13 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     if result.exit_code != 0:
         progress(f"recording ended early ({result.status}: {result.message}); what was recorded "
                  f"is in {out}. Train on it later with: trr-export train --data {out} "
-                 f"--out {out / 'run'}")
+                 f"--out {out / 'run'}{later}")
         return SessionOutcome(result.exit_code, out)
 
     summary = dict(result.summary or {})
+    if init_doc is not None:
+        summary["init"] = init_doc
+        _write_json(out / "session.json", summary)
     rec = read_recording(out / "recording.fif")
     if label_delay_ms is not None:
         rec = _given_delay(out, rec, summary, label_delay_ms, progress)
@@ -424,12 +486,17 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     rec.require_labels(bad[:cut], what="training")
     labelled_min = float((~bad[:cut]).sum() / rec.fs / 60.0)
     heldout_min = (rec.n_times - cut) / rec.fs / 60.0
-    progress(f"[2/6] training on the first {cut / rec.fs / 60:.1f} min ({labelled_min:.1f} min "
+    what = "training" if init is None else f"calibrating {init} (a {init_doc['kind']} run)"
+    progress(f"[2/6] {what} on the first {cut / rec.fs / 60:.1f} min ({labelled_min:.1f} min "
              f"labelled); the last {heldout_min:.1f} min are held out")
     progress(labelled_data("recording.fif (training part)", bad[:cut], rec.fs).line())
-    cfg = TrainConfig(epochs=epochs, seed=seed)
+    if init is None:
+        cfg = TrainConfig(epochs=200 if epochs is None else epochs, seed=seed)
+    else:
+        cfg = CALIBRATION.train_config(seed=seed, epochs=epochs)
     extra = {"session": str(out), "heldout_from_sample": cut, "label_delay_ms": label_delay_ms,
-             "labelled_minutes": round(labelled_min, 4)}
+             "labelled_minutes": round(labelled_min, 4),
+             **({"init": init_doc} if init_doc is not None else {})}
 
     unwritten = []
 
@@ -449,7 +516,8 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
         try:
             save_run(trained, out / "run", [out.name], cfg, extra=extra, overwrite=True)
         except OSError as exc:
-            then = f"train the recording again with: trr-export train --data {out} --out RUN"
+            then = ("train the recording again with: trr-export train --data "
+                    f"{out} --out RUN{later}")
             if is_disk_full(exc):
                 raise UserError(disk_full_message(out / "run", run_bytes(trained), then)) from exc
             raise UserError(f"cannot write the run to {out / 'run'} ({exc.strerror or exc}): "
@@ -460,14 +528,17 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     # the run is saved (export.train.loop, hold_sigterm), then the session stops there
     with sigterm_as_interrupt() as sigterm:
         try:
-            trained = train_model(BANDS[bands],
-                                  [(rec.emg[:, :cut], rec.angles[:, :cut], bad[:cut])], cfg,
-                                  progress=progress, fs=rec.fs, joint_names=rec.joint_names,
-                                  on_checkpoint=checkpoint)
+            parts = [(rec.emg[:, :cut], rec.angles[:, :cut], bad[:cut])]
+            if init is None:
+                trained = train_model(BANDS[bands], parts, cfg, progress=progress, fs=rec.fs,
+                                      joint_names=rec.joint_names, on_checkpoint=checkpoint)
+            else:
+                trained = finetune(init_dir, parts, cfg, fs=rec.fs, joint_names=rec.joint_names,
+                                   progress=progress, on_checkpoint=checkpoint)
         except TrainingTerminated:  # raised only before an epoch finished: nothing written
             progress(f"training stopped by SIGTERM before its first epoch finished: no run "
                      f"kept; train the recording later with: trr-export train --data {out} "
-                     f"--out {out / 'run'}")
+                     f"--out {out / 'run'}{later}")
             return SessionOutcome(143, out)
         except TrainingInterrupted as exc:
             save(exc.trained)
@@ -481,7 +552,7 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
         except KeyboardInterrupt:  # Ctrl-C before the first epoch finished: nothing written
             progress(f"training stopped by Ctrl-C before its first epoch finished: no run kept; "
                      f"train the recording later with: trr-export train --data {out} "
-                     f"--out {out / 'run'}")
+                     f"--out {out / 'run'}{later}")
             return SessionOutcome(130, out)
         save(trained)
     if sigterm.held:
@@ -510,15 +581,18 @@ def run_session(out, minutes=8.0, holdout=0.2, epochs=200, bands="paper", seed=0
     verdict = deployment_checks(score, summary.get("sync"), labelled_min, heldout_min,
                                 (summary.get("camera") or {}).get("detection_rate"),
                                 label_delay_ms, max_nmse, min_labelled_minutes)
-    return decide_deployment(out, verdict, deploy, deploy_anyway, score, progress)
+    return decide_deployment(out, verdict, deploy, deploy_anyway, score, progress, init_doc)
 
 
-def decide_deployment(out, verdict, deploy, deploy_anyway=False, score=None, progress=print):
+def decide_deployment(out, verdict, deploy, deploy_anyway=False, score=None, progress=print,
+                      init=None):
     """Print the verdict, write ``OUT/verdict.json``, then deploy ``OUT/bundle`` or refuse.
 
     Without ``deploy`` the failed checks are printed as what would stop a deployment; with
     it a failed check refuses the deployment (exit :data:`EXIT_REFUSED`, the way to deploy
     anyway printed) unless ``deploy_anyway``, which deploys with a warning naming them.
+    ``init``: what the session records of the run it calibrated (``verdict.json``'s
+    ``init``; None: trained from scratch).
 
     Returns
     -------
@@ -526,7 +600,8 @@ def decide_deployment(out, verdict, deploy, deploy_anyway=False, score=None, pro
     """
     bundle_dir = out / "bundle"
     doc = {"deploy": str(deploy) if deploy is not None else None,
-           "deploy_anyway": bool(deploy_anyway), **verdict.to_dict(), "deployed": None}
+           "deploy_anyway": bool(deploy_anyway), **verdict.to_dict(), "deployed": None,
+           "init": init}
     failed = verdict.failed
     names = ", ".join(c.name for c in failed)
     refused = deploy is not None and failed and not deploy_anyway

@@ -151,7 +151,7 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
            force=False, config=None, labels=None, tracker=None, capture=None,
            progress=print, drop_limit_s=DROP_LIMIT_S, progress_every_s=PROGRESS_EVERY_S,
            camera_timeout_s=2.0, install_signals=True, view=None, stream_every_s=1.0,
-           loop=False, first_samples_s=FIRST_SAMPLES_S):
+           loop=False, first_samples_s=FIRST_SAMPLES_S, check_source=None):
     """Record a session into the directory ``out`` (see the module docstring).
 
     Parameters
@@ -184,6 +184,10 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
         How often what was recorded is written to ``out/partial/`` (see
         :mod:`export.labels.stream`): at most this much (and the chunk being written) is lost
         to a crash.
+    check_source : callable, optional
+        ``check_source(source)`` once the pre-flight passed, before anything is recorded: the
+        caller's own check of the armband (``session --init``: the init run's channels and
+        rate); a :class:`UserError` there ends the session as a failed pre-flight check does.
 
     Returns
     -------
@@ -212,6 +216,8 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     labels = checked.labels
     pv = server = rv = stream = None
     try:
+        if check_source is not None:
+            check_source(src)
         # what opens from here to the session's start is closed again by anything that ends
         # it (a user error, Ctrl-C, a bug): the source, the camera and the model with
         # checked.close(), and no partial/ is left to refuse the next try
