@@ -104,6 +104,7 @@ def run(population=5, minutes=4.0, pop_epochs=40, targets=2, target_minutes=9.0,
     rows = {"population model, no calibration": [], **{_name(c): [] for c in candidates()},
             "from scratch on the calibration session": [], "mean pose of the session": []}
     epochs_run = {k: [] for k in rows}
+    seconds = {k: [] for k in rows}  # wall time of each training, 1 torch thread
     t0 = time.monotonic()
     people = [make_recording(seed, s, minutes, population=True) for s in range(1, population + 1)]
     pop = train_model("trr", [_train_part(r) for r in people],
@@ -124,7 +125,9 @@ def run(population=5, minutes=4.0, pop_epochs=40, targets=2, target_minutes=9.0,
             rows["population model, no calibration"].append(_score(pop_bundle, held, adapt))
             rows["mean pose of the session"].append(_mean_score(calib, held, adapt))
             for c in candidates():
+                t1 = time.perf_counter()
                 trained = finetune(pop, [cpart], c)
+                seconds[_name(c)].append(round(time.perf_counter() - t1, 2))
                 epochs_run[_name(c)].append(trained.history["epochs_run"])
                 rows[_name(c)].append(_score(bundled(trained, f"p{s}-{c.layers}-{c.lr:g}",
                                                      c.train_config(), work), held, adapt))
@@ -132,9 +135,11 @@ def run(population=5, minutes=4.0, pop_epochs=40, targets=2, target_minutes=9.0,
                          f"(best epoch {trained.history['best_epoch']} of "
                          f"{trained.history['epochs_run']})")
             cfg = TrainConfig(epochs=scratch_epochs, seed=seed)
+            t1 = time.perf_counter()
             scratch = train_model("trr", [cpart], cfg, fs=calib.fs,
                                   joint_names=calib.joint_names)
             key = "from scratch on the calibration session"
+            seconds[key].append(round(time.perf_counter() - t1, 2))
             epochs_run[key].append(scratch.history["epochs_run"])
             rows[key].append(_score(bundled(scratch, f"p{s}-scratch", cfg, work), held, adapt))
             progress(f"person {s}: from scratch: AE {rows[key][-1][0]:.2f} deg "
@@ -142,13 +147,13 @@ def run(population=5, minutes=4.0, pop_epochs=40, targets=2, target_minutes=9.0,
                      f"{scratch.history['epochs_run']})")
             if i == 0:
                 for label, threads in (("1 thread", 1), ("default threads", 0)):
-                    seconds, n = _timed_calibration(pop, cpart, threads)
-                    timing[label] = {"seconds": round(seconds, 2), "epochs_run": n,
+                    took, n = _timed_calibration(pop, cpart, threads)
+                    timing[label] = {"seconds": round(took, 2), "epochs_run": n,
                                      "threads": threads or DEFAULT_THREADS}
     table = {k: {"ae_deg": float(np.mean([v[0] for v in vals])),
                  "nmse": float(np.mean([v[1] for v in vals])),
                  "per_person_ae_deg": [round(v[0], 3) for v in vals],
-                 "epochs_run": epochs_run[k] or None}
+                 "epochs_run": epochs_run[k] or None, "seconds_1_thread": seconds[k] or None}
              for k, vals in rows.items()}
     one = timing["1 thread"]["seconds"]
     return {
@@ -168,9 +173,11 @@ def run(population=5, minutes=4.0, pop_epochs=40, targets=2, target_minutes=9.0,
 
 def summary(res):
     """The table as text lines."""
-    lines = [f"{'row':48s} {'AE deg':>7s} {'NMSE':>6s}  epochs run"]
+    lines = [f"{'row':48s} {'AE deg':>7s} {'NMSE':>6s}  epochs run (seconds, 1 thread)"]
     for k, v in res["table"].items():
-        ep = "" if not v["epochs_run"] else " ".join(str(e) for e in v["epochs_run"])
+        ep = "" if not v["epochs_run"] else " ".join(
+            f"{e} ({s:.0f} s)" for e, s in zip(v["epochs_run"], v["seconds_1_thread"],
+                                               strict=True))
         lines.append(f"{k:48s} {v['ae_deg']:7.2f} {v['nmse']:6.3f}  {ep}")
     t = res["calibration_time"]
     lines.append(f"one calibration ({res['setup']['calibration_minutes']:g} min, default "

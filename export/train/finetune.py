@@ -61,7 +61,7 @@ class Calibration:
     """A calibration schedule: learning rate, epochs, patience and which layers train
     (``"all"``, or ``"head"``: the layers after the recurrent ones, the rest frozen)."""
 
-    lr: float = 1e-3
+    lr: float = 3e-4
     epochs: int = 60
     patience: int = 10
     layers: str = "all"
@@ -77,8 +77,31 @@ class Calibration:
                            seed=seed)
 
 
-#: The default schedule (docs/train.md gives the measurement that chose it).
-CALIBRATION = Calibration()
+#: The default schedule, chosen by ``python -m benchmarks.calibration --minutes 3
+#: --pop-epochs 30 --targets 1 --scratch-epochs 100`` (benchmarks/results/calibration.json):
+#: a population TRR on 5 population-mode synthetic people (3 min each), a 6th person
+#: calibrated on the first 2 of 9 minutes, scored through the device path (bundle,
+#: 60 s of adaptation) on minutes 7-9:
+#:
+#: ===================================  ======  =====  ==========
+#: row                                  AE deg  NMSE   epochs run
+#: ===================================  ======  =====  ==========
+#: population model, no calibration     12.50   0.373
+#: all layers, lr 3e-4                   8.18   0.177  26
+#: all layers, lr 1e-3                   8.79   0.199  14
+#: all layers, lr 3e-3                   8.48   0.196  25
+#: head only, lr 3e-4                    9.27   0.218  22
+#: head only, lr 1e-3                    8.93   0.208  22
+#: head only, lr 3e-3                    8.72   0.202  21
+#: from scratch on the same 2 minutes    8.94   0.220  79
+#: mean pose of the 2 minutes           22.24   1.024
+#: ===================================  ======  =====  ==========
+#:
+#: All layers at lr 3e-4 is the best row; every calibration but the head-only one at 3e-4
+#: beats training from scratch on the same session, and the cap of 60 epochs was never
+#: reached (patience 10 ended them).  One person: differences under half a degree are
+#: within what another person would move.
+CALIBRATION = Calibration(lr=3e-4, epochs=60, patience=10, layers="all")
 
 
 def init_info(init):

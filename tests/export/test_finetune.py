@@ -17,6 +17,7 @@ from export.cli import main as export_main
 from export.recordings import write_recording
 from export.synth import make_recording
 from export.train import (
+    CALIBRATION,
     TrainConfig,
     check_init,
     finetune,
@@ -195,7 +196,7 @@ def test_train_init_writes_a_run_that_bundles_and_predicts(runs, tmp_path, capsy
     assert training["init"]["run"] == str((runs / "pop").resolve())
     assert training["init"]["people"] == ["Subject_01"]
     assert training["status"] == "finished" and training["config"]["epochs"] == 2
-    assert training["config"]["lr"] == pytest.approx(1e-3)  # the calibration schedule's
+    assert training["config"]["lr"] == CALIBRATION.lr  # the calibration schedule's
     pop = json.loads((runs / "pop" / "run.json").read_text())
     assert run["y_mean"] == pop["y_mean"] and run["y_std"] == pop["y_std"]
     assert export_main(["bundle", "--run", str(out), "--out", str(tmp_path / "b")]) == 0

@@ -16,7 +16,7 @@ from export.labels.labelling import PacedAngles
 from export.recordings import write_recording
 from export.session import INIT_TRAINING_MINUTES, SCRATCH_MINUTES, planned_minutes, run_session
 from export.synth import make_recording
-from export.train import TrainConfig, save_run, train_model
+from export.train import CALIBRATION, TrainConfig, save_run, train_model
 
 
 def quiet(*_):
@@ -93,5 +93,5 @@ def test_the_training_step_calibrates_the_init_and_the_session_records_it(runs, 
         assert init["run"] == str((runs / "pop").resolve()) and init["people"] == ["Subject_01"]
     pop = json.loads((runs / "pop" / "run.json").read_text())
     assert run["y_mean"] == pop["y_mean"]  # calibrated, not trained from scratch
-    assert run["training"]["config"]["lr"] == pytest.approx(1e-3)
+    assert run["training"]["config"]["lr"] == CALIBRATION.lr  # the calibration schedule's
     assert (out / "bundle" / "manifest.json").is_file()
