@@ -78,29 +78,29 @@ class Calibration:
 
 
 #: The default schedule, chosen by ``python -m benchmarks.calibration --minutes 3
-#: --pop-epochs 30 --targets 1 --scratch-epochs 100`` (benchmarks/results/calibration.json):
-#: a population TRR on 5 population-mode synthetic people (3 min each), a 6th person
-#: calibrated on the first 2 of 9 minutes, scored through the device path (bundle,
-#: 60 s of adaptation) on minutes 7-9:
+#: --pop-epochs 30 --targets 2 --scratch-epochs 100`` (benchmarks/results/calibration.json):
+#: a population TRR on 5 population-mode synthetic people (3 min each); people 6 and 7 each
+#: calibrated on the first 2 of 9 minutes, scored through the device path (bundle, 60 s of
+#: adaptation) on minutes 7-9; the mean of the two:
 #:
 #: ===================================  ======  =====  ==========
 #: row                                  AE deg  NMSE   epochs run
 #: ===================================  ======  =====  ==========
-#: population model, no calibration     12.50   0.373
-#: all layers, lr 3e-4                   8.18   0.177  26
-#: all layers, lr 1e-3                   8.79   0.199  14
-#: all layers, lr 3e-3                   8.48   0.196  25
-#: head only, lr 3e-4                    9.27   0.218  22
-#: head only, lr 1e-3                    8.93   0.208  22
-#: head only, lr 3e-3                    8.72   0.202  21
-#: from scratch on the same 2 minutes    8.94   0.220  79
-#: mean pose of the 2 minutes           22.24   1.024
+#: population model, no calibration     10.54   0.377
+#: all layers, lr 3e-4                   7.26   0.180  26, 60
+#: all layers, lr 1e-3                   7.55   0.190  14, 33
+#: all layers, lr 3e-3                   7.48   0.193  25, 21
+#: head only, lr 3e-4                    8.16   0.234  22, 60
+#: head only, lr 1e-3                    8.01   0.227  22, 60
+#: head only, lr 3e-3                    7.93   0.225  21, 60
+#: from scratch on the same 2 minutes    7.98   0.216  79, 76
+#: mean pose of the 2 minutes           19.87   1.018
 #: ===================================  ======  =====  ==========
 #:
-#: All layers at lr 3e-4 is the best row; every calibration but the head-only one at 3e-4
-#: beats training from scratch on the same session, and the cap of 60 epochs was never
-#: reached (patience 10 ended them).  One person: differences under half a degree are
-#: within what another person would move.
+#: All layers at lr 3e-4 is the best row (best for person 6, within 0.02 deg of the best
+#: for person 7); every all-layer calibration beats training from scratch on the same
+#: session, head-only ones do not.  Person 7 at lr 3e-4 used the 60 epochs (best epoch 53):
+#: 60 keeps a calibration near 30-50 s on one core here.
 CALIBRATION = Calibration(lr=3e-4, epochs=60, patience=10, layers="all")
 
 
