@@ -110,7 +110,7 @@ def recording_shape(parts, fs, joint_names):
 
 def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progress=None,
                 recentre=True, augment=None, groups=None, fs=500.0, joint_names=None,
-                on_checkpoint=None, resume=None):
+                on_checkpoint=None, resume=None, stretch=False):
     """Fit features and a network.
 
     Parameters
@@ -144,6 +144,9 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     resume : dict, optional
         A resume state of an earlier training of the same kind on the same parts and
         configuration: training goes on after its epoch, as if never stopped.
+    stretch : bool
+        The study option of :class:`~export.train.sequences.FeatureMaker` (per-recording
+        dispersion 1 after re-centring); no bundle or device path applies it.
 
     Returns
     -------
@@ -164,7 +167,7 @@ def train_model(kind, train_parts, cfg, val_parts=None, zscore="pooled", progres
     seed_everything(cfg.seed)
     n_ch, joint_names = recording_shape(list(train_parts) + list(val_parts or []), fs,
                                         joint_names)
-    maker = FeatureMaker(kind, zscore, recentre, fs, n_ch)
+    maker = FeatureMaker(kind, zscore, recentre, fs, n_ch, stretch=stretch)
     if augment == "rotate" and maker.info["features"] != "cmts":
         raise augment_refusal(kind)
     maker.fit([split_part(p)[0] for p in train_parts], groups)

@@ -24,6 +24,7 @@ from edge.features import (
     fit_zscore,
     make_sequences,
     rotate_covariances,
+    tangent_distances,
 )
 from edge.rawemg import INPUTS as RAW_INPUTS
 from edge.rawemg import fit_raw_scale, raw_windows, sequence_ends
@@ -56,9 +57,16 @@ class FeatureMaker:
         Sampling rate of the recordings (windows of 0.3 s every 0.1 s at any rate).
     n_channels : int
         EMG channels of the recordings.
+    stretch : bool
+        A study option (``benchmarks.new_person_options``), not in any bundle: after
+        re-centring, scale each recording's tangent vectors per band so that their dispersion
+        (mean squared norm, the mean squared Riemannian distance to its own mean) is 1; a
+        training recording (group) by its own windows, one not trained on by its own whole
+        recording. Needs ``recentre``; no device path applies it.
     """
 
-    def __init__(self, kind, zscore="pooled", recentre=True, fs=500.0, n_channels=8):
+    def __init__(self, kind, zscore="pooled", recentre=True, fs=500.0, n_channels=8,
+                 stretch=False):
         if kind not in MODEL_KINDS:
             raise ValueError(f"unknown model {kind!r}; choose from {', '.join(MODEL_KINDS)}")
         if zscore not in ("pooled", "per-subject"):
@@ -71,6 +79,11 @@ class FeatureMaker:
         self.tdf_scale = None
         self.raw_scale = None  # raw-EMG kinds: (2, n_channels) mean and std of their input
         self.train_states = None  # with recentre: the own state of each training recording
+        self.stretch = bool(stretch)
+        if self.stretch and not self.recentre:
+            raise ValueError("stretch needs re-centred covariance features (recentre=True)")
+        self.train_scales = None  # with stretch: per training recording, the factor per band
+        self.train_dispersion = None  # with stretch: pooled training dispersion per band
 
     def fit(self, emgs, groups=None):
         """Fit on training EMG; ``groups`` labels the recording each one comes from (parts
@@ -82,10 +95,23 @@ class FeatureMaker:
         elif self.recentre:
             self.state, self.train_states = fit_recentred(
                 self.spec, emgs, groups, per_recording_zscore=self.zscore == "per-subject")
+            if self.stretch:
+                self._fit_dispersion(emgs, groups)
         else:
             self.state = fit_state(self.spec, emgs,
                                    per_recording_zscore=self.zscore == "per-subject")
         return self
+
+    def _fit_dispersion(self, emgs, groups):
+        """The stretch factors: per band, one over the root of the dispersion of each
+        training group's re-centred vectors (pooled over the group's recordings)."""
+        groups = list(range(len(emgs))) if groups is None else list(groups)
+        sq = [(tangent_distances(self.spec, batch_features(self.spec, s, e)[1]) ** 2)
+              for e, s in zip(emgs, self.train_states, strict=True)]
+        by_group = {g: np.concatenate([q for q, k in zip(sq, groups, strict=True) if k == g])
+                    .mean(axis=0) for g in dict.fromkeys(groups)}
+        self.train_dispersion = np.concatenate(sq).mean(axis=0)
+        self.train_scales = [1.0 / np.sqrt(by_group[g]) for g in groups]
 
     def _own(self, emg):
         """The fitted state to use for one recording that was not trained on."""
@@ -110,8 +136,23 @@ class FeatureMaker:
             return self.train_states[i]
         return self.state if self.tdf_scale is None else self.tdf_scale
 
-    def sequences(self, emg, state=None):
-        """Sequences of a whole recording, with ``state`` (default: see ``zscore``).
+    def training_scale(self, i):
+        """The stretch factor per band of training recording ``i`` (None without stretch)."""
+        return None if self.train_scales is None else self.train_scales[i]
+
+    def _scaled(self, f, scale):
+        """Window vectors ``f`` with each band's block times ``scale[b]``; without a scale
+        and with stretch, the recording's own factor (dispersion 1)."""
+        if scale is None:
+            if not self.stretch:
+                return f
+            scale = 1.0 / np.sqrt((tangent_distances(self.spec, f) ** 2).mean(axis=0))
+        n = len(f)
+        return (f.reshape(n, self.spec.n_bands, -1) * np.asarray(scale)[:, None]).reshape(n, -1)
+
+    def sequences(self, emg, state=None, scale=None):
+        """Sequences of a whole recording, with ``state`` (default: see ``zscore``) and,
+        with stretch, the factor per band ``scale`` (default: the recording's own).
 
         Returns
         -------
@@ -127,6 +168,7 @@ class FeatureMaker:
             ends, f = tdf_features(self.spec, state, emg)
         else:
             ends, f = batch_features(self.spec, state, emg)
+            f = self._scaled(f, scale)
         ends, x = make_sequences(self.spec, ends, f)
         return ends, x.astype(np.float32)
 
@@ -142,14 +184,16 @@ class FeatureMaker:
         z = raw_standardised(self.spec, state, emg, self.info["features"])
         return z, sequence_ends(self.spec, len(z))
 
-    def rotated_sequences(self, emg, state, shift):
+    def rotated_sequences(self, emg, state, shift, scale=None):
         """Sequences of a recording whose windows' covariances are rotated by ``shift``
         electrodes (``P C P^T``, :func:`edge.features.rotate_covariances`), tangent vectors
-        at ``state``'s reference; the same ends as :meth:`sequences`."""
+        at ``state``'s reference (with stretch times ``scale``); the same ends as
+        :meth:`sequences`."""
         if self.info["features"] != "cmts":
             raise augment_refusal(self.kind)
         ends, covs = band_covariances(self.spec, state, emg)
-        f = covariances_to_features(rotate_covariances(covs, shift), state)
+        f = self._scaled(covariances_to_features(rotate_covariances(covs, shift), state),
+                         scale)
         ends, x = make_sequences(self.spec, ends, f)
         return ends, x.astype(np.float32)
 
@@ -192,7 +236,8 @@ def labelled_sequences(maker, parts, training=False):
     xs, ys, which, kept, left_out = [], [], [], [], 0
     for i, part in enumerate(parts):
         emg, ang, bad = split_part(part)
-        ends, x = maker.sequences(emg, maker.training_state(i) if training else None)
+        ends, x = (maker.sequences(emg, maker.training_state(i), maker.training_scale(i))
+                   if training else maker.sequences(emg))
         ok = valid_targets(ang, ends, bad)
         left_out += int((~ok).sum())
         # no copy when every target is valid: raw-EMG sequences are large (see export.train)
@@ -217,7 +262,8 @@ def rotated_training_sequences(maker, parts, seqs, shifts=ROTATION_SHIFTS):
         xs = []
         for i, part in enumerate(parts):
             emg = split_part(part)[0]
-            ends, x = maker.rotated_sequences(emg, maker.training_state(i), shift)
+            ends, x = maker.rotated_sequences(emg, maker.training_state(i), shift,
+                                              maker.training_scale(i))
             xs.append(x[np.isin(ends, seqs.ends[seqs.part == i])])
         out.append(np.concatenate(xs))
     return out

@@ -194,3 +194,31 @@ def test_evaluate_adapt_needs_donned_sessions(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--adapt needs re-donned sessions" in err and "synth --donned" in err
     assert not (tmp_path / "rep").exists()  # refused before any training
+
+
+def test_stretch_gives_each_training_recording_dispersion_one_per_band(two_sessions):
+    """The study option of benchmarks.new_person_options: after re-centring, each training
+    recording's vectors are scaled per band to a mean squared norm of 1; without it the
+    features are those of a plain re-centred maker."""
+    parts = list(two_sessions)
+    plain = FeatureMaker("trr").fit([p[0] for p in parts])
+    stretched = FeatureMaker("trr", stretch=True).fit([p[0] for p in parts])
+    spec = stretched.spec
+    for i, (emg, _) in enumerate(parts):
+        _, f = batch_features(spec, stretched.training_state(i), emg)
+        raw = (tangent_distances(spec, f) ** 2).mean(axis=0)
+        assert not np.allclose(raw, 1.0)  # the stretch has something to do
+        _, x = stretched.sequences(emg, stretched.training_state(i), stretched.training_scale(i))
+        _, x0 = plain.sequences(emg, plain.training_state(i))
+        blocks = x0.reshape(len(x0), -1, spec.n_bands, x0.shape[-1] // spec.n_bands)
+        # one factor per band, 1 / sqrt(dispersion)
+        want = blocks * stretched.training_scale(i)[:, None]
+        np.testing.assert_allclose(x.reshape(blocks.shape), want, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(stretched.training_scale(i), 1 / np.sqrt(raw), rtol=1e-12)
+    # a recording not trained on gets its own factor: its own vectors' dispersion is 1
+    _, x = stretched.sequences(parts[0][0], stretched.training_state(0))
+    last = x[:, -1].astype(float)
+    np.testing.assert_allclose((tangent_distances(spec, last) ** 2).mean(axis=0), 1.0, rtol=0.05)
+    assert plain.training_scale(0) is None
+    with pytest.raises(ValueError, match="recentre"):
+        FeatureMaker("trr", recentre=False, stretch=True)
