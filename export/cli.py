@@ -48,6 +48,15 @@ def _deprecated_subjects(_text):
         "in train and evaluate); e.g. trr-export synth --out data/ --count 3")
 
 
+def _minutes_list(text):
+    """``--calibrate 0.5,1,2``: positive minutes, comma-separated."""
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError(f"give minutes, comma-separated (e.g. 0.5,1,2), got "
+                                         f"{text!r}")
+    return [positive_float(t) for t in items]
+
+
 def _add_training_data_args(p, data_help="directory of .fif recordings", required=True):
     p.add_argument("--data", required=required,
                    help=data_help if required else f"{data_help} (needed unless --resume, which "
@@ -201,8 +210,11 @@ def build_parser():
                     "on Ray, each stored in OUT/tasks/ as it finishes: the same command run "
                     "again (after Ctrl-C, a killed run or failed tasks) reuses them. Ctrl-C "
                     "keeps the finished tasks, with their metrics in partial_results.csv (exit "
-                    "130); failed tasks leave their cells missing in the report (exit 1). See "
-                    "docs/evaluation/cluster.md.")
+                    "130); failed tasks leave their cells missing in the report (exit 1). "
+                    "--protocol loso --adapt S adds the new-person rows (and new_person.png): "
+                    "each person's later session run by a population model of the others, "
+                    "adapting, calibrated with --calibrate. See docs/evaluation/cluster.md "
+                    "and docs/evaluation/cross-session.md.")
     _add_training_data_args(e, "directory of recordings: EMG-FK .fif or emg2pose .hdf5")
     e.add_argument("--users", type=positive_int, metavar="N",
                    help="emg2pose: the first N users (sorted), one session each (the one with "
@@ -219,7 +231,16 @@ def build_parser():
     e.add_argument("--adapt", type=positive_float, metavar="SECONDS",
                    help="also the cross-session rows: train on each recording, run the "
                    "bundle on its re-donned session Subject_XX_donned.fif as the device "
-                   "does, without and with adaptation on its first SECONDS (default: none)")
+                   "does, without and with adaptation on its first SECONDS; with --protocol "
+                   "loso also the new-person rows: a population model of the others run on "
+                   "each person's held-out session (after its 'model trained' annotation) "
+                   "without and with adaptation, scored after its first SECONDS (default: "
+                   "none)")
+    e.add_argument("--calibrate", type=_minutes_list, metavar="M1,M2,...",
+                   help="with --protocol loso --adapt: also calibrate the population model on "
+                   "the first M minutes of each person's calibration session (before the "
+                   "annotation), against a model of those M minutes alone and one of the "
+                   "whole session; comma-separated minutes, e.g. 0.5,1,2 (default: none)")
     e.add_argument("--backend", choices=["local", "ray"], default="local",
                    help="where the tasks run: local processes, or Ray (a local instance, or "
                    "a cluster with --address; needs the cluster extra)")

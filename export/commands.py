@@ -293,12 +293,13 @@ def cmd_predict(args):
 
 
 def _print_summary(summary):
+    width = max([16, *(len(k) for k in summary)])  # the new-person rows have long names
     for kind, s in summary.items():
         covered, total = s["subjects"]
         if not covered:
-            print(f"{kind:16s} missing (no subject has all its tasks done)")
+            print(f"{kind:{width}s} missing (no subject has all its tasks done)")
             continue
-        print(f"{kind:16s} MAE {s['mae'][0]:6.2f} ± {s['mae'][1]:.2f} deg   "
+        print(f"{kind:{width}s} MAE {s['mae'][0]:6.2f} ± {s['mae'][1]:.2f} deg   "
               f"NMSE {s['nmse'][0]:.3f} ± {s['nmse'][1]:.3f}"
               f"{f'   ({covered} of {total} subjects)' if covered < total else ''}")
 
@@ -317,7 +318,7 @@ def cmd_evaluate(args):
                            progress=print, overwrite=args.force,
                            recentre=args.recentre == "on", adapt_s=args.adapt,
                            users=args.users, backend=args.backend, workers=args.workers,
-                           address=args.address)
+                           address=args.address, calibrate=args.calibrate)
     except EvaluationIncomplete as exc:
         _print_summary(exc.summary)
         print(f"report (incomplete) in {args.out}/report.md")

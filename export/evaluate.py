@@ -18,6 +18,33 @@ cross-session (``--adapt SECONDS``, with either protocol)
     (:func:`export.predict.predict_angles`), once without adaptation and once adapting on
     its first SECONDS; the rows are ``KIND``, ``KIND+adapt`` and ``mean`` under protocol
     ``cross-session``.  Only models a bundle can hold (covariance features) are run.
+    With ``--protocol loso`` a data directory without re-donned sessions is no error: it
+    has no cross-session rows, only the new-person ones.
+
+new-person (``--protocol loso --adapt SECONDS [--calibrate M1,M2,...]``)
+    for each left-out person (at least 3 recordings), their recording is split at its
+    "model trained" annotation (:data:`~export.recordings.TRAINED_ANNOTATION`; a recording
+    without one at its middle, said once): the part before is their *calibration session*,
+    the part after their *later held-out session*.  Every row is a model frozen into a
+    bundle and run on the held-out session through the device path, scored on its valid
+    targets after its first SECONDS (the same targets for every row, the non-adapting one
+    included; where the device made no prediction at a target, the one it holds then).
+    ``KIND+population``: trained on the other people's calibration sessions (per-subject
+    z-score, re-centred per person; one other person, drawn as loso draws it, validating),
+    never adapting; ``KIND+population+adapt``: the same bundle adapting on the first
+    SECONDS; for each M: ``KIND+calibrated:M``, the population model fine-tuned on the first
+    M minutes of the calibration session (:func:`export.train.finetune` with the
+    calibration schedule :data:`export.train.CALIBRATION`, at most ``cfg.epochs`` epochs),
+    and ``KIND+scratch:M``, a model of those M minutes alone; ``KIND+own``, a model of the
+    whole calibration session (these adapt too); ``mean`` (the population's mean pose, the
+    floor) and ``mean+own`` (the calibration session's).  No model sees any held-out
+    session.  Rows under protocol ``new-person`` (subject = the left-out person), a "New
+    person" section in ``report.md`` (mean ± std over people of AE, NMSE and AE over the
+    ``mean`` row's, and the minutes of the person's labelled data each row used) and
+    ``new_person.png`` (AE against those minutes).  One task per (person, kind), one mean
+    task per person.  Refused before any training: ``--calibrate`` without ``--adapt`` or
+    with ``--protocol intra`` or ``--recentre off``, an M longer than a calibration
+    session, a held-out session with no target after SECONDS.
 
 Tasks and backends (:mod:`export.backends`): the evaluation is a list of tasks, one per
 (recording, fold, model kind), the mean predictor a cheap task kind of its own; they run in
@@ -65,6 +92,7 @@ import numpy as np
 from edge.errors import UserError
 from export.backends import (
     MEAN_MODEL,
+    NEW_PERSON,
     STORE_DIR,
     Run,
     Task,
@@ -83,26 +111,35 @@ from export.evaluation.protocols import (
 )
 from export.evaluation.report import (
     MISSING,
+    plot_new_person,
     plot_per_joint,
     summarise,
+    summarise_new_person,
     write_cross_markdown,
     write_csv,
     write_markdown,
+    write_new_person_markdown,
     write_partial,
 )
-from export.evaluation.selection import check_shared, cross_pairs, describe, recording_refs
+from export.evaluation.selection import (
+    check_people,
+    check_shared,
+    cross_pairs,
+    describe,
+    recording_refs,
+)
 from export.kinds import MODEL_KINDS
 from export.metrics import metrics
 from export.train import TrainConfig
 
-__all__ = ["CROSS", "MISSING", "PARTIAL", "REPORT_FILES", "EvaluationIncomplete",
+__all__ = ["CROSS", "MISSING", "NEW_PERSON", "PARTIAL", "REPORT_FILES", "EvaluationIncomplete",
            "build_tasks", "check_report_dir", "cross_session", "evaluate", "intra_blocks",
            "intra_fold", "intra_subject", "leave_one_subject_out", "metrics", "run_task"]
 
 _bundled = bundled  # the name benchmarks/redonning.py imports
 
 PARTIAL = "partial_results.csv"
-REPORT_FILES = ("results.csv", "report.md", "per_joint.png")
+REPORT_FILES = ("results.csv", "report.md", "per_joint.png", "new_person.png")
 """What a finished evaluation writes; ``partial_results.csv`` and ``tasks/`` (the state of
 an unfinished one) do not block a rerun, which resumes."""
 CROSS = "cross-session"
@@ -150,15 +187,17 @@ def check_report_dir(out_dir, overwrite=False):
 
 
 def build_tasks(protocol, refs, kinds, folds, cfg, recentre, pairs=(), cross_kinds=(),
-                adapt_s=None):
+                adapt_s=None, calibrate=None):
     """The tasks of an evaluation in report order (module docstring of
-    :mod:`export.backends.tasks`)."""
+    :mod:`export.backends.tasks`); ``calibrate`` (a tuple of minutes, empty for none) adds
+    the new-person tasks, one per (left-out person, kind a bundle can hold) and one mean task
+    per person."""
     config = asdict(cfg)
     every = [*kinds, MEAN_MODEL]
 
-    def task(protocol, kind, recordings, test=0, fold=0, n=0, adapt=None):
+    def task(protocol, kind, recordings, test=0, fold=0, n=0, adapt=None, minutes=()):
         return Task(protocol, kind, tuple(recordings), test, fold, n, config,
-                    bool(recentre), adapt)
+                    bool(recentre), adapt, tuple(float(m) for m in minutes))
 
     tasks = []
     if protocol == "intra":
@@ -168,6 +207,9 @@ def build_tasks(protocol, refs, kinds, folds, cfg, recentre, pairs=(), cross_kin
         tasks += [task("loso", kind, refs, test=i) for i in range(len(refs)) for kind in every]
     tasks += [task(CROSS, kind, pair, test=1, adapt=float(adapt_s))
               for pair in pairs for kind in [*cross_kinds, MEAN_MODEL]]
+    if calibrate is not None:
+        tasks += [task(NEW_PERSON, kind, refs, test=i, adapt=float(adapt_s), minutes=calibrate)
+                  for i in range(len(refs)) for kind in [*cross_kinds, MEAN_MODEL]]
     return tasks
 
 
@@ -206,13 +248,40 @@ def _order(rows):
 # --------------------------------------------------------------------------- evaluate
 
 
+def _calibrations(calibrate, protocol, adapt_s, recentre):
+    """The minutes of ``--calibrate`` sorted, once each; flag errors before any work."""
+    if calibrate is None:
+        return ()
+    minutes = sorted({float(m) for m in calibrate})
+    if protocol != "loso":
+        raise UserError("--calibrate belongs to the new-person rows of --protocol loso "
+                        "--adapt S (each left-out person calibrated): use --protocol loso, or "
+                        "leave out --calibrate")
+    if adapt_s is None:
+        raise UserError("--calibrate needs --adapt S: the calibrated models are scored on "
+                        "the person's held-out session adapting on its first S s (e.g. "
+                        "--adapt 60)")
+    if not minutes or not all(np.isfinite(m) and m > 0 for m in minutes):
+        raise UserError(f"--calibrate {','.join(f'{m:g}' for m in minutes)}: give positive "
+                        "minutes, comma-separated (e.g. --calibrate 0.5,1,2)")
+    if not recentre:
+        raise UserError("--calibrate re-centres the population model on each person's own "
+                        "data, so the population must be re-centred too: leave out "
+                        "--recentre off")
+    return tuple(minutes)
+
+
 def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=None,
              progress=None, overwrite=False, recentre=True, adapt_s=None, users=None,
-             backend="local", workers=None, address=None):
+             backend="local", workers=None, address=None, calibrate=None):
     """Run a protocol and write ``results.csv``, ``report.md`` and ``per_joint.png``.
 
     ``adapt_s`` (seconds, > 0) adds the cross-session rows (module docstring); the summary
-    then also holds ``"cross-session KIND"`` and ``"cross-session KIND+adapt"``.  ``users``
+    then also holds ``"cross-session KIND"`` and ``"cross-session KIND+adapt"``.  With
+    ``protocol`` loso it also adds the new-person rows, with a calibration for each of
+    ``calibrate`` (minutes); the summary holds them as ``"new-person ROW"`` (each also with
+    ``"minutes"`` of the person's labelled data and ``"ae_rel"``, the AE over the ``mean``
+    row's, mean and std over people) and ``new_person.png`` is written.  ``users``
     evaluates the first N emg2pose users (module docstring).  ``backend`` ``"local"``
     (``workers`` processes; 1: this process) or ``"ray"`` (``address``: a running cluster;
     none: a local instance of ``workers`` CPUs).
@@ -243,13 +312,16 @@ def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=No
         raise UserError(f"--protocol must be intra or loso, got {protocol!r}")
     if protocol == "intra" and folds < 2:
         raise UserError(f"--folds {folds}: the intra protocol needs at least 2 folds")
+    minutes = _calibrations(calibrate, protocol, adapt_s, recentre)
+    people = protocol == "loso" and adapt_s is not None  # the new-person rows
     runner = make_backend(backend, workers, address)  # flags and Ray checked before the data
     refs = recording_refs(data_dir, subjects, users)
     if protocol == "loso" and len(refs) < 3:
         raise UserError(f"loso needs at least 3 recordings (train, validation, test); "
                         f"{data_dir} gives {len(refs)}")
-    pairs, cross_kinds = cross_pairs(refs, kinds, adapt_s)
-    descs = describe(refs, folds if protocol == "intra" else None)
+    pairs, cross_kinds = cross_pairs(refs, kinds, adapt_s, required=protocol == "intra")
+    descs = describe(refs, folds if protocol == "intra" else None,
+                     adapt_s if people else None)
     donned = describe([d for _, d in pairs])
     check_shared(descs + donned, protocol)
     for d in descs + donned:
@@ -257,8 +329,10 @@ def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=No
             raise UserError(f"{d['name']}: no sequence has a valid target (every one ends in "
                             "a BAD_* span or on a NaN angle), so it cannot be scored: leave "
                             "it out with --subjects")
+    if people:
+        check_people(descs, adapt_s, minutes)
     tasks = build_tasks(protocol, refs, kinds, folds, cfg, recentre, pairs, cross_kinds,
-                        adapt_s)
+                        adapt_s, minutes if people else None)
     store = TaskStore(out_dir / STORE_DIR)
     run = Run()
     try:
@@ -286,6 +360,16 @@ def evaluate(data_dir, protocol, kinds, out_dir, folds=10, subjects=None, cfg=No
         write_csv(out_dir / "results.csv", cross_rows, CROSS, joints, append=True)
         write_cross_markdown(out_dir / "report.md", cross, cross_rows, cross_order, adapt_s)
         summary.update({f"{CROSS} {k}": v for k, v in cross.items()})
+    if people:
+        person_rows = _rows(tasks, run, NEW_PERSON)
+        person_order = _order(person_rows)
+        own_minutes = float(np.mean([d["calibration_s"] for d in descs])) / 60.0
+        new = summarise_new_person(person_rows, person_order, own_minutes)
+        write_csv(out_dir / "results.csv", person_rows, NEW_PERSON, joints, append=True)
+        write_new_person_markdown(out_dir / "report.md", new, person_rows, person_order,
+                                  adapt_s, descs)
+        plot_new_person(out_dir / "new_person.png", new, cross_kinds, adapt_s)
+        summary.update({f"{NEW_PERSON} {k}": v for k, v in new.items()})
     failed = [(t, run.failures[t.key]) for t in tasks if t.key in run.failures]
     if failed:
         names = "; ".join(t.label for t, _ in failed[:6]) + (" ..." if len(failed) > 6 else "")

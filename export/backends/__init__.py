@@ -27,18 +27,26 @@ from export.backends.ray_backend import RayBackend
 from export.backends.store import STORE_DIR, TaskStore
 from export.backends.tasks import (
     ADAPTED,
+    CALIBRATED,
     MEAN_MODEL,
+    NEW_PERSON,
+    OWN,
+    POPULATION,
+    SCRATCH,
     RecordingRef,
     Task,
     TaskFailure,
     TaskResult,
     file_sha256,
     load_recordings,
+    minutes_text,
+    new_person_outputs,
 )
 
-__all__ = ["ADAPTED", "BACKENDS", "MEAN_MODEL", "STORE_DIR", "RecordingRef", "Run", "Task",
-           "TaskFailure", "TaskResult", "TaskStore", "file_sha256", "load_recordings",
-           "make_backend", "run_tasks"]
+__all__ = ["ADAPTED", "BACKENDS", "CALIBRATED", "MEAN_MODEL", "NEW_PERSON", "OWN", "POPULATION",
+           "SCRATCH", "STORE_DIR", "RecordingRef", "Run", "Task", "TaskFailure", "TaskResult",
+           "TaskStore", "file_sha256", "load_recordings", "make_backend", "minutes_text",
+           "new_person_outputs", "run_tasks"]
 
 BACKENDS = ("local", "ray")
 
@@ -81,6 +89,11 @@ def _eta(seconds):
 def _scores(task, result):
     y = result.y
     maes = [float(np.abs(result.preds[n] - y).mean()) for n in task.outputs]
+    if task.protocol == NEW_PERSON:  # many rows: each named, without the kind they share
+        names = [n[len(task.kind) + 1:] if n.startswith(task.kind + "+") else n
+                 for n in task.outputs]
+        return "MAE " + ", ".join(f"{n} {m:.2f}" for n, m in zip(names, maes, strict=True)) \
+            + " deg"
     text = f"MAE {maes[0]:.2f} deg"
     if len(maes) > 1:
         text += f", adapting on {task.adapt_s:g} s {maes[1]:.2f} deg"

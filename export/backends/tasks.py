@@ -11,7 +11,13 @@ loso
     ``cfg.seed + i`` (:func:`export.evaluate.leave_one_subject_out`);
 cross-session
     ``(recording + its re-donned session, kind)``: one bundle, run on the donned session
-    without and with adaptation; the result holds both ``KIND`` and ``KIND+adapt``.
+    without and with adaptation; the result holds both ``KIND`` and ``KIND+adapt``;
+new-person
+    ``(left-out person i, kind)``: the population model trained on the others' calibration
+    sessions and every row of person i that starts from it (:func:`new_person_outputs`:
+    ``KIND+population``, ``KIND+population+adapt``, ``KIND+calibrated:M`` and
+    ``KIND+scratch:M`` for each M of ``calibrate``, ``KIND+own``); its mean task holds
+    ``mean`` and ``mean+own``.
 
 The mean predictor (the training mean of each joint) is a task kind of its own, ``mean``: one
 cheap task per (subject, fold), stored and reported like the others, so a failed model task
@@ -34,9 +40,11 @@ Ray node.
 :attr:`Task.key` is the sha256 of everything the result depends on: the data files' content
 hashes (in order) and composition rule, the protocol, tested index, fold and folds, the kind,
 every :class:`~export.train.TrainConfig` field, ``recentre``, ``adapt_s`` (cross-session
-only; None elsewhere) and the project version.  Paths and names are not in it: a moved data
-directory keeps its stored results.  The version is ``edge.__version__``: after changing the
-training code without a new version, evaluate into a fresh ``--out`` (or delete its ``tasks/``).
+and new-person; None elsewhere), ``calibrate`` (new-person only: absent from the other
+protocols' keys, which are therefore what they were) and the project version.  Paths and
+names are not in it: a moved data directory keeps its stored results.  The version is
+``edge.__version__``: after changing the training code without a new version, evaluate into a
+fresh ``--out`` (or delete its ``tasks/``).
 """
 
 import hashlib
@@ -57,7 +65,12 @@ log = logging.getLogger(__name__)
 
 MEAN_MODEL = "mean"
 ADAPTED = "+adapt"
-PROTOCOLS = ("intra", "loso", "cross-session")
+NEW_PERSON = "new-person"
+POPULATION = "+population"
+CALIBRATED = "+calibrated:"
+SCRATCH = "+scratch:"
+OWN = "+own"
+PROTOCOLS = ("intra", "loso", "cross-session", NEW_PERSON)
 FILE_RULE = "file"
 """A recording that is one file, read as it is."""
 
@@ -130,13 +143,29 @@ class RecordingRef:
         return rec
 
 
+def minutes_text(minutes):
+    """How a row's name writes minutes of calibration: ``0.5``, ``2``."""
+    return f"{float(minutes):g}"
+
+
+def new_person_outputs(kind, calibrate=()):
+    """The rows of a new-person task of ``kind`` (:data:`MEAN_MODEL`: ``mean`` and
+    ``mean+own``), in report order."""
+    if kind == MEAN_MODEL:
+        return (MEAN_MODEL, MEAN_MODEL + OWN)
+    return (kind + POPULATION, kind + POPULATION + ADAPTED,
+            *(kind + CALIBRATED + minutes_text(m) for m in calibrate),
+            *(kind + SCRATCH + minutes_text(m) for m in calibrate), kind + OWN)
+
+
 @dataclass(frozen=True)
 class Task:
     """One unit of an evaluation (module docstring).
 
     ``recordings`` are all the recordings the task reads, ``test`` the index of the scored
-    one (intra 0; loso the left-out subject; cross-session 1, the donned session), ``fold``
-    1 ... ``folds`` for intra (0 elsewhere).  ``config`` holds every TrainConfig field.
+    one (intra 0; loso and new-person the left-out subject; cross-session 1, the donned
+    session), ``fold`` 1 ... ``folds`` for intra (0 elsewhere).  ``config`` holds every
+    TrainConfig field; ``calibrate`` the minutes of the new-person calibrations.
     """
 
     protocol: str
@@ -148,14 +177,18 @@ class Task:
     config: dict = field(hash=False)
     recentre: bool = True
     adapt_s: float = None
+    calibrate: tuple = ()
     version: str = __version__
 
     def identity(self):
-        return {"protocol": self.protocol, "kind": self.kind,
-                "recordings": [r.identity() for r in self.recordings], "test": self.test,
-                "fold": self.fold, "folds": self.folds, "config": dict(self.config),
-                "recentre": bool(self.recentre), "adapt_s": self.adapt_s,
-                "version": self.version}
+        doc = {"protocol": self.protocol, "kind": self.kind,
+               "recordings": [r.identity() for r in self.recordings], "test": self.test,
+               "fold": self.fold, "folds": self.folds, "config": dict(self.config),
+               "recentre": bool(self.recentre), "adapt_s": self.adapt_s,
+               "version": self.version}
+        if self.protocol == NEW_PERSON:  # only here: the other protocols keep their keys
+            doc["calibrate"] = [float(m) for m in self.calibrate]
+        return doc
 
     @property
     def key(self):
@@ -181,6 +214,8 @@ class Task:
     @property
     def outputs(self):
         """The prediction names the task's result holds."""
+        if self.protocol == NEW_PERSON:
+            return new_person_outputs(self.kind, self.calibrate)
         if self.protocol == "cross-session" and self.kind != MEAN_MODEL:
             return (self.kind, self.kind + ADAPTED)
         return (self.kind,)

@@ -4,12 +4,16 @@
 trained on the rest with the test block's overlap left out), :func:`leave_one_subject_out`
 (trained on the other subjects, one of them validating, per-subject z-score) and
 :func:`cross_session` (trained on the first session, frozen into a bundle, run on the
-re-donned session through the device path without and with adaptation).  Each returns the
+re-donned session through the device path without and with adaptation) and
+:func:`new_person` (a population model of the other people, run on a person's later session
+without and with adaptation, calibrated on their first minutes, against models of those
+minutes alone and of their whole first session).  Each returns the
 valid test targets and the predictions of every model kind and of the mean predictor
 (:data:`~export.backends.MEAN_MODEL`).  The rules (labels in ``BAD_*`` spans, seeds,
 re-centring) are described in :mod:`export.evaluate`.
 """
 
+import itertools
 import tempfile
 import time
 from dataclasses import replace
@@ -21,10 +25,29 @@ import torch
 from edge.bundle import load_bundle
 from edge.errors import UserError
 from edge.features import FeatureSpec
-from export.backends import ADAPTED, MEAN_MODEL, TaskResult, load_recordings
+from edge.recordings import Recording
+from export.backends import (
+    ADAPTED,
+    CALIBRATED,
+    MEAN_MODEL,
+    NEW_PERSON,
+    OWN,
+    POPULATION,
+    SCRATCH,
+    TaskResult,
+    load_recordings,
+    minutes_text,
+)
 from export.bundle_writer import write_bundle
 from export.predict import predict_angles
-from export.train import TrainConfig, save_run, train_model, valid_targets
+from export.train import (
+    CALIBRATION,
+    TrainConfig,
+    finetune,
+    save_run,
+    train_model,
+    valid_targets,
+)
 
 
 def spec_at(fs, n_channels):
@@ -211,6 +234,150 @@ def cross_session(rec, donned, kinds, cfg, adapt_s, recentre=True):
     return y, preds
 
 
+def split_session(rec, bad=None):
+    """A person's recording as their two sessions: ``(calibration, held-out, marked)``.
+
+    The parts ``(emg, angles, bad)`` before and after its "model trained" annotation
+    (:data:`~export.recordings.TRAINED_ANNOTATION`: EMG-FK's end of the first half, the
+    synthetic files' middle); without one inside the recording, at its middle (``marked``
+    False).  ``bad``: :meth:`~edge.recordings.Recording.bad_mask` of ``rec`` when known.
+    """
+    bad = rec.require_labels(what="evaluation") if bad is None else bad
+    at = rec.annotation_sample()
+    marked = at is not None and 0 < at < rec.n_times
+    if not marked:
+        at = rec.n_times // 2
+    return ((rec.emg[:, :at], rec.angles[:, :at], bad[:at]),
+            (rec.emg[:, at:], rec.angles[:, at:], bad[at:]), marked)
+
+
+def first_minutes(part, minutes, fs):
+    """The first ``minutes`` of a part ``(emg, angles, bad)``."""
+    n = int(round(minutes * 60.0 * fs))
+    return tuple(a[..., :n] for a in part)
+
+
+def scored_targets(spec, part, fs, adapt_s):
+    """The targets a new-person row is scored on: the held-out part's valid sequence ends at
+    or after its first ``adapt_s`` seconds (the same for every row, adapted or not)."""
+    emg, ang, bad = part
+    t = _sequence_ends(spec, emg.shape[1])
+    t = t[valid_targets(ang, t, bad)]
+    return t[t >= int(round(adapt_s * fs))]
+
+
+def _at_targets(ends, p, t):
+    """The prediction the device holds at each target: its latest at or before it (the one
+    made at the target itself whenever the device made it)."""
+    idx = np.searchsorted(ends, t, side="right") - 1
+    if not len(idx) or idx[0] < 0:
+        raise RuntimeError("the device path made no prediction before the first scored target")
+    return p[idx]
+
+
+def population_model(recs, i, kind, cfg, recentre=True, splits=None):
+    """The population model of left-out person ``i``: trained on the other people's
+    calibration sessions (:func:`split_session`), per-subject z-score, re-centred per
+    person with ``recentre``, one other person (drawn with ``cfg.seed + i``, as
+    :func:`leave_one_subject_out`) validating.
+
+    Returns
+    -------
+    trained : Trained
+    train : list of int
+        The people it trained on (the validating one left out).
+    """
+    splits = splits or [split_session(r) for r in recs]
+    train, val = _population_people(len(recs), i, cfg.seed)
+    rec = recs[i]
+    trained = train_model(kind, [splits[j][0] for j in train], cfg,
+                          val_parts=[splits[val][0]], zscore="per-subject", recentre=recentre,
+                          fs=rec.fs, joint_names=rec.joint_names)
+    return trained, train
+
+
+def _population_people(n, i, seed):
+    """``(training people, validating person)`` of left-out person ``i`` of ``n``."""
+    rng = np.random.default_rng(seed + i)
+    others = [j for j in range(n) if j != i]
+    if len(others) < 2:
+        raise UserError("the new-person rows need at least 3 recordings (population, "
+                        "validation, the new person)")
+    val = int(rng.choice(others))
+    return [j for j in others if j != val], val
+
+
+def calibrated_model(population, part, cfg, fs, joint_names, schedule=None):
+    """The population model fine-tuned on a person's first minutes ``part``
+    (:func:`export.train.finetune`) with the calibration schedule ``schedule`` (default
+    :data:`~export.train.CALIBRATION`), at most ``cfg.epochs`` epochs, seed ``cfg.seed``."""
+    schedule = schedule or CALIBRATION
+    tc = schedule.train_config(seed=cfg.seed, epochs=min(schedule.epochs, cfg.epochs))
+    return finetune(population, [part], tc, fs=fs, joint_names=joint_names,
+                    layers=schedule.layers)
+
+
+def new_person(recs, i, kinds, cfg, adapt_s, calibrate=(), recentre=True, schedule=None):
+    """The new-person rows of person ``i``: every model scored on their held-out session.
+
+    Person ``i``'s recording is split into a calibration and a held-out session
+    (:func:`split_session`); every model is frozen into a bundle and run on the held-out
+    session through the device path (:func:`export.predict.predict_angles`), scored on its
+    valid targets after the first ``adapt_s`` seconds (:func:`scored_targets`).
+
+    Returns
+    -------
+    y : ndarray, shape (n, n_joints)
+    preds : dict of str -> ndarray, shape (n, n_joints)
+        ``mean`` (the population's mean pose) and ``mean+own`` (of the person's calibration
+        session), and per kind: ``KIND+population`` (no adaptation), ``KIND+population+adapt``
+        (adapting on the first ``adapt_s`` s), for each M of ``calibrate`` (minutes)
+        ``KIND+calibrated:M`` (:func:`calibrated_model` on the first M minutes of the
+        calibration session) and ``KIND+scratch:M`` (trained on them alone), and ``KIND+own``
+        (trained on the whole calibration session); all but ``KIND+population`` adapt.
+    """
+    splits = [split_session(r) for r in recs]
+    rec = recs[i]
+    calib, held, _ = splits[i]
+    spec = spec_of(rec)
+    t = scored_targets(spec, held, rec.fs, adapt_s)
+    if not len(t):
+        raise UserError(f"{rec.name}: its held-out session has no valid target after its "
+                        f"first {adapt_s:g} s: use a longer recording or a shorter --adapt")
+    y = held[1][:, t].T
+    train, _ = _population_people(len(recs), i, cfg.seed)
+    preds = {MEAN_MODEL: np.broadcast_to(
+                 _mean_targets(spec, [splits[j][0] for j in train]).mean(axis=0), y.shape),
+             MEAN_MODEL + OWN: np.broadcast_to(_mean_targets(spec, [calib]).mean(axis=0),
+                                               y.shape)}
+    heldout = Recording(emg=held[0], angles=held[1], fs=rec.fs, joint_names=rec.joint_names,
+                        name=f"{rec.name} (held-out session)")
+    fit = {"fs": rec.fs, "joint_names": rec.joint_names}
+    made = itertools.count()
+    with tempfile.TemporaryDirectory(prefix="trr-new-person-") as work:
+
+        def run(trained, name, seconds=(adapt_s,)):
+            """The model's predictions at the targets, adapting on each of ``seconds``."""
+            bundle = bundled(trained, f"{name}-{next(made)}", cfg, work)
+            return [_at_targets(*predict_angles(bundle, heldout, adapt_s=s), t)
+                    for s in seconds]
+
+        for kind in kinds:
+            population, _ = population_model(recs, i, kind, cfg, recentre, splits)
+            preds[kind + POPULATION], preds[kind + POPULATION + ADAPTED] = run(
+                population, kind + POPULATION, (0.0, adapt_s))
+            for m in calibrate:
+                part = first_minutes(calib, m, rec.fs)
+                (preds[kind + CALIBRATED + minutes_text(m)],) = run(
+                    calibrated_model(population, part, cfg, schedule=schedule, **fit),
+                    kind + "+calibrated")
+                (preds[kind + SCRATCH + minutes_text(m)],) = run(
+                    train_model(kind, [part], cfg, recentre=recentre, **fit), kind + "+scratch")
+            (preds[kind + OWN],) = run(train_model(kind, [calib], cfg, recentre=recentre,
+                                                   **fit), kind + OWN)
+    return y, preds
+
+
 def run_task(task):
     """Run one task: read its recordings, train and predict with the protocol's functions
     (the work the backends are handed: :func:`export.backends.run_tasks`).
@@ -239,6 +406,9 @@ def run_task(task):
         elif task.protocol == "cross-session":
             y, preds = cross_session(recs[0], recs[1], kinds, cfg, task.adapt_s,
                                      recentre=task.recentre)
+        elif task.protocol == NEW_PERSON:
+            y, preds = new_person(recs, task.test, kinds, cfg, task.adapt_s, task.calibrate,
+                                  recentre=task.recentre)
         else:
             raise ValueError(f"unknown protocol {task.protocol!r}")
     finally:
