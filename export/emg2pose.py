@@ -27,8 +27,11 @@ session, the first halves of all recordings, followed by the second halves"):
   their second halves (``[T // 2, T)``) in the same order.  At every join the labels of the
   first ``context`` samples after it are annotated ``BAD_join`` (a scored or trained sequence
   spans ``context`` samples, so none mixes two exercises); the files' own ``BAD_*`` spans
-  (``BAD_ik``) move with their samples.  The result depends only on the file list and
-  ``context``: an evaluation task re-creates it from them.
+  (``BAD_ik``) move with their samples.  Where the second halves begin, a "model trained"
+  annotation (:data:`~edge.recordings.TRAINED_ANNOTATION`) marks the end of the first part,
+  as EMG-FK's marks the end of its first half (the new-person rows of ``evaluate`` split
+  there).  The result depends only on the file list and ``context``: an evaluation task
+  re-creates it from them.
 """
 
 import logging
@@ -44,6 +47,7 @@ from edge.recordings import (
     EMG2POSE_DATASET,
     EMG2POSE_GROUP,
     EMG2POSE_JOINT_NAMES,
+    TRAINED_ANNOTATION,
     Recording,
     _import_h5py,
     _runs,
@@ -316,10 +320,13 @@ def compose_session(paths, context, name=None):
     halves = [(r, 0, r.n_times // 2) for r in recs] + [(r, r.n_times // 2, r.n_times)
                                                         for r in recs]
     halves = [(r, a, b) for r, a, b in halves if b > a]
+    first = sum(1 for _, a, _ in halves if a == 0)  # the pieces of the first halves
     annotations, emg, angles, offset = [], [], [], 0
     for i, (r, a, b) in enumerate(halves):
         if i:  # a join: the sequences ending in the next `context` samples span two pieces
             annotations.append((offset / fs, context / fs, JOIN_ANNOTATION))
+        if i == first and i:  # the second halves begin: EMG-FK's "end of the first half"
+            annotations.append((offset / fs, 0.0, TRAINED_ANNOTATION))
         for start, stop, desc in _bad_runs(r):
             lo, hi = max(start, a), min(stop, b)
             if hi > lo:

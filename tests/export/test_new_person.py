@@ -254,3 +254,21 @@ def test_loso_adapt_keeps_the_cross_session_tasks_of_donned_sessions(tmp_path):
     assert cross_pairs(lone, [KIND], ADAPT, required=False) == ([], [KIND])
     # the older protocols' task keys do not hold the calibration
     assert "calibrate" not in before[0].identity() and "calibrate" in after[-1].identity()
+
+
+def test_an_emg2pose_session_is_split_where_its_second_halves_begin(tmp_path):
+    pytest.importorskip("h5py")
+    from export.emg2pose import compose_session, synthetic_emg2pose_arrays, write_emg2pose
+
+    files = []
+    for i, seconds in enumerate((3.0, 2.0)):
+        emg, ang = synthetic_emg2pose_arrays(i, seconds, 500.0, ())
+        files.append(write_emg2pose(tmp_path / f"u1_{i}.hdf5", emg, ang, 500.0, "u1", "s1",
+                                    f"stage_{i}", "right"))
+    rec = compose_session(files, context=100)
+    calib, held, marked = split_session(rec)
+    assert marked and calib[0].shape[1] == 750 + 500 and held[0].shape[1] == 750 + 500
+    # the calibration session is the files' first halves, the held-out one their second
+    a = read_recording(files[0])
+    np.testing.assert_array_equal(calib[0][:, :750], a.emg[:, :750])
+    np.testing.assert_array_equal(held[0][:, :750], a.emg[:, 750:])
