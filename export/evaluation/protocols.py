@@ -13,7 +13,9 @@ valid test targets and the predictions of every model kind and of the mean predi
 re-centring) are described in :mod:`export.evaluate`.
 """
 
+import contextlib
 import itertools
+import logging
 import tempfile
 import time
 from dataclasses import replace
@@ -317,6 +319,19 @@ def calibrated_model(population, part, cfg, fs, joint_names, schedule=None):
                     layers=schedule.layers)
 
 
+@contextlib.contextmanager
+def _quiet_adaptation():
+    """The device's two log lines per adaptation left out (a new-person task adapts once
+    per row; its progress line gives what counts), the level restored after."""
+    logger = logging.getLogger("edge.adapt")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def new_person(recs, i, kinds, cfg, adapt_s, calibrate=(), recentre=True, schedule=None):
     """The new-person rows of person ``i``: every model scored on their held-out session.
 
@@ -354,7 +369,7 @@ def new_person(recs, i, kinds, cfg, adapt_s, calibrate=(), recentre=True, schedu
                         name=f"{rec.name} (held-out session)")
     fit = {"fs": rec.fs, "joint_names": rec.joint_names}
     made = itertools.count()
-    with tempfile.TemporaryDirectory(prefix="trr-new-person-") as work:
+    with tempfile.TemporaryDirectory(prefix="trr-new-person-") as work, _quiet_adaptation():
 
         def run(trained, name, seconds=(adapt_s,)):
             """The model's predictions at the targets, adapting on each of ``seconds``."""
