@@ -44,7 +44,7 @@ new-person (``--protocol loso --adapt SECONDS [--calibrate M1,M2,...]``)
     ``new_person.png`` (AE against those minutes).  One task per (person, kind), one mean
     task per person.  Refused before any training: ``--calibrate`` without ``--adapt`` or
     with ``--protocol intra`` or ``--recentre off``, an M longer than a calibration
-    session, a held-out session with no target after SECONDS.
+    session or too short to train on, a held-out session with no target after SECONDS.
 
 Tasks and backends (:mod:`export.backends`): the evaluation is a list of tasks, one per
 (recording, fold, model kind), the mean predictor a cheap task kind of its own; they run in

@@ -12,6 +12,8 @@ the new-person rows (``--protocol loso --adapt S [--calibrate M,...]``).
 
 import logging
 
+import numpy as np
+
 from edge.errors import UserError
 from export.backends import RecordingRef
 from export.emg2pose import COMPOSE_RULE, index_files, select_sessions
@@ -26,6 +28,7 @@ from export.evaluation.protocols import (
 from export.kinds import MODEL_KINDS
 from export.recordings import TRAINED_ANNOTATION, list_recordings
 from export.synth import donned_path, split_donned
+from export.train import MIN_SEQUENCES
 
 log = logging.getLogger(__name__)
 
@@ -67,8 +70,9 @@ def describe(refs, folds=None, adapt_s=None):
     (labels; with ``folds`` the intra folds' length).  Returns a light description of each:
     the tasks read the recordings again themselves, so a large evaluation does not stay in
     memory here.  With ``adapt_s`` also its two sessions (:func:`split_session`):
-    ``marked`` (split at its annotation), ``calibration_s`` and ``heldout_s`` (seconds) and
-    ``scored`` (the held-out targets after the first ``adapt_s`` s)."""
+    ``marked`` (split at its annotation), ``calibration_s`` and ``heldout_s`` (seconds),
+    ``scored`` (the held-out targets after the first ``adapt_s`` s) and
+    ``calibration_ends`` (the calibration session's valid sequence ends)."""
     out = []
     for ref in refs:
         rec = ref.load()
@@ -82,7 +86,8 @@ def describe(refs, folds=None, adapt_s=None):
             calib, held, marked = split_session(rec, bad)
             d.update(marked=marked, calibration_s=calib[0].shape[1] / rec.fs,
                      heldout_s=held[0].shape[1] / rec.fs,
-                     scored=len(scored_targets(spec, held, rec.fs, adapt_s)))
+                     scored=len(scored_targets(spec, held, rec.fs, adapt_s)),
+                     calibration_ends=scored_targets(spec, calib, rec.fs, 0.0))
         out.append(d)
     return out
 
@@ -112,6 +117,14 @@ def check_people(descs, adapt_s, calibrate):
                             f"(before its split) is {d['calibration_s'] / 60.0:.2f} min long; "
                             "give minutes up to that (or leave the recording out with "
                             "--subjects)")
+        shortest = min(calibrate)
+        for d in descs:
+            n = int(np.sum(d["calibration_ends"] < round(shortest * 60.0 * d["fs"])))
+            if n < MIN_SEQUENCES:
+                raise UserError(f"--calibrate {shortest:g}: the first {shortest:g} min of "
+                                f"{d['name']}'s calibration session hold {n} sequences with a "
+                                f"valid label; a calibration trains on at least "
+                                f"{MIN_SEQUENCES}: give more minutes")
 
 
 def check_shared(descs, protocol):

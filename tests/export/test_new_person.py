@@ -217,6 +217,8 @@ def test_a_recording_without_the_annotation_is_split_at_its_middle(tmp_path, cap
 @pytest.mark.parametrize("extra,words", [
     (["--adapt", "4", "--calibrate", "0.5"],
      ["--calibrate 0.5", "calibration session of Subject_0", "0.25 min long"]),
+    (["--adapt", "4", "--calibrate", "0.05,0.1"],
+     ["--calibrate 0.05", "of Subject_01's calibration session hold 19 sequences", "at least 20"]),
     (["--calibrate", "0.1"], ["--calibrate needs --adapt"]),
     (["--adapt", "30", "--calibrate", "0.1"],
      ["--adapt 30", "held-out session of Subject_0", "no valid target after its first 30 s"]),
