@@ -81,9 +81,26 @@ def cmd_run(args):
     daemon.config_loader = read_config  # SIGHUP: re-read, re-validate, swap or keep the old
     daemon.install_signals()
     log.info("%s", bundle.summary())
+    population_notice(bundle, cfg)
     log.info("source %s -> hand %s at %g Hz (a prediction every %d samples)", cfg.source,
              cfg.hand, cfg.rate_hz, daemon.step)
     return daemon.run(cfg.duration_s)
+
+
+def population_notice(bundle, cfg):
+    """Say what a population bundle does for its wearer: adapt over the first
+    ``adapt.seconds`` (the hand follows the model before that, unadapted), or warn that with
+    adaptation off it runs as trained on other people."""
+    if not bundle.population:
+        return
+    n = len(bundle.population)
+    if cfg.adapt.seconds > 0:
+        log.info("population bundle (%d people): it adapts to the wearer over the first %g s "
+                 "of signal (adapt.seconds); until then the hand follows the model unadapted",
+                 n, cfg.adapt.seconds)
+    else:
+        log.warning("population bundle (%d people) with adaptation off: it runs as trained on "
+                    "other people; set adapt.seconds (default 60) so it adapts to the wearer", n)
 
 
 def cmd_replay(args):

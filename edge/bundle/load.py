@@ -67,8 +67,18 @@ class Bundle:
                 "set the source's sampling rate or retrain at this rate"
             )
 
+    @property
+    def population(self):
+        """The people a population model was trained on (``training.population.people``), or
+        None for a personal model."""
+        pop = self.pipeline.get("training", {}).get("population")
+        return None if pop is None else list(pop["people"])
+
     def summary(self):
         tr = self.pipeline.get("training", {})
+        who = (f"a population of {len(self.population)} people "
+               f"({', '.join(self.population)})" if self.population else
+               ', '.join(tr.get('subjects', [])) or '?')
         q = " + int8" if self.int8_path else ""
         if self.int8_path and self.int8_deltas:
             q += f" ({'; '.join(d.describe() for d in self.int8_deltas)})"
@@ -78,7 +88,7 @@ class Bundle:
             f"{self.spec.n_channels} ch @ {self.spec.fs:g} Hz, "
             f"{self.spec.n_bands} band(s), window {self.spec.window}, hop {self.spec.hop}, "
             f"{self.spec.seq_len} windows -> {self.n_joints} joints; "
-            f"trained on {', '.join(tr.get('subjects', [])) or '?'} "
+            f"trained on {who} "
             f"(val loss {tr.get('best_val_loss', float('nan')):.4f})"
         )
 

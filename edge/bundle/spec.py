@@ -200,6 +200,12 @@ def _validate(pipeline, where, models):
     subjects = training.get("subjects", [])
     if type(subjects) is not list or not all(isinstance(s, str) for s in subjects):
         c.fail("training.subjects", "must be a list of subject names")
+    population = training.get("population")
+    if population is not None and not (
+            isinstance(population, dict) and type(population.get("people")) is list
+            and all(isinstance(s, str) for s in population["people"])
+            and population.get("count") == len(population["people"])):
+        c.fail("training.population", "must be {\"people\": [names], \"count\": their number}")
     loss = training.get("best_val_loss", 0.0)
     if type(loss) not in (int, float):
         c.fail("training.best_val_loss", f"must be a number, got {_kind(loss)}")

@@ -16,7 +16,8 @@ Snapshot fields (the page and ``/state.json`` read them; ``docs/view.md`` lists 
 ``artifact_windows``, ``stalls``, ``reconnects``, ``sink_errors``, ``system`` (``temp_c``,
 ``freq_mhz``, ``throttled`` bits, ``throttling`` now, ``throttle_text``), ``cpu_percent``,
 ``stream`` (``streaming``, ``warming up``, ``stalled``, ``reconnecting``, ``no data``,
-``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``rate_hz``, ``uptime_s``, ``hand`` (what
+``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``population`` (the people of a
+population bundle, null for a personal one), ``rate_hz``, ``uptime_s``, ``hand`` (what
 the hand says about itself, :func:`hand_fields`: ``protocol``, ``answering``, ``state``,
 ``present_deg``, ``unanswered``, ``answer_timeouts``, ``last_answer_age_s``, ``connected``;
 null for a hand that tells nothing) and, when the hand reports its present pose in the
@@ -191,6 +192,7 @@ class DaemonState:
             "safe_pose": bool(d.safe),
             "stale": stream != "streaming",
             "adapt": p.adapt_state(),
+            "population": len(d.bundle.population) if d.bundle.population else None,
             "rate_hz": float(d.cfg.rate_hz),
             "source": d.source.name,
             "uptime_s": time.monotonic() - self._t0,

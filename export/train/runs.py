@@ -36,6 +36,7 @@ from edge.rawemg import ENVELOPE_HZ, ENVELOPE_ORDER
 from export import nets
 from export.kinds import MODEL_KINDS
 from export.labels.stream import disk_full_message, is_disk_full, write_durable
+from export.synth import DONNED_SUFFIX
 
 CHECKPOINT = "checkpoint.pt"
 RUN_FILE = "run.json"
@@ -65,6 +66,20 @@ def check_run_dir(out, overwrite=False):
     return out
 
 
+def people_of(subjects):
+    """The people behind training recordings: each recording's name, a re-donned session
+    (``*_donned``) counted with its first session, sorted."""
+    return sorted({s[: -len(DONNED_SUFFIX)] if s.endswith(DONNED_SUFFIX) else s
+                   for s in subjects})
+
+
+def population_of(subjects):
+    """``{"people": [...], "count": N}`` for recordings of two or more people (a population
+    model, which the device adapts to its wearer), else None."""
+    people = people_of(subjects)
+    return {"people": people, "count": len(people)} if len(people) >= 2 else None
+
+
 def save_run(trained, out, subjects, cfg, extra=None, overwrite=True, validation=True):
     """Write a training run: state_dict checkpoint, JSON pipeline state, validation block.
 
@@ -74,6 +89,8 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True, validation
     are then the best of the finished epochs).  Each file is written atomically (the module's
     Contract); ``validation=False`` leaves an already written ``validation.npz`` as it is (it
     does not change during a training).  A finished run's ``resume.pt`` is removed.
+    Recordings of two or more people make ``training.population`` (:func:`population_of`),
+    which the bundle carries: the device then knows it runs a population model.
     """
     out = check_run_dir(out, overwrite)
     out.mkdir(parents=True, exist_ok=True)
@@ -98,6 +115,7 @@ def save_run(trained, out, subjects, cfg, extra=None, overwrite=True, validation
                    "lower": trained.lower.tolist(), "upper": trained.upper.tolist()},
         "training": {
             "subjects": list(subjects),
+            **({"population": population_of(subjects)} if population_of(subjects) else {}),
             "config": asdict(cfg),
             "status": status,
             "best_epoch": history["best_epoch"],

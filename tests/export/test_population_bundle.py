@@ -1,0 +1,89 @@
+"""A population bundle says so: which people and how many, in the run, the bundle, ``check``,
+the daemon's log (how long until it has adapted to the wearer) and the live view's state."""
+
+import json
+import subprocess
+import sys
+import threading
+
+import pytest
+
+from edge.bundle import load_bundle
+from edge.config import load_config
+from edge.daemon import Daemon
+from edge.model import Model
+from edge.sources.synthetic import SyntheticSource
+from edge.view.state import DaemonState
+from export.bundle_writer import write_bundle
+from export.synth import make_recording
+from export.train import TrainConfig, population_of, save_run, train_model
+
+
+@pytest.fixture(scope="module")
+def population_bundle(tmp_path_factory):
+    d = tmp_path_factory.mktemp("population")
+    recs = [make_recording(seed=4, subject=s, minutes=0.4, population=True) for s in (1, 2)]
+    cfg = TrainConfig(epochs=1)
+    trained = train_model("trr-simplified", [(r.emg, r.angles) for r in recs], cfg)
+    save_run(trained, d / "run", [r.name for r in recs], cfg)
+    return write_bundle(d / "run", d / "bundle")
+
+
+def test_people_of_recordings():
+    assert population_of(["Subject_01", "Subject_02", "Subject_02_donned"]) == {
+        "people": ["Subject_01", "Subject_02"], "count": 2}
+    assert population_of(["Subject_01", "Subject_01_donned"]) is None  # one person
+    assert population_of(["recording"]) is None
+
+
+def test_the_run_the_bundle_and_check_say_population(population_bundle, tmp_path):
+    run = json.loads((population_bundle.parent / "run" / "run.json").read_text())
+    assert run["training"]["population"] == {"people": ["Subject_01", "Subject_02"],
+                                             "count": 2}
+    bundle = load_bundle(population_bundle)
+    assert bundle.population == ["Subject_01", "Subject_02"]
+    out = subprocess.run([sys.executable, "-m", "edge.cli", "check", "--bundle",
+                          str(population_bundle)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "trained on a population of 2 people (Subject_01, Subject_02)" in out.stdout
+
+
+def test_a_bad_population_record_is_refused(population_bundle, tmp_path):
+    from edge.bundle.spec import validate_pipeline  # the one check this test calls directly
+
+    pipeline = json.loads((population_bundle / "pipeline.json").read_text())
+    pipeline["training"]["population"] = {"people": ["a", "b"], "count": 3}
+    with pytest.raises(Exception, match="training.population"):
+        validate_pipeline(pipeline, population_bundle / "pipeline.json", None)
+
+
+@pytest.mark.parametrize("adapt, words", [
+    (None, "population bundle (2 people): it adapts to the wearer over the first 60 s"),
+    ("0", "population bundle (2 people) with adaptation off: it runs as trained on other "
+          "people; set adapt.seconds"),
+])
+def test_the_daemon_says_how_long_until_it_has_adapted(population_bundle, adapt, words):
+    cmd = [sys.executable, "-m", "edge.cli", "run", "--bundle", str(population_bundle),
+           "--hand", "none", "--duration", "2", "--summary-every", "1"]
+    out = subprocess.run(cmd + ([] if adapt is None else ["--adapt", adapt]),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert words in out.stderr
+    if adapt is None:  # the summary line counts down
+        assert "adapt adapting (" in out.stderr and "s left)" in out.stderr
+
+
+def test_the_view_state_names_a_population_bundle(population_bundle, tiny_bundle):
+    seen = {}
+    for name, path in (("population", population_bundle), ("personal", tiny_bundle / "bundle")):
+        bundle = load_bundle(path)
+        cfg = load_config(None, {"rate_hz": 10})
+        cfg.monitor.summary_every_s = 0
+        d = Daemon(cfg, bundle, Model(bundle), source=SyntheticSource(seed=9))
+        t = threading.Thread(target=d.run, args=(1.5,))
+        t.start()
+        t.join()
+        seen[name] = DaemonState(d)()
+    assert seen["population"]["population"] == 2
+    assert seen["personal"]["population"] is None
+    assert seen["population"]["adapt"].startswith("adapting (")
