@@ -7,6 +7,7 @@ import sys
 import threading
 
 import pytest
+from numpy import load as np_load
 
 from edge.bundle import load_bundle
 from edge.config import load_config
@@ -87,3 +88,39 @@ def test_the_view_state_names_a_population_bundle(population_bundle, tiny_bundle
     assert seen["population"]["population"] == 2
     assert seen["personal"]["population"] is None
     assert seen["population"]["adapt"].startswith("adapting (")
+
+
+def test_a_population_bundle_adapts_on_the_device_as_predict_adapt_does(population_bundle,
+                                                                        tmp_path):
+    """A person the bundle never saw (subject 3 of the population), streamed live by
+    ``trr-edge run`` (the synthetic source in population mode, adapting on its first 5 s),
+    against ``trr-export predict --adapt 5`` on the same person's recording: the model's
+    angles agree within 0.01 deg before and after the switch."""
+    from export.cli import main as export_main  # the workstation side of the comparison
+    from export.recordings import write_recording
+
+    rec = make_recording(seed=4, subject=3, minutes=0.4, population=True)
+    fif = write_recording(rec, tmp_path / "person3.fif")
+    assert export_main(["predict", "--bundle", str(population_bundle), "--input", str(fif),
+                        "--out", str(tmp_path / "p.npz"), "--adapt", "5", "--potato",
+                        "3"]) == 0
+    with np_load(tmp_path / "p.npz") as z:
+        offline = dict(zip(z["t"].tolist(), z["angles"], strict=True))
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text("synthetic:\n  seed: 4\n  subject: 3\n  population: true\n"
+                   "adapt:\n  seconds: 5\n  rotation: true\npotato:\n  threshold_sigma: 3\n")
+    tele = tmp_path / "t.jsonl"
+    out = subprocess.run([sys.executable, "-m", "edge.cli", "run", "--bundle",
+                          str(population_bundle), "--config", str(cfg), "--hand", "none",
+                          "--rate", "10", "--telemetry", str(tele), "--duration", "12"],
+                         capture_output=True, text=True, timeout=90)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [json.loads(x) for x in tele.read_text().splitlines()]
+    live = {r["t"]: r["raw"] for r in rows if r["t"] in offline}
+    adapted = [t for t in live if any(r["t"] == t and r.get("adapt") == "adapted"
+                                      for r in rows)]
+    assert len(live) >= 80 and len(adapted) >= 40, (len(live), len(adapted))
+    worst = max(float(abs(offline[t] - live[t]).max()) for t in live)
+    print(f"population bundle on an unseen person: {len(live)} predictions ({len(adapted)} "
+          f"adapted), device vs predict --adapt max |diff| {worst:.4f} deg")
+    assert worst <= 0.01
