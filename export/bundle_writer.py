@@ -230,6 +230,13 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False
     if run["fitted"] is None:
         raise UserError(f"run {run_dir} is a {run['kind']} model, which the device cannot run; "
                         "bundle a TRR run")
+    status = run.get("training", {}).get("status", "finished")
+    if status != "finished":
+        # a checkpoint is a real model (the best epoch so far): bundled, but not silently
+        log.warning("run %s is %s (best epoch %s of %s run): the bundle holds its best weights "
+                    "so far; 'trr-export train --resume %s' finishes it", run_dir, status,
+                    run["training"].get("best_epoch"), run["training"].get("epochs_run"),
+                    run_dir)
     module = nets.Degrees(net, run["y_mean"], run["y_std"]).eval()
     seq_len, n_features = x_val.shape[1:]
     tmp = Path(tempfile.mkdtemp(prefix=".bundle-", dir=out_dir.parent if out_dir.parent.exists()

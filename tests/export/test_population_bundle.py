@@ -124,3 +124,4 @@ def test_a_population_bundle_adapts_on_the_device_as_predict_adapt_does(populati
     print(f"population bundle on an unseen person: {len(live)} predictions ({len(adapted)} "
           f"adapted), device vs predict --adapt max |diff| {worst:.4f} deg")
     assert worst <= 0.01
+

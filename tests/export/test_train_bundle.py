@@ -1,6 +1,7 @@
 """Workstation path end to end: synth -> train -> bundle -> predict, and bundle integrity."""
 
 import json
+import logging
 import shutil
 import subprocess
 import sys
@@ -14,7 +15,7 @@ from edge.bundle import BundleError, load_bundle, write_manifest
 from edge.cli import main as edge_main
 from edge.model import Model
 from export import nets
-from export.bundle_writer import ExportError, check_gru_nodes
+from export.bundle_writer import ExportError, check_gru_nodes, write_bundle
 from export.cli import main as export_main
 from export.evaluate import metrics
 from export.recordings import read_recording
@@ -258,3 +259,21 @@ def test_a_bundle_the_disk_refuses_is_one_line_and_leaves_nothing(tiny_bundle, t
     assert code == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert "is full" in err and "trr-export bundle --run" in err
     assert not out.exists() and not list(tmp_path.glob(".bundle-*"))
+
+
+def test_bundling_an_unfinished_run_warns(tiny_bundle, tmp_path, caplog):
+    """A run still "in progress" or "interrupted" is a real model (its best epoch so far):
+    ``bundle`` freezes it, and says so with the command that finishes it."""
+    run = tmp_path / "run"
+    shutil.copytree(tiny_bundle / "run", run)
+    doc = json.loads((run / "run.json").read_text())
+    doc["training"]["status"] = "interrupted"
+    (run / "run.json").write_text(json.dumps(doc))
+    with caplog.at_level(logging.WARNING):
+        write_bundle(run, tmp_path / "bundle")
+    assert f"run {run} is interrupted" in caplog.text
+    assert f"trr-export train --resume {run}" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        write_bundle(tiny_bundle / "run", tmp_path / "bundle2")
+    assert "is interrupted" not in caplog.text and "in progress" not in caplog.text
