@@ -7,6 +7,7 @@ real-hand images with the marker for the tests that need the hand model.
 
 import importlib.util
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -100,4 +101,20 @@ class SlowVideo:
         return {0: (self.i - 1) * 100.0, 5: 10.0, 7: float(self.n)}[prop]
 
     def release(self):
+        pass
+
+
+class SlowTracker:
+    """A hand in every frame (the same one), found in ``seconds`` per frame: at the default
+    0.15 s about 6.7 frames/s, slower than :class:`SlowVideo`'s 10 fps."""
+
+    def __init__(self, seconds=0.15):
+        self.seconds = seconds
+        self.hand = np.random.default_rng(0).normal(0, 0.05, (21, 3))
+
+    def world_landmarks(self, rgb):
+        time.sleep(self.seconds)
+        return self.hand
+
+    def close(self):
         pass

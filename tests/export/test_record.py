@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from testkit import GIF, ROOT, SlowVideo, needs_model
+from testkit import GIF, ROOT, SlowTracker, SlowVideo, needs_model
 
 from edge.errors import UserError
 from edge.recordings import bad_mask, read_recording
@@ -466,14 +466,6 @@ def test_elapsed_and_left_are_the_emgs_own_time(tmp_path):
 
 
 # --------------------------------------------------------------------------- video files
-
-
-class SlowTracker(FakeTracker):
-    """A hand in every frame, found at about 6.7 frames/s: slower than the 10 fps video."""
-
-    def world_landmarks(self, rgb):
-        time.sleep(0.15)
-        return self.hand
 
 
 def test_a_video_labelled_slower_than_real_time_is_labelled_to_the_end(tmp_path):

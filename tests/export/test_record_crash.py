@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from testkit import GIF, ROOT, SlowVideo, needs_model, user_error
+from testkit import GIF, ROOT, SlowTracker, SlowVideo, needs_model, user_error
 
 from edge.errors import UserError
 from edge.recordings import read_recording
@@ -326,17 +326,6 @@ def test_a_full_disk_at_the_start_is_one_clear_error(small_disk):
                progress=quiet, install_signals=False)
 
 
-class SlowTracker:
-    """A hand in every frame, found at about 3.3 frames/s: a third of the 10 fps video."""
-
-    def world_landmarks(self, rgb):
-        time.sleep(0.3)
-        return np.random.default_rng(0).normal(0, 0.05, (21, 3))
-
-    def close(self):
-        pass
-
-
 class FillsTheDiskWhenStopped(SyntheticSource):
     """Synthetic EMG whose first stop (the EMG complete, the video's rest still to be
     labelled) comes with the disk filling up, as when another program fills it; its next
@@ -369,7 +358,7 @@ def test_a_full_disk_while_the_video_is_labelled_after_the_emg_ends_the_session(
     lines = []
     src = FillsTheDiskWhenStopped(disk_of_8_mb)
     result = record(out, minutes=3 / 60, source=src, camera=str(video),
-                    capture=SlowVideo(30), tracker=SlowTracker(), progress=lines.append,
+                    capture=SlowVideo(30), tracker=SlowTracker(0.3), progress=lines.append,
                     stream_every_s=0.2, install_signals=False)
     assert any(line.startswith("labelling the last") for line in lines), lines
     assert src.stops >= 2  # the disk filled while labelling, and had room again at the end

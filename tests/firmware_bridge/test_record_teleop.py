@@ -7,10 +7,9 @@ no hand model; the hand is a real pseudo-terminal decoded frame by frame.
 """
 
 import json
-import time
 
 import numpy as np
-from testkit import SlowVideo
+from testkit import SlowTracker, SlowVideo
 
 from edge.guard import Guard
 from export.labels.labelling import PacedAngles
@@ -78,17 +77,6 @@ def test_the_hand_follows_the_guarded_camera_angles(tmp_path, pty_hand_cls):
     k_before = msgs.index(targets[first_after - 1])
     assert MSG_SAFE_POSE in kinds[k_before:k_after]
     assert kinds[-1] == MSG_SAFE_POSE
-
-
-class SlowTracker:
-    """A hand in every frame, found at about 6.7 frames/s: slower than the 10 fps video."""
-
-    def world_landmarks(self, rgb):
-        time.sleep(0.15)
-        return np.random.default_rng(0).normal(0, 0.05, (21, 3))
-
-    def close(self):
-        pass
 
 
 def test_video_labelled_after_the_emg_is_not_replayed_on_the_hand(tmp_path, pty_hand_cls):
