@@ -45,7 +45,7 @@ from edge.errors import UserError
 from .camera import VIDEO_HINT, Camera
 from .hands import HandTracker
 from .labelling import CameraLabels
-from .stream import final_bytes, free_bytes, megabytes, stream_bytes
+from .stream import final_bytes, free_bytes, megabytes, nearest_existing, stream_bytes
 
 log = logging.getLogger(__name__)
 
@@ -129,15 +129,8 @@ def preflight(out, seconds, src, source_text, camera="0", labels=None, tracker=N
 # --------------------------------------------------------------------------- the checks
 
 
-def _nearest_existing(path):
-    p = Path(path).absolute()
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    return p
-
-
 def _check_writable(out):
-    where = _nearest_existing(out)
+    where = nearest_existing(out)
     if not where.is_dir():  # a path below a file: the directory's own check says so first
         raise UserError(f"--out {out}: {where} is a file, not a directory; choose another "
                         "location")

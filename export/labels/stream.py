@@ -107,13 +107,19 @@ def megabytes(n):
     return f"{n / 1e6:.1f} MB" if n >= 1e5 else f"{n / 1e3:.0f} kB"
 
 
-def free_bytes(path):
-    """Free bytes on the filesystem holding ``path`` (its nearest existing parent)."""
+def nearest_existing(path):
+    """``path`` made absolute, or its nearest parent that exists (what a directory that is
+    still to be made would be created in)."""
     p = Path(path).absolute()
     while not p.exists() and p != p.parent:
         p = p.parent
+    return p
+
+
+def free_bytes(path):
+    """Free bytes on the filesystem holding ``path`` (its nearest existing parent)."""
     try:
-        return shutil.disk_usage(p).free
+        return shutil.disk_usage(nearest_existing(path)).free
     except OSError:
         return 0
 
