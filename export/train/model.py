@@ -230,9 +230,22 @@ def training_sequences(maker, train_parts):
 
 def validation_block(n, cfg, spec):
     """``(train_idx, val_idx)``: the contiguous validation block of ``n`` training sequences
-    (:func:`contiguous_validation`, seeded by ``cfg.seed``, a margin of one sequence)."""
-    return contiguous_validation(n, cfg.val_fraction, np.random.default_rng(cfg.seed),
-                                 spec.seq_len)
+    (:func:`contiguous_validation`, seeded by ``cfg.seed``, a margin of one sequence).
+
+    Near :data:`MIN_SEQUENCES` a block drawn in the middle can leave, with its margins on both
+    sides, no training sequence at all; then the block is the last sequences (one margin
+    lost), and if even that leaves none the recording is too short: a :class:`UserError`."""
+    tr, va = contiguous_validation(n, cfg.val_fraction, np.random.default_rng(cfg.seed),
+                                   spec.seq_len)
+    if len(tr) == 0:
+        n_val = len(va)
+        va = np.arange(n - n_val, n)
+        tr = np.arange(max(n - n_val - spec.seq_len, 0))
+    if len(tr) == 0:
+        raise UserError(f"{n} sequences with a valid label are too few to keep a validation "
+                        f"block and training sequences {spec.seq_len} sequences apart: use a "
+                        "longer recording")
+    return tr, va
 
 
 def joint_limits(y, joint_names, lower=None, upper=None):

@@ -231,3 +231,17 @@ def test_an_interrupted_calibration_resumes_to_the_uninterrupted_weights(runs, t
     assert _largest_change(a, b) == 0.0
     assert json.loads((cut / "run.json").read_text())["training"]["init"]["people"] == [
         "Subject_01"]
+
+
+@pytest.mark.parametrize("seed", [1, 6])
+def test_the_fewest_sequences_train_whatever_the_seed(seed):
+    """20 labelled sequences (the minimum) with the seeds whose validation block falls in the
+    middle: its margins used to leave no training sequence (a ZeroDivisionError); the block
+    is then the last sequences."""
+    from export.synth import make_recording  # the one recording this test needs
+
+    rec = make_recording(seed=2, minutes=0.1)
+    n = 600 + 19 * 50  # a sequence spans 600 samples, one every 50: exactly 20
+    trained = train_model("trr-simplified", [(rec.emg[:, :n], rec.angles[:, :n])],
+                          TrainConfig(epochs=1, seed=seed))
+    assert trained.history["n_train"] > 0 and trained.history["n_val"] == 2
