@@ -16,14 +16,14 @@ Snapshot fields (the page and ``/state.json`` read them; ``docs/view.md`` lists 
 ``artifact_windows``, ``stalls``, ``reconnects``, ``sink_errors``, ``system`` (``temp_c``,
 ``freq_mhz``, ``throttled`` bits, ``throttling`` now, ``throttle_text``), ``cpu_percent``,
 ``stream`` (``streaming``, ``warming up``, ``stalled``, ``reconnecting``, ``no data``,
-``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``population`` (the people of a
-population bundle, null for a personal one), ``rate_hz``, ``uptime_s``, ``hand`` (what
-the hand says about itself, :func:`hand_fields`: ``protocol``, ``answering``, ``state``,
-``present_deg``, ``unanswered``, ``answer_timeouts``, ``last_answer_age_s``, ``connected``;
-null for a hand that tells nothing) and, when the hand reports its present pose in the
-bundle's joint order, ``hands.present`` (one angle per joint, null for a joint it does not
-report), drawn over the commanded hand.  :meth:`DaemonState.trace` gives the newest angles
-alone, for the server's history of the traces.
+``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``population`` (how many people a
+population bundle was trained on, null for a personal one), ``rate_hz``, ``uptime_s``,
+``hand`` (what the hand says about itself, :func:`hand_fields`: ``protocol``, ``answering``,
+``state``, ``present_deg``, ``unanswered``, ``answer_timeouts``, ``last_answer_age_s``,
+``connected``; null for a hand that tells nothing) and, when the hand reports its present
+pose in the bundle's joint order, ``hands.present`` (one angle per joint, null for a joint
+it does not report), drawn over the commanded hand.  :meth:`DaemonState.trace` gives the
+newest angles alone, for the server's history of the traces.
 
 The hand's report comes from ``daemon.sink.hand_state()``, called in the view's threads (the
 hand copies a few fields under its own counter lock, held for those reads only); a sink

@@ -244,9 +244,9 @@ function updateRun(s) {
   el("stalls").textContent = s.stalls === undefined ? "-" : `${s.stalls} / ${s.reconnects}`;
   el("sink-errors").textContent = s.sink_errors ?? "-";
   el("adapt").textContent = s.adapt ?? "-";
+  const toWearer = { adapted: "adapted to the wearer", off: "not adapting (adapt.seconds 0)" };
   el("model-kind").textContent = s.population ? `population (${s.population} people): ` +
-    (s.adapt === "adapted" ? "adapted to the wearer" : "adapting to the wearer") :
-    (s.mode === "run" ? "personal" : "-");
+    (toWearer[s.adapt] ?? "adapting to the wearer") : (s.mode === "run" ? "personal" : "-");
   el("source").textContent = s.source ?? "-";
   el("cpu").textContent = s.cpu_percent === undefined ? "-" : `${fmt(s.cpu_percent, 0)} %`;
   for (const stage of ["features", "inference", "total"]) {
