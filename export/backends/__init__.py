@@ -90,8 +90,9 @@ def _scores(task, result):
     y = result.y
     maes = [float(np.abs(result.preds[n] - y).mean()) for n in task.outputs]
     if task.protocol == NEW_PERSON:  # many rows: each named, without the kind they share
-        names = [n[len(task.kind) + 1:] if n.startswith(task.kind + "+") else n
-                 for n in task.outputs]
+        # (the mean task's rows keep their names: its "mean+own" is not a model's "own")
+        names = [n[len(task.kind) + 1:] if n.startswith(task.kind + "+") and
+                 task.kind != MEAN_MODEL else n for n in task.outputs]
         return "MAE " + ", ".join(f"{n} {m:.2f}" for n, m in zip(names, maes, strict=True)) \
             + " deg"
     text = f"MAE {maes[0]:.2f} deg"

@@ -46,6 +46,7 @@ from export.train import (
     CALIBRATION,
     TrainConfig,
     finetune,
+    people_of,
     save_run,
     train_model,
     valid_targets,
@@ -174,12 +175,8 @@ def leave_one_subject_out(recs, i, kinds, cfg, recentre=True):
     preds : dict of kind -> ndarray
         :data:`MEAN_MODEL` and ``kinds``.
     """
-    rng = np.random.default_rng(cfg.seed + i)
-    others = [j for j in range(len(recs)) if j != i]
-    if len(others) < 2:
-        raise UserError("loso needs at least 3 recordings (train, validation, test)")
-    val = int(rng.choice(others))
-    train = [j for j in others if j != val]
+    train, val = left_out_people(recs, i, cfg.seed, "loso needs at least 3 recordings of "
+                                 "other people (train, validation, test)")
     rec = recs[i]
     spec = spec_of(rec)
     parts = [(r.emg, r.angles, r.require_labels(what="evaluation")) for r in recs]
@@ -290,7 +287,7 @@ def population_model(recs, i, kind, cfg, recentre=True, splits=None):
         The people it trained on (the validating one left out).
     """
     splits = splits or [split_session(r) for r in recs]
-    train, val = _population_people(len(recs), i, cfg.seed)
+    train, val = left_out_people(recs, i, cfg.seed)
     rec = recs[i]
     trained = train_model(kind, [splits[j][0] for j in train], cfg,
                           val_parts=[splits[val][0]], zscore="per-subject", recentre=recentre,
@@ -298,13 +295,17 @@ def population_model(recs, i, kind, cfg, recentre=True, splits=None):
     return trained, train
 
 
-def _population_people(n, i, seed):
-    """``(training people, validating person)`` of left-out person ``i`` of ``n``."""
+def left_out_people(recs, i, seed, what="the new-person rows need at least 3 recordings "
+                    "of other people (population, validation, the new person)"):
+    """``(training recordings, validating recording)`` when recording ``i``'s person is left
+    out: every other person's recording but one drawn (seed ``seed + i``) to validate.  A
+    re-donned session (``*_donned``) is its first session's person: left out with it, never
+    trained on in its place.  Fewer than 2 others: :class:`UserError` ``what``."""
+    person = people_of([recs[i].name])
     rng = np.random.default_rng(seed + i)
-    others = [j for j in range(n) if j != i]
+    others = [j for j in range(len(recs)) if j != i and people_of([recs[j].name]) != person]
     if len(others) < 2:
-        raise UserError("the new-person rows need at least 3 recordings (population, "
-                        "validation, the new person)")
+        raise UserError(what)
     val = int(rng.choice(others))
     return [j for j in others if j != val], val
 
@@ -360,7 +361,7 @@ def new_person(recs, i, kinds, cfg, adapt_s, calibrate=(), recentre=True, schedu
         raise UserError(f"{rec.name}: its held-out session has no valid target after its "
                         f"first {adapt_s:g} s: use a longer recording or a shorter --adapt")
     y = held[1][:, t].T
-    train, _ = _population_people(len(recs), i, cfg.seed)
+    train, _ = left_out_people(recs, i, cfg.seed)
     preds = {MEAN_MODEL: np.broadcast_to(
                  _mean_targets(spec, [splits[j][0] for j in train]).mean(axis=0), y.shape),
              MEAN_MODEL + OWN: np.broadcast_to(_mean_targets(spec, [calib]).mean(axis=0),

@@ -224,7 +224,8 @@ def write_new_person_markdown(path, summary, rows, order, adapt_s, descs):
         "calibration session (calibrated, scratch and own adapt too); `mean`: the "
         "population's mean pose (the floor); `mean+own`: the mean pose of the person's "
         "calibration session. AE / mean: the row's AE over the `mean` row's, per person. "
-        "Minutes: of the person's labelled data the row used. Mean ± std over the people.",
+        "Minutes: of the person's session the row used (recorded minutes, BAD_* spans "
+        "included). Mean ± std over the people.",
         "",
         "| model | minutes | AE (deg) | NMSE | AE / mean | people |",
         "|---|---|---|---|---|---|",
@@ -283,7 +284,7 @@ def plot_new_person(path, summary, kinds, adapt_s):
         floor = summary.get(MEAN_MODEL)
         if floor and np.isfinite(floor["mae"][0]):
             ax.axhline(floor["mae"][0], color="0.4", lw=0.8, ls=":", label="mean pose")
-        ax.set_xlabel("minutes of the person's labelled data")
+        ax.set_xlabel("minutes of the person's session used (recorded with the camera)")
         ax.set_ylabel("absolute error (deg)")
         ax.set_title(f"{kind}: a new person (adapting on {adapt_s:g} s)", fontsize=10)
         ax.legend(fontsize=8)

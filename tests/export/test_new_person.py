@@ -15,6 +15,7 @@ import pytest
 import torch
 from testkit import user_error
 
+from edge.errors import UserError
 from edge.features import FeatureSpec
 from export.backends import STORE_DIR, RecordingRef
 from export.cli import main as export_main
@@ -22,6 +23,7 @@ from export.evaluate import build_tasks, evaluate
 from export.evaluation.protocols import (
     calibrated_model,
     first_minutes,
+    left_out_people,
     population_model,
     split_session,
 )
@@ -274,3 +276,28 @@ def test_an_emg2pose_session_is_split_where_its_second_halves_begin(tmp_path):
     a = read_recording(files[0])
     np.testing.assert_array_equal(calib[0][:, :750], a.emg[:, :750])
     np.testing.assert_array_equal(held[0][:, :750], a.emg[:, 750:])
+
+
+def test_a_re_donned_session_is_its_persons_and_left_out_with_them():
+    """``--subjects Subject_01,Subject_01_donned,...``: when Subject_01 is the new person,
+    their re-donned session is neither trained on nor validating (it is the same person);
+    without donned sessions the draw is the one loso always made."""
+    from edge.recordings import Recording  # names are all this test needs of a recording
+
+    def recs(names):
+        return [Recording(emg=np.zeros((8, 1)), angles=np.zeros((15, 1)), fs=500.0, name=n)
+                for n in names]
+
+    with_donned = recs(["Subject_01", "Subject_01_donned", "Subject_02", "Subject_03",
+                        "Subject_04"])
+    for seed in range(5):
+        train, val = left_out_people(with_donned, 0, seed)
+        assert 1 not in train and val != 1 and sorted([*train, val]) == [2, 3, 4]
+        train, val = left_out_people(with_donned, 1, seed)  # the donned session scored
+        assert 0 not in train and val != 0
+    plain = recs(["Subject_01", "Subject_02", "Subject_03", "Subject_04"])
+    rng = np.random.default_rng(7 + 2)
+    val = int(rng.choice([0, 1, 3]))
+    assert left_out_people(plain, 2, 7) == ([j for j in (0, 1, 3) if j != val], val)
+    with pytest.raises(UserError, match="at least 3 recordings of other people"):
+        left_out_people(recs(["Subject_01", "Subject_01_donned", "Subject_02"]), 0, 0)
