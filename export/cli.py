@@ -48,6 +48,15 @@ def _deprecated_subjects(_text):
         "in train and evaluate); e.g. trr-export synth --out data/ --count 3")
 
 
+def _minutes_list(text):
+    """``--calibrate 0.5,1,2``: positive minutes, comma-separated."""
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError(f"give minutes, comma-separated (e.g. 0.5,1,2), got "
+                                         f"{text!r}")
+    return [positive_float(t) for t in items]
+
+
 def _add_training_data_args(p, data_help="directory of .fif recordings", required=True):
     p.add_argument("--data", required=required,
                    help=data_help if required else f"{data_help} (needed unless --resume, which "
@@ -65,10 +74,12 @@ def _add_recentre(p):
                    "behaviour before re-centring)")
 
 
-def _add_record_args(p, record_only=False):
-    """The options of record and session; ``record_only``: those only record has (none now)."""
-    p.add_argument("--minutes", type=positive_float, default=8.0,
-                   help="minutes of EMG to record, counted from the first sample")
+def _add_record_args(p, record_only=False, minutes_help=None):
+    """The options of record and session; ``record_only``: those only record has (none now);
+    ``minutes_help``: --minutes has no fixed default and this help (session's)."""
+    p.add_argument("--minutes", type=positive_float, default=None if minutes_help else 8.0,
+                   help=minutes_help or "minutes of EMG to record, counted from the first "
+                   "sample")
     p.add_argument("--source", default="mindrove",
                    help="EMG source: mindrove, playback:FILE.csv, synthetic or replay:REC.fif")
     p.add_argument("--camera", default="0",
@@ -134,6 +145,11 @@ def build_parser():
     t.add_argument("--resume", metavar="RUN",
                    help="go on with the interrupted (or killed) run in RUN from its last "
                    "finished epoch, on its recordings with its settings (default: a new run)")
+    t.add_argument("--init", metavar="RUN",
+                   help="calibrate: fine-tune the run in RUN (e.g. a population model) on the "
+                   "recordings of --data with the calibration schedule (its kind, bands and "
+                   "armband; --epochs overrides the schedule's 60) instead of training from "
+                   "scratch (default: from scratch); see docs/train.md")
     t.add_argument("--bands", choices=["paper", "simplified"], default="paper",
                    help="TRR with three bands (paper) or one (simplified)")
     t.add_argument("--model", choices=list(MODEL_KINDS), default=None,
@@ -201,8 +217,11 @@ def build_parser():
                     "on Ray, each stored in OUT/tasks/ as it finishes: the same command run "
                     "again (after Ctrl-C, a killed run or failed tasks) reuses them. Ctrl-C "
                     "keeps the finished tasks, with their metrics in partial_results.csv (exit "
-                    "130); failed tasks leave their cells missing in the report (exit 1). See "
-                    "docs/evaluation/cluster.md.")
+                    "130); failed tasks leave their cells missing in the report (exit 1). "
+                    "--protocol loso --adapt S adds the new-person rows (and new_person.png): "
+                    "each person's later session run by a population model of the others, "
+                    "adapting, calibrated with --calibrate. See docs/evaluation/cluster.md "
+                    "and docs/evaluation/cross-session.md.")
     _add_training_data_args(e, "directory of recordings: EMG-FK .fif or emg2pose .hdf5")
     e.add_argument("--users", type=positive_int, metavar="N",
                    help="emg2pose: the first N users (sorted), one session each (the one with "
@@ -219,7 +238,16 @@ def build_parser():
     e.add_argument("--adapt", type=positive_float, metavar="SECONDS",
                    help="also the cross-session rows: train on each recording, run the "
                    "bundle on its re-donned session Subject_XX_donned.fif as the device "
-                   "does, without and with adaptation on its first SECONDS (default: none)")
+                   "does, without and with adaptation on its first SECONDS; with --protocol "
+                   "loso also the new-person rows: a population model of the others run on "
+                   "each person's held-out session (after its 'model trained' annotation) "
+                   "without and with adaptation, scored after its first SECONDS (default: "
+                   "none)")
+    e.add_argument("--calibrate", type=_minutes_list, metavar="M1,M2,...",
+                   help="with --protocol loso --adapt: also calibrate the population model on "
+                   "the first M minutes of each person's calibration session (before the "
+                   "annotation), against a model of those M minutes alone and one of the "
+                   "whole session; comma-separated minutes, e.g. 0.5,1,2 (default: none)")
     e.add_argument("--backend", choices=["local", "ray"], default="local",
                    help="where the tasks run: local processes, or Ray (a local instance, or "
                    "a cluster with --address; needs the cluster extra)")
@@ -303,14 +331,22 @@ def build_parser():
                      "recording starts. See docs/record.md.")
     se.add_argument("--out", required=True, help="session directory to write (recording, "
                     "run/, bundle/)")
-    _add_record_args(se)
+    _add_record_args(se, minutes_help="minutes of EMG to record, counted from the first "
+                     "sample: 8, or with --init 2 minutes of training data plus the held-out "
+                     "part (2.5 at --holdout 0.2: a population model needs no more)")
     se.add_argument("--holdout", type=positive_float, default=0.2,
                     help="share of the recording, at its end, kept out of training to report "
                     "the error (at most 0.5)")
     se.add_argument("--bands", choices=["paper", "simplified"], default="paper",
                     help="three bands (the paper's) or one (simplified)")
-    se.add_argument("--epochs", type=positive_int, default=200, help="maximum epochs")
+    se.add_argument("--epochs", type=positive_int, help="maximum epochs: 200, or with --init "
+                    "the calibration schedule's 60")
     se.add_argument("--seed", type=int, default=0, help="random seed")
+    se.add_argument("--init", metavar="RUN",
+                    help="calibrate the run in RUN (a population model, trained on many "
+                    "people) on the session instead of training from scratch, as 'trr-export "
+                    "train --init'; checked against the armband before recording (default: "
+                    "from scratch)")
     se.add_argument("--deploy", help="the device's bundle directory (e.g. /var/lib/trr-edge): "
                     "deploy the new bundle there when every check passes (held-out error, "
                     "sync, labelled minutes); refused: exit 1, the bundle kept")
