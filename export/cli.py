@@ -361,9 +361,10 @@ def build_parser():
     se.add_argument("--max-nmse", type=positive_float, default=0.8,
                     help="held-out NMSE a model must reach to be deployed (1.0 is the mean "
                     "pose)")
-    se.add_argument("--min-labelled-minutes", type=nonnegative_float, default=2.0,
+    se.add_argument("--min-labelled-minutes", type=nonnegative_float,
                     help="minutes of training data with a hand in view (outside BAD_* spans) "
-                    "a model must be trained on to be deployed")
+                    "a model must be trained on to be deployed: 2, or with --init 1 (a "
+                    "calibrated population model already beats the population alone there)")
     add_force(se, "an existing session, run or bundle in --out")
     se.set_defaults(func=cmd_session)
 

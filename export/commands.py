@@ -132,6 +132,9 @@ def _init_settings(args):
     from export.train import check_init, init_info, read_init  # torch behind: train runs
 
     init_dir, flag = Path(args.init), f"--init {args.init}"
+    if args.out is not None and Path(args.out).resolve() == init_dir.resolve():
+        raise UserError(f"{flag} --out {args.out}: the calibrated run would replace the run it "
+                        "starts from; give another --out")
     if args.recentre != "on":
         raise UserError(f"{flag} calibrates on the person's own re-centred features; leave "
                         "out --recentre off")
@@ -141,7 +144,8 @@ def _init_settings(args):
     # --bands is checked when given other than its default (the init's bands are used)
     check_init(init_info(run), kind=args.model,
                bands=None if args.bands == "paper" else args.bands, name=flag)
-    if args.zscore != run.get("zscore", "pooled"):
+    if args.zscore != args.train_defaults["zscore"] and args.zscore != run.get("zscore",
+                                                                               "pooled"):
         raise UserError(f"{flag} was trained with --zscore {run.get('zscore', 'pooled')}; "
                         "leave out --zscore (the init's is used)")
     return init_dir, run

@@ -98,6 +98,11 @@ MAX_LABEL_DELAY_MS = 5000.0
 # (2.5 min at --holdout 0.2), so that the labelled-minutes check can pass.
 SCRATCH_MINUTES = 8.0
 INIT_TRAINING_MINUTES = 2.0
+# The labelled minutes a calibration needs at the least (--min-labelled-minutes without a
+# value): a population model calibrated on 1 minute already beats it alone and a model of those
+# minutes (docs/evaluation/new-person.md); 2 minutes of training data planned, so a session
+# that loses some to BAD_* spans (the hand out of view, the sync's edge) still passes.
+INIT_MIN_LABELLED_MINUTES = 1.0
 
 
 @dataclass
@@ -387,7 +392,7 @@ def check_session_init(init, bands):
 def run_session(out, minutes=None, holdout=0.2, epochs=None, bands="paper", seed=0,
                 deploy=None, force=False, progress=print, deploy_anyway=False,
                 label_delay_ms=None, max_nmse=MAX_NMSE,
-                min_labelled_minutes=MIN_LABELLED_MINUTES, init=None, **record_options):
+                min_labelled_minutes=None, init=None, **record_options):
     """Record, synchronise, train, bundle, check, score and deploy when the checks pass.
 
     Parameters
@@ -415,8 +420,9 @@ def run_session(out, minutes=None, holdout=0.2, epochs=None, bands="paper", seed
         check passes.
     max_nmse : float
         The held-out NMSE the model must reach (:data:`MAX_NMSE`).
-    min_labelled_minutes : float
-        Minutes of labelled training data needed (:data:`MIN_LABELLED_MINUTES`).
+    min_labelled_minutes : float, optional
+        Minutes of labelled training data needed (None: :data:`MIN_LABELLED_MINUTES`, or with
+        ``init`` :data:`INIT_MIN_LABELLED_MINUTES`).
     **record_options
         Passed to :func:`export.labels.record.record` (source, camera, hand, preview, view,
         config, labels, ...).
@@ -435,6 +441,9 @@ def run_session(out, minutes=None, holdout=0.2, epochs=None, bands="paper", seed
                         "e.g. 0.2 for the last fifth")
     if bands not in BANDS:
         raise UserError(f"--bands must be one of {', '.join(BANDS)}, got {bands!r}")
+    if min_labelled_minutes is None:
+        min_labelled_minutes = (MIN_LABELLED_MINUTES if init is None else
+                                INIT_MIN_LABELLED_MINUTES)
     _check_limits(deploy, deploy_anyway, label_delay_ms, max_nmse, min_labelled_minutes)
     init_dir = init_doc = None
     later = ""  # how to train the recording later

@@ -106,15 +106,16 @@ CALIBRATION = Calibration(lr=3e-4, epochs=60, patience=10, layers="all")
 
 def init_info(init):
     """What :func:`check_init` compares of an init (a :class:`Trained` or a run's
-    ``run.json`` dict): ``{"kind", "n_channels", "joint_names", "fs", "bands"}``."""
+    ``run.json`` dict): ``{"kind", "n_channels", "joint_names", "fs", "bands", "recentre"}``."""
     if isinstance(init, Trained):
         spec = init.maker.spec
         return {"kind": init.kind, "n_channels": spec.n_channels,
                 "joint_names": tuple(init.joint_names), "fs": spec.fs,
-                "bands": MODEL_KINDS[init.kind]["bands"]}
+                "bands": MODEL_KINDS[init.kind]["bands"], "recentre": bool(init.maker.recentre)}
     return {"kind": init["kind"], "n_channels": int(init["features"]["n_channels"]),
             "joint_names": tuple(init["joints"]["names"]), "fs": float(init["features"]["fs"]),
-            "bands": MODEL_KINDS.get(init["kind"], {}).get("bands")}
+            "bands": MODEL_KINDS.get(init["kind"], {}).get("bands"),
+            "recentre": bool(init.get("training", {}).get("recentre", False))}
 
 
 def check_init(info, kind=None, n_channels=None, joint_names=None, bands=None, fs=None,
@@ -136,6 +137,10 @@ def check_init(info, kind=None, n_channels=None, joint_names=None, bands=None, f
         raise UserError(f"{name} is a {got} model on {FEATURE_NAMES[features]}, which cannot "
                         f"be fine-tuned ({why}): calibrate a trr, trr-simplified or mlp-cmts "
                         f"run (or {scratch})")
+    if not info.get("recentre", True):
+        raise UserError(f"{name} was trained with --recentre off: a calibration re-centres on "
+                        "the person, so its features would not be the ones the init learned "
+                        "from; calibrate a re-centred run (the default of trr-export train)")
     if kind is not None and kind != got:
         raise UserError(f"{name} is a {got} model, not {kind}: leave out --model (the init's "
                         f"kind is used) or calibrate a {kind} run")

@@ -109,9 +109,12 @@ def test_a_run_directory_is_an_init_as_the_model_itself(init, person, tmp_path):
     ({"bands": "simplified"}, "uses the paper bands, not simplified"),
     ({"kind": "mlp-cmts"}, "is a trr model, not mlp-cmts"),
     ({"fs": 2000.0}, "was trained at 500 Hz; these recordings are at 2000 Hz"),
+    ({"recentre": False}, "was trained with --recentre off: a calibration re-centres"),
 ])
 def test_an_init_of_another_shape_is_refused_in_one_line(init, change, words):
     info = init_info(init)
+    if "recentre" in change:  # not an argument: what the init is
+        info, change = {**info, **change}, {}
     with pytest.raises(UserError, match=words) as exc:
         check_init(info, **change, name="--init runs/pop")
     assert "\n" not in str(exc.value) and "--init runs/pop" in str(exc.value)
@@ -169,6 +172,33 @@ def _train(runs, which, out, *extra):
 def test_train_init_that_does_not_fit_is_one_line(runs, tmp_path, capsys, which, extra, words):
     user_error(export_main, capsys, _train(runs, which, tmp_path / "r", *extra), *words)
     assert not (tmp_path / "r" / "run.json").exists()
+
+
+def test_train_init_into_its_own_directory_is_refused_and_keeps_the_init(runs, capsys):
+    user_error(export_main, capsys, _train(runs, "pop", runs / "pop", "--force"),
+               "would replace the run it starts from", "another --out")
+    assert (runs / "pop" / "run.json").is_file() and (runs / "pop" / "checkpoint.pt").is_file()
+
+
+def test_train_init_takes_the_inits_per_subject_z_score(runs, tmp_path, capsys):
+    """An init trained with --zscore per-subject: calibrating it needs no --zscore (it was
+    refused whatever was given); a --zscore other than the init's is still refused."""
+    import shutil
+
+    pop = tmp_path / "pop-ps"
+    shutil.copytree(runs / "pop", pop)
+    doc = json.loads((pop / "run.json").read_text())
+    doc["zscore"] = "per-subject"
+    (pop / "run.json").write_text(json.dumps(doc))
+    args = ["train", "--data", str(runs / "me"), "--init", str(pop), "--out",
+            str(tmp_path / "r"), "--epochs", "1"]
+    assert export_main(args) == 0
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["zscore"] == "per-subject"
+    capsys.readouterr()
+    user_error(export_main, capsys, ["train", "--data", str(runs / "me"), "--init",
+                                     str(runs / "pop"), "--out", str(tmp_path / "r2"),
+                                     "--zscore", "per-subject"],
+               "--zscore pooled; leave out --zscore")
 
 
 def test_train_init_refuses_resume(runs, tmp_path, capsys):

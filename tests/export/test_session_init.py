@@ -14,7 +14,13 @@ from edge.errors import UserError
 from export.cli import main as export_main
 from export.labels.labelling import PacedAngles
 from export.recordings import write_recording
-from export.session import INIT_TRAINING_MINUTES, SCRATCH_MINUTES, planned_minutes, run_session
+from export.session import (
+    INIT_MIN_LABELLED_MINUTES,
+    INIT_TRAINING_MINUTES,
+    SCRATCH_MINUTES,
+    planned_minutes,
+    run_session,
+)
 from export.synth import make_recording
 from export.train import CALIBRATION, TrainConfig, save_run, train_model
 
@@ -95,3 +101,5 @@ def test_the_training_step_calibrates_the_init_and_the_session_records_it(runs, 
     assert run["y_mean"] == pop["y_mean"]  # calibrated, not trained from scratch
     assert run["training"]["config"]["lr"] == CALIBRATION.lr  # the calibration schedule's
     assert (out / "bundle" / "manifest.json").is_file()
+    # a calibration's labelled-minutes minimum (without --min-labelled-minutes) is its own
+    assert verdict["limits"]["min_labelled_minutes"] == INIT_MIN_LABELLED_MINUTES < 2

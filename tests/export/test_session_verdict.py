@@ -149,7 +149,8 @@ def test_a_given_delay_replaces_an_applied_estimate():
 
 def test_the_cli_defaults_are_the_module_limits():
     a = build_parser().parse_args(["session", "--out", "s"])
-    assert a.max_nmse == MAX_NMSE and a.min_labelled_minutes == MIN_LABELLED_MINUTES
+    # the labelled-minutes minimum is the module's, from scratch or calibrating (run_session)
+    assert a.max_nmse == MAX_NMSE and a.min_labelled_minutes is None
     assert a.label_delay_ms is None and not a.deploy_anyway
 
 
