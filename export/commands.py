@@ -132,6 +132,9 @@ def _init_settings(args):
     from export.train import check_init, init_info, read_init  # torch behind: train runs
 
     init_dir, flag = Path(args.init), f"--init {args.init}"
+    if args.out is not None and Path(args.out).resolve() == init_dir.resolve():
+        raise UserError(f"{flag} --out {args.out}: the calibrated run would replace the run it "
+                        "starts from; give another --out")
     if args.recentre != "on":
         raise UserError(f"{flag} calibrates on the person's own re-centred features; leave "
                         "out --recentre off")
@@ -141,7 +144,8 @@ def _init_settings(args):
     # --bands is checked when given other than its default (the init's bands are used)
     check_init(init_info(run), kind=args.model,
                bands=None if args.bands == "paper" else args.bands, name=flag)
-    if args.zscore != run.get("zscore", "pooled"):
+    if args.zscore != args.train_defaults["zscore"] and args.zscore != run.get("zscore",
+                                                                               "pooled"):
         raise UserError(f"{flag} was trained with --zscore {run.get('zscore', 'pooled')}; "
                         "leave out --zscore (the init's is used)")
     return init_dir, run
@@ -350,12 +354,13 @@ def cmd_predict(args):
 
 
 def _print_summary(summary):
+    width = max([16, *(len(k) for k in summary)])  # the new-person rows have long names
     for kind, s in summary.items():
         covered, total = s["subjects"]
         if not covered:
-            print(f"{kind:16s} missing (no subject has all its tasks done)")
+            print(f"{kind:{width}s} missing (no subject has all its tasks done)")
             continue
-        print(f"{kind:16s} MAE {s['mae'][0]:6.2f} ± {s['mae'][1]:.2f} deg   "
+        print(f"{kind:{width}s} MAE {s['mae'][0]:6.2f} ± {s['mae'][1]:.2f} deg   "
               f"NMSE {s['nmse'][0]:.3f} ± {s['nmse'][1]:.3f}"
               f"{f'   ({covered} of {total} subjects)' if covered < total else ''}")
 
@@ -374,7 +379,7 @@ def cmd_evaluate(args):
                            progress=print, overwrite=args.force,
                            recentre=args.recentre == "on", adapt_s=args.adapt,
                            users=args.users, backend=args.backend, workers=args.workers,
-                           address=args.address)
+                           address=args.address, calibrate=args.calibrate)
     except EvaluationIncomplete as exc:
         _print_summary(exc.summary)
         print(f"report (incomplete) in {args.out}/report.md")

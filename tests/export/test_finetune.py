@@ -109,9 +109,12 @@ def test_a_run_directory_is_an_init_as_the_model_itself(init, person, tmp_path):
     ({"bands": "simplified"}, "uses the paper bands, not simplified"),
     ({"kind": "mlp-cmts"}, "is a trr model, not mlp-cmts"),
     ({"fs": 2000.0}, "was trained at 500 Hz; these recordings are at 2000 Hz"),
+    ({"recentre": False}, "was trained with --recentre off: a calibration re-centres"),
 ])
 def test_an_init_of_another_shape_is_refused_in_one_line(init, change, words):
     info = init_info(init)
+    if "recentre" in change:  # not an argument: what the init is
+        info, change = {**info, **change}, {}
     with pytest.raises(UserError, match=words) as exc:
         check_init(info, **change, name="--init runs/pop")
     assert "\n" not in str(exc.value) and "--init runs/pop" in str(exc.value)
@@ -169,6 +172,33 @@ def _train(runs, which, out, *extra):
 def test_train_init_that_does_not_fit_is_one_line(runs, tmp_path, capsys, which, extra, words):
     user_error(export_main, capsys, _train(runs, which, tmp_path / "r", *extra), *words)
     assert not (tmp_path / "r" / "run.json").exists()
+
+
+def test_train_init_into_its_own_directory_is_refused_and_keeps_the_init(runs, capsys):
+    user_error(export_main, capsys, _train(runs, "pop", runs / "pop", "--force"),
+               "would replace the run it starts from", "another --out")
+    assert (runs / "pop" / "run.json").is_file() and (runs / "pop" / "checkpoint.pt").is_file()
+
+
+def test_train_init_takes_the_inits_per_subject_z_score(runs, tmp_path, capsys):
+    """An init trained with --zscore per-subject: calibrating it needs no --zscore (it was
+    refused whatever was given); a --zscore other than the init's is still refused."""
+    import shutil
+
+    pop = tmp_path / "pop-ps"
+    shutil.copytree(runs / "pop", pop)
+    doc = json.loads((pop / "run.json").read_text())
+    doc["zscore"] = "per-subject"
+    (pop / "run.json").write_text(json.dumps(doc))
+    args = ["train", "--data", str(runs / "me"), "--init", str(pop), "--out",
+            str(tmp_path / "r"), "--epochs", "1"]
+    assert export_main(args) == 0
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["zscore"] == "per-subject"
+    capsys.readouterr()
+    user_error(export_main, capsys, ["train", "--data", str(runs / "me"), "--init",
+                                     str(runs / "pop"), "--out", str(tmp_path / "r2"),
+                                     "--zscore", "per-subject"],
+               "--zscore pooled; leave out --zscore")
 
 
 def test_train_init_refuses_resume(runs, tmp_path, capsys):
@@ -232,3 +262,17 @@ def test_an_interrupted_calibration_resumes_to_the_uninterrupted_weights(runs, t
     assert _largest_change(a, b) == 0.0
     assert json.loads((cut / "run.json").read_text())["training"]["init"]["people"] == [
         "Subject_01"]
+
+
+@pytest.mark.parametrize("seed", [1, 6])
+def test_the_fewest_sequences_train_whatever_the_seed(seed):
+    """20 labelled sequences (the minimum) with the seeds whose validation block falls in the
+    middle: its margins used to leave no training sequence (a ZeroDivisionError); the block
+    is then the last sequences."""
+    from export.synth import make_recording  # the one recording this test needs
+
+    rec = make_recording(seed=2, minutes=0.1)
+    n = 600 + 19 * 50  # a sequence spans 600 samples, one every 50: exactly 20
+    trained = train_model("trr-simplified", [(rec.emg[:, :n], rec.angles[:, :n])],
+                          TrainConfig(epochs=1, seed=seed))
+    assert trained.history["n_train"] > 0 and trained.history["n_val"] == 2
