@@ -152,10 +152,7 @@ class SyntheticSubject:
     # ------------------------------------------------------------------ parameters
     def _draw_anatomy(self, rng):
         m, k = self.n_muscles, self.n_emg
-        # joint ranges (degrees of flexion from straight) per subject
-        self.range_mcp = 85.0 * rng.uniform(0.85, 1.1)
-        self.range_pip = 100.0 * rng.uniform(0.85, 1.1)
-        self.range_thumb = np.array([40.0, 55.0, 70.0]) * rng.uniform(0.85, 1.15, 3)
+        self._draw_ranges(rng)
         # drive matrix: muscles (rows) by latents (cols)
         drive = np.zeros((m, N_LATENT))
         for f in range(4):  # finger flexor (PIP-heavy) and extensor
@@ -186,12 +183,7 @@ class SyntheticSubject:
         self.depth_gain = rng.uniform(0.4, 1.0, m)
         self.ring_rotation = rng.uniform(-np.pi / 8, np.pi / 8)
         self.ref_pickup = rng.uniform(0.05, 0.15, m)  # common reference, times the depth gain
-        self.contact = rng.uniform(0.7, 1.3, k)
-        self.amplitude_uv = 60.0 * rng.uniform(0.7, 1.3)
-        self.noise_uv = rng.uniform(2.0, 4.0)
-        self.line_uv = rng.uniform(5.0, 30.0, k)
-        self.line_phase = rng.uniform(0, 2 * np.pi, (3, k))
-        self.drift_uv = rng.uniform(50.0, 200.0, k)
+        self._draw_contacts_and_noise(rng)
         self._act = SosFilter(butter_sos(1, 1.0 / (2 * np.pi * 0.030), self.fs), m)
         self._drift = SosFilter(butter_sos(1, 0.3, self.fs), k)
         self._orient = SosFilter(butter_sos(2, 0.5, self.fs), 3)
@@ -199,10 +191,8 @@ class SyntheticSubject:
     def _personalise(self, rng):
         """Population mode: this person's perturbations of the shared anatomy (drawn into it
         by :meth:`_draw_anatomy` from the population's stream), from their own stream."""
-        m, k = self.n_muscles, self.n_emg
-        self.range_mcp = 85.0 * rng.uniform(0.85, 1.1)
-        self.range_pip = 100.0 * rng.uniform(0.85, 1.1)
-        self.range_thumb = np.array([40.0, 55.0, 70.0]) * rng.uniform(0.85, 1.15, 3)
+        m = self.n_muscles
+        self._draw_ranges(rng)
         self.drive = self.drive * rng.uniform(0.85, 1.15, self.drive.shape)  # muscle gains
         self.phi = self.phi + rng.normal(0, 0.12, m)  # muscle positions
         self.centre_hz = (self.centre_hz * rng.uniform(0.9, 1.1)  # spectra
@@ -212,6 +202,18 @@ class SyntheticSubject:
         self.spread = self.spread / size
         self.depth_gain = self.depth_gain * rng.uniform(0.8, 1.2, m) / size
         self.ring_rotation = rng.uniform(-np.pi / 8, np.pi / 8)  # where the ring sits
+        self._draw_contacts_and_noise(rng)
+
+    def _draw_ranges(self, rng):
+        """Joint ranges (degrees of flexion from straight), the person's own."""
+        self.range_mcp = 85.0 * rng.uniform(0.85, 1.1)
+        self.range_pip = 100.0 * rng.uniform(0.85, 1.1)
+        self.range_thumb = np.array([40.0, 55.0, 70.0]) * rng.uniform(0.85, 1.15, 3)
+
+    def _draw_contacts_and_noise(self, rng):
+        """Contact gains, amplitude, electrode noise, powerline and drift: the person's and
+        the electrodes' own."""
+        k = self.n_emg
         self.contact = rng.uniform(0.7, 1.3, k)
         self.amplitude_uv = 60.0 * rng.uniform(0.7, 1.3)
         self.noise_uv = rng.uniform(2.0, 4.0)
