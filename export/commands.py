@@ -164,9 +164,11 @@ def _train(args, sigterm):
         RunWriter,
         TrainConfig,
         TrainingInterrupted,
+        check_init_unchanged,
         check_run_dir,
         clear_run,
         finetune,
+        init_record,
         train_model,
     )
     from export.train.data import (  # with the others above
@@ -193,10 +195,8 @@ def _train(args, sigterm):
             raise UserError(f"--resume {out}: its recordings were in {data_dir}, which is not "
                             "a directory (any more): give their place with --data DIR")
         bands = run["kind"]
-        if init_dir is not None and not (init_dir / "run.json").is_file():
-            raise UserError(f"--resume {out}: it calibrates {init_dir}, which holds no run "
-                            "(any more): put the init run back there, or calibrate again "
-                            f"with --init RUN --out {out} --force")
+        if init is not None:
+            check_init_unchanged(init, out)
         print(f"resuming {out} after epoch {state['epoch']} of {args.epochs} (best epoch "
               f"{state['best_epoch']}, val loss {state['best']:.4f})")
     else:
@@ -205,9 +205,7 @@ def _train(args, sigterm):
                             "(to go on with an interrupted one)")
         if args.init is not None:
             init_dir, init_run = _init_settings(args)
-            init = {"run": str(init_dir.resolve()),
-                    "people": list(init_run.get("training", {}).get("subjects", [])),
-                    "layers": CALIBRATION.layers}
+            init = init_record(init_dir, init_run)
         out, state, data_dir = check_run_dir(args.out, args.force), None, Path(args.data)
         subjects = _subjects(args.subjects)
         bands = {"paper": "trr", "simplified": "trr-simplified"}[args.bands]

@@ -67,6 +67,7 @@ from export.train import (
     clear_run,
     finetune,
     init_info,
+    init_record,
     read_init,
     save_run,
     sigterm_as_interrupt,
@@ -383,10 +384,7 @@ def check_session_init(init, bands):
     run = read_init(init_dir, flag)
     info = init_info(run)
     check_init(info, bands=None if bands == "paper" else bands, name=flag)
-    doc = {"run": str(init_dir.resolve()), "kind": info["kind"],
-           "people": list(run.get("training", {}).get("subjects", [])),
-           "layers": CALIBRATION.layers}
-    return init_dir, info, doc
+    return init_dir, info, init_record(init_dir, run)
 
 
 def run_session(out, minutes=None, holdout=0.2, epochs=None, bands="paper", seed=0,

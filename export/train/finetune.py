@@ -29,6 +29,7 @@ The schedule (:data:`CALIBRATION`) was chosen by ``python -m benchmarks.calibrat
 """
 
 import copy
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,7 +49,7 @@ from export.train.model import (
     training_sequences,
     validation_block,
 )
-from export.train.runs import RUN_FILE, load_run
+from export.train.runs import CHECKPOINT, RUN_FILE, load_run
 from export.train.sequences import FeatureMaker, split_part
 
 LAYERS = ("all", "head")
@@ -183,6 +184,40 @@ def read_init(run_dir, name=None):
                         f"{getattr(exc, 'strerror', None) or exc}); give the --out of a "
                         "'trr-export train' run") from exc
     return run
+
+
+def init_record(init_dir, run, layers=None):
+    """What a calibrated run (and a session) records of its init: ``{"run": absolute path,
+    "kind", "people": its recordings, "layers", "checkpoint_sha256"}`` (the fingerprint that
+    a resumed calibration checks, :func:`check_init_unchanged`)."""
+    init_dir = Path(init_dir)
+    return {"run": str(init_dir.resolve()), "kind": run["kind"],
+            "people": list(run.get("training", {}).get("subjects", [])),
+            "layers": layers or CALIBRATION.layers,
+            "checkpoint_sha256": _sha256(init_dir / CHECKPOINT)}
+
+
+def check_init_unchanged(record, name):
+    """Raise :class:`UserError` when the init a calibrated run ``name`` started from is no
+    longer the run it recorded (:func:`init_record`): gone, or trained again."""
+    init_dir = Path(record["run"])
+    if not (init_dir / RUN_FILE).is_file():
+        raise UserError(f"--resume {name}: it calibrates {init_dir}, which holds no run (any "
+                        "more): put the init run back there, or calibrate again with --init "
+                        f"RUN --out {name} --force")
+    want = record.get("checkpoint_sha256")
+    if want is not None and _sha256(init_dir / CHECKPOINT) != want:
+        raise UserError(f"--resume {name}: its init {init_dir} was trained again since the "
+                        "calibration began (its checkpoint changed); calibrate again with "
+                        f"--init {init_dir} --out {name} --force")
+
+
+def _sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def load_trained(run_dir):

@@ -264,6 +264,37 @@ def test_an_interrupted_calibration_resumes_to_the_uninterrupted_weights(runs, t
         "Subject_01"]
 
 
+def test_an_interrupted_calibration_refuses_to_resume_from_an_init_trained_again(
+        runs, tmp_path, capsys, monkeypatch):
+    """The init's checkpoint is fingerprinted in training.init: trained again (or replaced)
+    after the calibration began, resuming would mix two inits' standardisation and limits;
+    it is one line instead."""
+    import shutil
+
+    pop, cut = tmp_path / "pop", tmp_path / "cut"
+    shutil.copytree(runs / "pop", pop)
+    real = torch.optim.lr_scheduler.ReduceLROnPlateau.step
+    calls = [0]
+
+    def step(self, *a, **k):  # Ctrl-C in the second epoch
+        calls[0] += 1
+        if calls[0] == 2:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.lr_scheduler.ReduceLROnPlateau, "step", step)
+    assert export_main(["train", "--data", str(runs / "me"), "--init", str(pop), "--out",
+                        str(cut), "--epochs", "3"]) == 130
+    monkeypatch.setattr(torch.optim.lr_scheduler.ReduceLROnPlateau, "step", real)
+    record = json.loads((cut / "run.json").read_text())["training"]["init"]
+    assert record["run"] == str(pop.resolve()) and len(record["checkpoint_sha256"]) == 64
+    weights = torch.load(pop / "checkpoint.pt", weights_only=True)
+    torch.save({k: v + 0.01 for k, v in weights.items()}, pop / "checkpoint.pt")
+    capsys.readouterr()
+    user_error(export_main, capsys, ["train", "--resume", str(cut)],
+               "was trained again since the calibration began", "--force")
+
+
 @pytest.mark.parametrize("seed", [1, 6])
 def test_the_fewest_sequences_train_whatever_the_seed(seed):
     """20 labelled sequences (the minimum) with the seeds whose validation block falls in the
