@@ -58,20 +58,20 @@ def test_a_bad_population_record_is_refused(population_bundle, tmp_path):
         validate_pipeline(pipeline, population_bundle / "pipeline.json", None)
 
 
-@pytest.mark.parametrize("adapt, words", [
-    (None, "population bundle (2 people): it adapts to the wearer over the first 60 s"),
-    ("0", "population bundle (2 people) with adaptation off: it runs as trained on other "
-          "people; set adapt.seconds"),
-])
-def test_the_daemon_says_how_long_until_it_has_adapted(population_bundle, adapt, words):
-    cmd = [sys.executable, "-m", "edge.cli", "run", "--bundle", str(population_bundle),
-           "--hand", "none", "--duration", "2", "--summary-every", "1"]
-    out = subprocess.run(cmd + ([] if adapt is None else ["--adapt", adapt]),
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert words in out.stderr
-    if adapt is None:  # the summary line counts down
-        assert "adapt adapting (" in out.stderr and "s left)" in out.stderr
+def test_with_adaptation_off_the_daemon_warns(population_bundle, tiny_bundle, caplog):
+    """``adapt.seconds: 0`` with a population bundle: a warning that it runs as trained on
+    other people (the notice with adaptation on is in the device test below)."""
+    import logging
+
+    from edge.cli import population_notice  # the notice ``trr-edge run`` logs at the start
+
+    cfg = load_config(None, {"adapt": {"seconds": 0.0}})
+    with caplog.at_level(logging.INFO):
+        population_notice(load_bundle(population_bundle), cfg)
+        population_notice(load_bundle(tiny_bundle / "bundle"), cfg)  # personal: nothing
+    warned = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "population bundle (2 people) with adaptation off: it runs " \
+        "as trained on other people; set adapt.seconds" in warned[0].getMessage()
 
 
 def test_the_view_state_names_a_population_bundle(population_bundle, tiny_bundle):
@@ -112,9 +112,14 @@ def test_a_population_bundle_adapts_on_the_device_as_predict_adapt_does(populati
     tele = tmp_path / "t.jsonl"
     out = subprocess.run([sys.executable, "-m", "edge.cli", "run", "--bundle",
                           str(population_bundle), "--config", str(cfg), "--hand", "none",
-                          "--rate", "10", "--telemetry", str(tele), "--duration", "12"],
+                          "--rate", "10", "--telemetry", str(tele), "--duration", "12",
+                          "--summary-every", "1"],
                          capture_output=True, text=True, timeout=90)
     assert out.returncode == 0, out.stderr[-2000:]
+    # it says how long until it has adapted, and the summary line counts down
+    assert "population bundle (2 people): it adapts to the wearer over the first 5 s" \
+        in out.stderr
+    assert "adapt adapting (" in out.stderr and "s left)" in out.stderr
     rows = [json.loads(x) for x in tele.read_text().splitlines()]
     live = {r["t"]: r["raw"] for r in rows if r["t"] in offline}
     adapted = [t for t in live if any(r["t"] == t and r.get("adapt") == "adapted"
