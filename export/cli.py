@@ -364,7 +364,7 @@ def build_parser():
     se.add_argument("--min-labelled-minutes", type=nonnegative_float,
                     help="minutes of training data with a hand in view (outside BAD_* spans) "
                     "a model must be trained on to be deployed: 2, or with --init 1 (a "
-                    "calibrated population model already beats the population alone there)")
+                    "population model calibrated on 1 minute beats one trained on it from scratch)")
     add_force(se, "an existing session, run or bundle in --out")
     se.set_defaults(func=cmd_session)
 

@@ -99,10 +99,11 @@ MAX_LABEL_DELAY_MS = 5000.0
 # (2.5 min at --holdout 0.2), so that the labelled-minutes check can pass.
 SCRATCH_MINUTES = 8.0
 INIT_TRAINING_MINUTES = 2.0
-# The labelled minutes a calibration needs at the least (--min-labelled-minutes without a
-# value): a population model calibrated on 1 minute already beats it alone and a model of those
-# minutes (docs/evaluation/new-person.md); 2 minutes of training data planned, so a session
-# that loses some to BAD_* spans (the hand out of view, the sync's edge) still passes.
+# The labelled minutes a calibration needs at the least (--min-labelled-minutes not given):
+# calibrated on 1 minute a population model beats itself alone (on average; for 4 of 6 people)
+# and a model of those minutes from scratch (for all 6) (docs/evaluation/new-person.md);
+# 2 minutes of training data are planned, so a session that loses some to BAD_* spans (the
+# hand out of view, the sync's edge) still passes.
 INIT_MIN_LABELLED_MINUTES = 1.0
 
 
@@ -446,6 +447,10 @@ def run_session(out, minutes=None, holdout=0.2, epochs=None, bands="paper", seed
     init_dir = init_doc = None
     later = ""  # how to train the recording later
     if init is not None:
+        if Path(init).resolve() == (Path(out) / "run").resolve():
+            raise UserError(f"--init {init} is the run this session writes (--out {out}): it "
+                            "would be replaced before it is calibrated; give the population "
+                            "run's own directory")
         init_dir, info, init_doc = check_session_init(init, bands)
         later = f" --init {init}"
 

@@ -298,16 +298,20 @@ def population_model(recs, i, kind, cfg, recentre=True, splits=None):
 def left_out_people(recs, i, seed, what="the new-person rows need at least 3 recordings "
                     "of other people (population, validation, the new person)"):
     """``(training recordings, validating recording)`` when recording ``i``'s person is left
-    out: every other person's recording but one drawn (seed ``seed + i``) to validate.  A
+    out: every other person's recordings but one drawn (seed ``seed + i``) to validate.  A
     re-donned session (``*_donned``) is its first session's person: left out with it, never
-    trained on in its place.  Fewer than 2 others: :class:`UserError` ``what``."""
-    person = people_of([recs[i].name])
+    trained on in its place, and not trained on while its person validates.  Fewer than 2
+    other people: :class:`UserError` ``what``."""
+    def person(j):
+        return people_of([recs[j].name])[0]
+
     rng = np.random.default_rng(seed + i)
-    others = [j for j in range(len(recs)) if j != i and people_of([recs[j].name]) != person]
-    if len(others) < 2:
+    others = [j for j in range(len(recs)) if person(j) != person(i)]
+    if len({person(j) for j in others}) < 2:
         raise UserError(what)
     val = int(rng.choice(others))
-    return [j for j in others if j != val], val
+    # the validating person's other sessions are not trained on either
+    return [j for j in others if person(j) != person(val)], val
 
 
 def calibrated_model(population, part, cfg, fs, joint_names, schedule=None):

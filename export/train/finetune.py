@@ -100,8 +100,9 @@ class Calibration:
 #:
 #: All layers at lr 3e-4 is the best row (best for person 6, within 0.02 deg of the best
 #: for person 7); every all-layer calibration beats training from scratch on the same
-#: session, head-only ones do not.  Person 7 at lr 3e-4 used the 60 epochs (best epoch 53):
-#: 60 keeps a calibration near 30-50 s on one core here.
+#: session, head-only ones do not by NMSE (lr 3e-3 is 0.05 deg better by AE).  Person 7 at
+#: lr 3e-4 used the 60 epochs (best epoch 53): 60 keeps a calibration near 30-50 s on one
+#: core here.
 CALIBRATION = Calibration(lr=3e-4, epochs=60, patience=10, layers="all")
 
 
@@ -213,6 +214,9 @@ def check_init_unchanged(record, name):
 
 
 def _sha256(path):
+    if not Path(path).is_file():
+        raise UserError(f"{Path(path).parent} holds no {Path(path).name} (its weights): give the "
+                        "--out of a finished or checkpointed 'trr-export train' run")
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):

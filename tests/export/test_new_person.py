@@ -299,5 +299,11 @@ def test_a_re_donned_session_is_its_persons_and_left_out_with_them():
     rng = np.random.default_rng(7 + 2)
     val = int(rng.choice([0, 1, 3]))
     assert left_out_people(plain, 2, 7) == ([j for j in (0, 1, 3) if j != val], val)
+    for seed in range(6):  # a validating person's donned session is not trained on
+        train, val = left_out_people(with_donned, 2, seed)
+        if val in (0, 1):
+            assert 0 not in train and 1 not in train
     with pytest.raises(UserError, match="at least 3 recordings of other people"):
         left_out_people(recs(["Subject_01", "Subject_01_donned", "Subject_02"]), 0, 0)
+    with pytest.raises(UserError, match="at least 3 recordings of other people"):
+        left_out_people(recs(["Subject_01", "Subject_02", "Subject_02_donned"]), 0, 0)

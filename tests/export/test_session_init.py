@@ -72,6 +72,30 @@ def test_session_init_errors_are_one_line_before_recording(runs, tmp_path, capsy
     assert not (tmp_path / "s").exists()
 
 
+def test_an_init_that_is_the_sessions_own_run_is_refused_and_kept(runs, tmp_path, capsys):
+    """``session --out X --init X/run --force``: the session would clear X/run before it
+    calibrates; one line, and the init stays."""
+    import shutil
+
+    out = tmp_path / "s"
+    shutil.copytree(runs / "pop", out / "run")
+    user_error(export_main, capsys, ["session", "--out", str(out), "--source", "synthetic",
+                                     "--init", str(out / "run"), "--force"],
+               "is the run this session writes")
+    assert (out / "run" / "checkpoint.pt").is_file()
+
+
+def test_an_init_without_its_weights_is_one_line(runs, tmp_path, capsys):
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(runs / "pop", bare)
+    (bare / "checkpoint.pt").unlink()
+    user_error(export_main, capsys, ["session", "--out", str(tmp_path / "s"), "--source",
+                                     "synthetic", "--init", str(bare)],
+               "holds no checkpoint.pt")
+
+
 def test_the_training_step_calibrates_the_init_and_the_session_records_it(runs, tmp_path,
                                                                           monkeypatch):
     """The recording step as a finished one (a synthetic person's recording in OUT): the
