@@ -302,16 +302,19 @@ def left_out_people(recs, i, seed, what="the new-person rows need at least 3 rec
     re-donned session (``*_donned``) is its first session's person: left out with it, never
     trained on in its place, and not trained on while its person validates.  Fewer than 2
     other people: :class:`UserError` ``what``."""
-    def person(j):
-        return people_of([recs[j].name])[0]
+    def same(a, b):
+        """One recording, or a session and its re-donned one (names alone do not make two
+        recordings one person: the API may be handed several of one name)."""
+        x, y = recs[a].name or "", recs[b].name or ""
+        return a == b or (x != y and people_of([x]) == people_of([y]))
 
     rng = np.random.default_rng(seed + i)
-    others = [j for j in range(len(recs)) if person(j) != person(i)]
-    if len({person(j) for j in others}) < 2:
+    others = [j for j in range(len(recs)) if not same(i, j)]
+    if not any(not same(j, k) for j in others for k in others):  # fewer than 2 people
         raise UserError(what)
     val = int(rng.choice(others))
     # the validating person's other sessions are not trained on either
-    return [j for j in others if person(j) != person(val)], val
+    return [j for j in others if not same(j, val)], val
 
 
 def calibrated_model(population, part, cfg, fs, joint_names, schedule=None):
