@@ -96,6 +96,35 @@ class PotatoConfig:
     threshold_sigma: float = 3.0
 
 
+@dataclass
+class LabelsConfig:
+    """Labels while the daemon runs (``--labels``; docs/learning.md)."""
+
+    source: str | None = None  # camera:N | lsl:NAME; null: no labels
+    mirror: bool = False  # the camera sees the other hand (the one without the armband)
+    arm: str = "right"  # the armband's side
+    delay_ms: float | None = None  # the labels' delay; null: estimated on the running buffer
+    max_gap_ms: float = 150.0  # a window further than this from a label has none
+
+
+@dataclass
+class LearnConfig:
+    """What the daemon keeps for learning and how the learner and the rollback decide."""
+
+    keep_dir: str = "/var/lib/trr-edge/keep"  # the ring of kept segments, the decisions log
+    keep_minutes: float = 30.0  # the ring keeps the newest this many minutes of windows
+    min_free_mb: float = 200.0  # below this much free space nothing more is kept
+    segment_s: float = 30.0  # seconds of windows per kept file
+    every_labelled_s: float = 180.0  # the learner trains after this much new labelled signal
+    holdout_s: float = 60.0  # the newest labelled signal, held out to compare the models
+    epochs: int = 15  # at most, per candidate
+    lr: float = 3e-4
+    margin_deg: float = 0.2  # a candidate must beat the running model by this (mean AE, deg)
+    rollback_after_s: float = 60.0  # labelled signal after a swap before it is judged
+    rollback_window_s: float = 120.0  # labelled signal before a swap it is judged against
+    rollback_margin: float = 0.1  # roll back when the live error grew by more than this share
+
+
 #: The daemon's own top-level keys: ``(name, annotation, default)``.
 TOP_LEVEL = (("bundle", str | None, None), ("source", str, "synthetic"),
              ("hand", str, "none"), ("rate_hz", float, 10.0), ("telemetry", str | None, None),
@@ -104,7 +133,8 @@ TOP_LEVEL = (("bundle", str | None, None), ("source", str, "synthetic"),
              ("also", list | None, None))  # observer outputs beside the hand (docs/lsl.md)
 #: The daemon's own sections.
 SECTIONS = (("stream", StreamConfig), ("guard", GuardConfig), ("monitor", MonitorConfig),
-            ("adapt", AdaptConfig), ("potato", PotatoConfig))
+            ("adapt", AdaptConfig), ("potato", PotatoConfig), ("labels", LabelsConfig),
+            ("learn", LearnConfig))
 
 
 registry.reserve([name for name, _, _ in TOP_LEVEL] + [name for name, _ in SECTIONS])
@@ -124,7 +154,7 @@ Config.__module__ = __name__
 Config.__doc__ = ("The daemon's configuration (docs/config.md): top-level keys, the daemon's "
                   "sections and the endpoint kinds' sections, as registered.")
 
-CHOICES = {"guard.smoothing": ("none", "one_euro"),
+CHOICES = {"guard.smoothing": ("none", "one_euro"), "labels.arm": ("right", "left"),
            "log_level": ("debug", "info", "warning", "error")}
 
 # The allowed values of every number of the schema (null, where a key allows it, is not
@@ -147,6 +177,19 @@ RANGES = {
     "adapt.seconds": Range(0, hi=3600),  # 0: off; beyond an hour it never switches in practice
     "adapt.rate": Range(0, hi=0.5),  # geodesic step per window; 0: off
     "potato.threshold_sigma": Range(0, hi=100),  # 0: off; below 1 see check_values
+    "labels.delay_ms": Range(-1000, hi=1000),
+    "labels.max_gap_ms": Range(1, hi=10_000),
+    "learn.keep_minutes": Range(1, hi=24 * 60),
+    "learn.min_free_mb": Range(0, hi=1e6),
+    "learn.segment_s": Range(5, hi=600),
+    "learn.every_labelled_s": Range(10, hi=DAY_S),
+    "learn.holdout_s": Range(10, hi=3600),
+    "learn.epochs": Range(1, hi=1000),
+    "learn.lr": Range(1e-7, hi=1.0),
+    "learn.margin_deg": Range(0, hi=90),
+    "learn.rollback_after_s": Range(5, hi=3600),
+    "learn.rollback_window_s": Range(5, hi=3600),
+    "learn.rollback_margin": Range(0, hi=10),
 }
 for _name, _cls, _ranges, _choices in registry.sections():
     RANGES.update({f"{_name}.{k}": r for k, r in _ranges.items()})

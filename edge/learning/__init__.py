@@ -1,0 +1,9 @@
+"""Learning while in use: labels on the device, the kept data, the learner's decisions.
+
+- :mod:`edge.learning.keep`: the bounded ring of kept segments on disk (the contract between
+  the daemon, which writes it, and the learner, which reads it);
+- :mod:`edge.learning.decisions`: the decisions log both of them append to, and its counts.
+
+The learner itself (``trr-edge learn``) needs PyTorch, in the ``learn`` extra; the daemon
+never imports it.
+"""
