@@ -181,6 +181,7 @@ class Daemon:
         self.reload_event = threading.Event()
         self.config_loader = None
         self.reloads = []
+        self.live_errors = []  # (end, err_sum, n, model sha256) per kept segment (live_error)
         # what validate() checks on a reload: as here, only what the daemon opened itself
         self._checks = {"source": source is None, "hand": sink is None}
         self.stall_s = cfg.stream.stall_ms / 1000.0
@@ -197,6 +198,14 @@ class Daemon:
                          for e in found.services]
         self.view = next((s for e, s in zip(found.services, self.services, strict=True)
                           if e.name == "view"), None)
+
+    # ------------------------------------------------------------------ learning
+    def live_error(self, end, err_sum, n, model_sha256):
+        """The live error of one kept segment (called by the label collector's thread):
+        ``err_sum`` the sum of |prediction - label| (degrees) over ``n`` labelled angles of
+        windows up to sample ``end``, made by the model ``model_sha256``. What judges a swap
+        (the rollback)."""
+        self.live_errors.append((int(end), float(err_sum), int(n), model_sha256))
 
     # ------------------------------------------------------------------ control
     def request_stop(self, *_):

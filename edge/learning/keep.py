@@ -49,6 +49,9 @@ from edge.errors import UserError
 
 log = logging.getLogger(__name__)
 
+#: The running daemon's pid, bundle and model, for the learner's reload (``DAEMON_FILE`` in the
+#: keep directory, JSON ``{"pid", "bundle", "model_sha256"}``; removed when the daemon stops).
+DAEMON_FILE = "daemon.json"
 PATTERN = re.compile(r"^seg-(\d{6,})\.npz$")
 ARRAYS = ("end", "x", "valid", "adapted", "pred", "label_t", "label_y")
 
