@@ -109,6 +109,10 @@ class SyntheticSubject:
     population : bool
         A person of the seed's population (module docstring): the shared anatomy with
         personal perturbations, instead of an anatomy of their own.
+    contact_drift : array_like, shape (8,), optional
+        A slow drift of the contact gains over the session (skin impedance, a sliding band):
+        electrode k's muscle signal is scaled by ``exp(contact_drift[k] · minutes)`` since
+        the first sample. None: constant contacts (bit for bit as without it).
 
     Attributes
     ----------
@@ -123,7 +127,7 @@ class SyntheticSubject:
     n_muscles = 14
 
     def __init__(self, seed=0, subject=1, fs=500.0, offset_ms=0.0, donned=False,
-                 population=False):
+                 population=False, contact_drift=None):
         if offset_ms < 0:
             raise ValueError(f"offset_ms must be >= 0, got {offset_ms}")
         self.seed, self.subject, self.fs = int(seed), int(subject), float(fs)
@@ -147,6 +151,8 @@ class SyntheticSubject:
         else:
             self._draw_anatomy(anat)
         self._mix()
+        self.contact_drift = None if contact_drift is None else \
+            np.asarray(contact_drift, dtype=float).reshape(self.n_emg)
         self._init_state()
 
     # ------------------------------------------------------------------ parameters
@@ -337,6 +343,8 @@ class SyntheticSubject:
             src[i] = f.process(noise[i : i + 1])[0]
         emg = self.amplitude_uv * (self.mixing @ (act * src * 3.0))
         t = (self.n_generated + np.arange(n)) / self.fs
+        if self.contact_drift is not None:
+            emg *= np.exp(self.contact_drift[:, None] * (t / 60.0))
         line_mod = 1 + 0.3 * np.sin(2 * np.pi * 0.05 * t)
         for h, rel in enumerate((1.0, 0.3, 0.15)):
             emg += (rel * self.line_uv[:, None] * line_mod

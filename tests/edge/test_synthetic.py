@@ -108,3 +108,24 @@ def test_ridge_fails_when_emg_is_replaced_by_noise(synth_subject):
     pred = Ridge(alpha=1.0).fit(x[train], y[train]).predict(x[test])
     nmse = np.mean(((pred - y[test]) ** 2).mean(0) / ((y[test] - y[train].mean(0)) ** 2).mean(0))
     assert nmse > 0.9
+
+
+def test_contact_drift_scales_each_electrodes_muscle_signal_over_the_session():
+    """The drift multiplies electrode k's muscle signal by exp(d_k · minutes) (noise,
+    powerline and baseline drift stay as they were); any chunking gives the same samples."""
+    d = np.array([0.3, -0.3, 0.0, 0.2, -0.2, 0.1, -0.1, 0.0])
+    n = 2 * 60 * 500
+    quiet = []
+    for drift in (None, d):
+        gen = SyntheticSubject(0, 2, population=True, contact_drift=drift)
+        gen.noise_uv, gen.line_uv, gen.drift_uv = 0.0, 0.0 * gen.line_uv, 0.0 * gen.drift_uv
+        quiet.append(gen.generate(n)[0])
+    t = np.arange(n) / 500.0 / 60.0
+    np.testing.assert_allclose(quiet[1], quiet[0] * np.exp(d[:, None] * t), rtol=1e-9,
+                               atol=1e-9)
+    whole = SyntheticSubject(0, 2, population=True, contact_drift=d).generate(n)[0]
+    again = SyntheticSubject(0, 2, population=True, contact_drift=d)
+    chunks = np.concatenate([again.generate(k)[0] for k in (1, 4999, 20000, n - 25000)], axis=1)
+    np.testing.assert_array_equal(chunks, whole)
+    plain = SyntheticSubject(0, 2, population=True).generate(n)[0]
+    assert np.abs(whole[:, -500:] - plain[:, -500:]).max() > 1.0  # it does change the signal
