@@ -51,6 +51,7 @@ systemd.
 
 import copy
 import logging
+import os
 import signal
 import threading
 import time
@@ -58,10 +59,14 @@ import time
 import numpy as np
 
 from edge.bundle import load_bundle
+from edge.bundle.deploy import BUNDLES, deployed_target, switch_current
 from edge.endpoints import registry
 from edge.endpoints.contract import SourceError
 from edge.errors import UserError
 from edge.guard import Guard, OneEuro
+from edge.learning import decisions
+from edge.learning.keep import features_identity
+from edge.learning.rollback import RollbackWatch
 from edge.model import Model
 from edge.monitor import Monitor, SystemProbe
 from edge.notify import Notifier
@@ -97,10 +102,32 @@ def _set(cfg, key, value):
     setattr(cfg, last, value)
 
 
+def model_sha(bundle):
+    """The sha256 of a bundle's model (what the live-error entries name)."""
+    return bundle.manifest["files"]["model.onnx"]["sha256"]
+
+
 def bundle_identity(bundle):
     """What names a bundle in the log: its directory (resolved) and its model's sha256."""
-    sha = bundle.manifest["files"]["model.onnx"]["sha256"]
-    return f"{bundle.model_path.parent} (model sha256 {sha[:12]})"
+    return f"{bundle.model_path.parent} (model sha256 {model_sha(bundle)[:12]})"
+
+
+def bundle_dir(bundle):
+    """A bundle's directory, every link resolved (what a rollback points ``current`` at)."""
+    return os.path.realpath(bundle.model_path.parent)
+
+
+def _decision_line(rec):
+    """A log line for a decision the learner (or another process) recorded."""
+    event = rec.get("event")
+    cand = rec.get("candidate") or rec.get("bundle") or "?"
+    why = f": {rec['why']}" if rec.get("why") else ""
+    errs = ""
+    if rec.get("running_ae") is not None and rec.get("candidate_ae") is not None:
+        errs = f" (running {rec['running_ae']} deg, candidate {rec['candidate_ae']} deg)"
+    if event == "rolled_back":
+        return f"rollback recorded: {cand}{why}{errs}"
+    return f"learner: candidate {cand} {event}{why}{errs}"
 
 
 def make_guard(bundle, cfg):
@@ -139,7 +166,22 @@ class Daemon:
     reloads : list of dict
         One entry per reload: ``ok``, ``started`` (``time.monotonic()``), ``seconds``,
         ``sample`` (sample index of the swap, the first sample the new pipeline sees; None when
-        refused), ``bundle`` (the one running afterwards), ``message``.
+        refused), ``bundle`` (the one running afterwards), ``carried`` (the adaptation went on
+        into the new pipeline), ``message``.
+    previous : dict or None
+        What ran before the last reload that changed the model: ``cfg``, ``bundle``,
+        ``model``, ``directory`` (resolved); what a rollback returns to.
+    rollbacks : list of dict
+        One entry per rollback the daemon did itself: ``started``, ``seconds``, ``sample``,
+        ``from`` / ``to`` (bundle directories), ``before`` / ``after`` (mean live error,
+        degrees), ``before_s`` / ``after_s`` (labelled seconds), ``link`` (``current`` was
+        re-pointed; False: in memory only), ``message``.
+    swaps : list of Verdict
+        The judgement of each swap (:class:`edge.learning.rollback.Verdict`: kept, rolled
+        back, not judged).
+    learn_counts : dict or None
+        The decisions log's counts (``edge.learning.decisions.count``) with ``rolled_back``
+        at least the daemon's own, as of the last summary; None before.
     """
 
     def __init__(self, cfg, bundle, model, source=None, sink=None, notifier=None):
@@ -182,6 +224,15 @@ class Daemon:
         self.config_loader = None
         self.reloads = []
         self.live_errors = []  # (end, err_sum, n, model sha256) per kept segment (live_error)
+        # the swaps and the rollback (docs/learning.md, "Swaps and rollback")
+        self.previous = None
+        self.rollbacks = []
+        self.swaps = []
+        self.watch = RollbackWatch(cfg.learn.rollback_after_s, cfg.learn.rollback_window_s,
+                                   cfg.learn.rollback_margin, bundle.n_joints, cfg.rate_hz)
+        self._decisions = decisions.Tail(cfg.learn.keep_dir)
+        self.learn_counts = None
+        self.monitor.learn_status = self._learn_text  # polled at summary time only
         # what validate() checks on a reload: as here, only what the daemon opened itself
         self._checks = {"source": source is None, "hand": sink is None}
         self.stall_s = cfg.stream.stall_ms / 1000.0
@@ -204,8 +255,28 @@ class Daemon:
         """The live error of one kept segment (called by the label collector's thread):
         ``err_sum`` the sum of |prediction - label| (degrees) over ``n`` labelled angles of
         windows up to sample ``end``, made by the model ``model_sha256``. What judges a swap
-        (the rollback)."""
+        (the rollback): only appended here, judged by the loop at the top of a cycle."""
         self.live_errors.append((int(end), float(err_sum), int(n), model_sha256))
+        self.watch.add(end, err_sum, n, model_sha256)
+
+    def _learn_text(self):
+        """The summary's ``learn`` part (the loop thread, at summary time): the decisions
+        log's counts since the start of the log, each new decision logged once."""
+        try:
+            counts = dict(self._decisions.poll())
+            fresh = self._decisions.fresh
+        except Exception:  # noqa: BLE001 - a foreign file must not end the loop
+            log.warning("decisions log %s unreadable", self._decisions.path, exc_info=True)
+            counts, fresh = dict(decisions.count([])), []
+        for rec in fresh:
+            if rec.get("pid") != os.getpid():  # the daemon logged its own when it made them
+                log.info("%s", _decision_line(rec))
+        counts["rolled_back"] = max(counts["rolled_back"], len(self.rollbacks))
+        self.learn_counts = counts
+        if not any(counts.values()):
+            return None
+        return (f"{counts['deployed']} deployed, {counts['rejected']} rejected, "
+                f"{counts['rolled_back']} rolled back")
 
     # ------------------------------------------------------------------ control
     def request_stop(self, *_):
@@ -228,16 +299,17 @@ class Daemon:
         log.info(text)
         self.notifier.status(text)
 
-    def _make_pipeline(self, cfg, bundle, model, step, guard, telemetry):
+    def _make_pipeline(self, cfg, bundle, model, step, guard, telemetry, adaptation=None):
         """The pipeline for ``bundle``: on a live (paced) source its guard runs on the
         monotonic clock and predictions from signal older than ``guard.safe_after_ms`` are not
-        sent; a fast replay keeps the sample clock (its time runs faster than the wall's)."""
+        sent; a fast replay keeps the sample clock (its time runs faster than the wall's).
+        ``adaptation``: a session's, carried over (:meth:`_carry`)."""
         live = bool(self.source.paced)
         return Pipeline(bundle, model, step, guard, self.sink, telemetry, self.monitor,
                         cfg.stream.saturation_uv, cfg.stream.settle_samples,
                         **adapt_options(cfg), on_prediction=self._observe,  # LSL / --also
                         guard_clock=time.monotonic if live else None,
-                        stale_s=guard.safe_after_s if live else None)
+                        stale_s=guard.safe_after_s if live else None, adaptation=adaptation)
 
     def _go_safe(self, why):
         if not self.safe:
@@ -309,8 +381,9 @@ class Daemon:
             now = time.monotonic()
             if duration_s is not None and now - t_start >= duration_s:
                 break
-            if self.reload_event.is_set():
-                self._reload()
+            if self.reload_event.is_set() or self._judge():
+                if self.reload_event.is_set():
+                    self._reload()
                 # the load took a while: that is not a stall of the source
                 last_data = time.monotonic()
                 self.notifier.watchdog_ping()
@@ -394,16 +467,30 @@ class Daemon:
                                  "bundle": old, "message": str(exc)})
             self.notifier.ready(text)
             return False
-        sample = self._commit_reload(new)
+        old_sha = model_sha(self.bundle)
+        sample, carried = self._commit_reload(new)
         seconds = time.monotonic() - t0
         ident = bundle_identity(self.bundle)
         text = (f"reloaded in {seconds * 1000:.0f} ms from sample {sample}: now running {ident}; "
                 f"{self.cfg.rate_hz:g} Hz; first prediction after "
-                f"{self.bundle.spec.context / self.bundle.spec.fs:.1f} s of new signal")
+                f"{self.bundle.spec.context / self.bundle.spec.fs:.1f} s of new signal; "
+                + ("the session's adaptation goes on" if carried else
+                   "the adaptation starts over" if self.pipeline.adaptation.enabled else
+                   "no adaptation"))
         log.info("%s", text)
         self.reloads.append({"ok": True, "started": t0, "seconds": seconds, "sample": sample,
-                             "bundle": ident, "message": text})
+                             "bundle": ident, "carried": carried, "message": text})
         self.notifier.ready(text)
+        if model_sha(self.bundle) != old_sha:
+            now, superseded = self.watch.swapped(old_sha, model_sha(self.bundle), sample)
+            for verdict in (superseded, now):
+                if verdict is not None:
+                    self.swaps.append(verdict)
+                    log.info("swap at sample %d not judged: %s", verdict.sample, verdict.why)
+            if now is None:
+                log.info("swap at sample %d: judged after %.0f s of labelled signal of the new "
+                         "model against up to %.0f s before it", sample, self.watch.after_s,
+                         self.watch.window_s)
         return True
 
     def _prepare_reload(self):
@@ -430,21 +517,130 @@ class Daemon:
             telemetry = TelemetryWriter(cfg.telemetry) if cfg.telemetry else None
         return cfg, bundle, model, step, guard, telemetry
 
+    def _carry(self, cfg, bundle, step):
+        """The running session's adaptation when the new bundle reads the signal as the
+        running one does (the same pipeline.json: filters, bands, fitted state) with the same
+        ``adapt``/``potato`` settings and step: a learner's swap, which changes only the
+        network. None: the new pipeline starts over."""
+        if features_identity(bundle) != features_identity(self.bundle) or \
+                adapt_options(cfg) != adapt_options(self.cfg) or step != self.step:
+            return None
+        return self.pipeline.release_session()
+
     def _commit_reload(self, new):
-        """Run the prepared config and bundle from the next chunk on; returns that sample."""
+        """Run the prepared config and bundle from the next chunk on; returns that sample and
+        whether the session's adaptation was carried into the new pipeline."""
         cfg, bundle, model, step, guard, telemetry = new
         if telemetry is not self.telemetry and self.telemetry is not None:
             self.telemetry.close()
         sample = self.pipeline.n_samples  # sample indices stay monotonic across the swap
+        adaptation = self._carry(cfg, bundle, step)
+        if model_sha(bundle) != model_sha(self.bundle):  # kept for a rollback
+            self.previous = {"cfg": self.cfg, "bundle": self.bundle, "model": self.model,
+                             "directory": bundle_dir(self.bundle)}
         self.cfg, self.bundle, self.model, self.step = cfg, bundle, model, step
         self.guard, self.telemetry = guard, telemetry
-        self.pipeline = self._make_pipeline(cfg, bundle, model, step, guard, telemetry)
+        self.pipeline = self._make_pipeline(cfg, bundle, model, step, guard, telemetry,
+                                            adaptation)
         self.pipeline.base = sample
         self.stall_s = cfg.stream.stall_ms / 1000.0
         self.sink.retry_min_s = cfg.stream.reconnect_min_s
         self.sink.retry_max_s = cfg.stream.reconnect_max_s
+        lc = cfg.learn
+        self.watch.configure(lc.rollback_after_s, lc.rollback_window_s, lc.rollback_margin,
+                             bundle.n_joints, cfg.rate_hz)
+        if str(self._decisions.path.parent) != str(lc.keep_dir):
+            self._decisions = decisions.Tail(lc.keep_dir)
         self.pipeline.hold_safe()  # the new guard starts where the hand is: the safe pose
-        return sample
+        return sample, adaptation is not None
+
+    # ------------------------------------------------------------------ rollback
+    def _judge(self):
+        """At the top of a cycle: the verdict on the watched swap once enough labelled
+        signal of the new model came in. Returns True when it rolled back (a swap happened)."""
+        verdict = self.watch.poll()
+        if verdict is None:
+            return False
+        self.swaps.append(verdict)
+        if verdict.decision == "kept":
+            log.info("swap at sample %d kept: %s (%.0f s labelled after, %.0f s before)",
+                     verdict.sample, verdict.why, verdict.after_s, verdict.before_s)
+            return False
+        if verdict.decision != "rolled_back":
+            log.info("swap at sample %d not judged: %s", verdict.sample, verdict.why)
+            return False
+        prev = self.previous
+        if prev is None or model_sha(prev["bundle"]) != verdict.old_sha or \
+                model_sha(self.bundle) != verdict.new_sha:
+            log.warning("swap at sample %d would be rolled back (%s) but the models changed "
+                        "meanwhile; nothing done", verdict.sample, verdict.why)
+            return False
+        self._roll_back(verdict)
+        return True
+
+    def _point_current_back(self, directory):
+        """Re-point the config's ``current`` link at ``directory``; True when done, False when
+        the bundle is not a deployed ``current`` link there (then only in memory)."""
+        found = deployed_target(self.cfg.bundle)
+        if found is None:
+            log.warning("rollback in memory only: the config's bundle %s is not a device's "
+                        "'current' link; a reload or restart loads it again", self.cfg.bundle)
+            return False
+        device, _ = found
+        name = os.path.basename(directory)
+        if os.path.realpath(os.path.join(device, BUNDLES, name)) != directory:
+            log.warning("rollback in memory only: %s is not under %s; a reload or restart "
+                        "loads %s again", directory, os.path.join(device, BUNDLES),
+                        self.cfg.bundle)
+            return False
+        try:
+            switch_current(device, f"{BUNDLES}/{name}")
+        except UserError as exc:
+            log.error("rollback in memory only: %s", exc)
+            return False
+        return True
+
+    def _roll_back(self, verdict):
+        """Swap back to the previous bundle as a reload does (safe pose, RELOADING/READY, a
+        new pipeline with the adaptation carried), its ``current`` link re-pointed first."""
+        t0 = time.monotonic()
+        prev = self.previous
+        worse = bundle_identity(self.bundle)
+        worse_dir = bundle_dir(self.bundle)
+        self.notifier.reloading(f"rolling back {worse}: {verdict.why}")
+        self.safe = False
+        self._go_safe("rolling back to the previous bundle")
+        link = self._point_current_back(prev["directory"])
+        cfg = copy.deepcopy(prev["cfg"])
+        cfg.telemetry = self.cfg.telemetry  # the telemetry file stays the running one
+        bundle, model = prev["bundle"], prev["model"]
+        step = step_for_rate(bundle.spec, cfg.rate_hz)
+        sample, carried = self._commit_reload((cfg, bundle, model, step,
+                                               make_guard(bundle, cfg), self.telemetry))
+        seconds = time.monotonic() - t0
+        text = (f"rolled back in {seconds * 1000:.0f} ms from sample {sample}: now running "
+                f"{bundle_identity(self.bundle)} again ({verdict.why}; "
+                f"{verdict.after_s:.0f} s labelled after the swap, {verdict.before_s:.0f} s "
+                f"before); {'current re-pointed' if link else 'in memory only'}; "
+                + ("the session's adaptation goes on" if carried else
+                   "the adaptation starts over" if self.pipeline.adaptation.enabled else
+                   "no adaptation"))
+        log.warning("%s", text)
+        entry = {"started": t0, "seconds": seconds, "sample": sample, "from": worse_dir,
+                 "to": prev["directory"], "before": verdict.before, "after": verdict.after,
+                 "before_s": verdict.before_s, "after_s": verdict.after_s, "link": link,
+                 "message": text}
+        self.rollbacks.append(entry)
+        try:
+            decisions.append(self.cfg.learn.keep_dir, "rolled_back", bundle=prev["directory"],
+                             candidate=worse_dir, running_ae=round(verdict.before, 4),
+                             candidate_ae=round(verdict.after, 4),
+                             before_s=round(verdict.before_s, 1),
+                             after_s=round(verdict.after_s, 1), why=verdict.why, link=link,
+                             pid=os.getpid())
+        except OSError as exc:
+            log.error("rollback not recorded in %s: %s", self.cfg.learn.keep_dir, exc)
+        self.notifier.ready(text)
 
     def _stalled(self, why):
         self.monitor.stalls += 1

@@ -215,6 +215,8 @@ class Monitor:
         self.stale_predictions = 0  # from signal older than the bound: not sent (pipeline)
         self.hand_state = None  # callable giving the hand's answers, when the hand has any
         self.adapt_status = None  # callable giving the adaptation's state (the pipeline's)
+        # callable giving the learning's counts as text, or None when there is nothing to say
+        self.learn_status = None
         self.dropped_samples = 0
         self.stalls = 0
         self.reconnects = 0
@@ -300,8 +302,13 @@ class Monitor:
             f"{self.stalls} | artifact windows {self.artifact_windows}"
             + (f" | stale {self.stale_predictions}" if self.stale_predictions else "")
             + ("" if self.adapt_status is None else f" | adapt {self.adapt_status()}")
+            + self._learn_text()
             + self._hand_text()
         )
+
+    def _learn_text(self):
+        text = None if self.learn_status is None else self.learn_status()
+        return "" if text is None else f" | learn {text}"
 
     def _hand_text(self):
         """`` | hand answering`` / ``not answering (N timeouts)`` for a hand that answers."""

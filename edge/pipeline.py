@@ -93,6 +93,12 @@ class Pipeline:
     guard_clock : callable or None
         The guard's one clock (seconds): ``time.monotonic`` for a live source; None: the
         sample clock (the window's end sample / fs), for offline replays.
+    adaptation : edge.adapt.Adaptation, optional
+        A session's adaptation carried over from another pipeline
+        (:meth:`release_session`, the daemon's reload to a bundle with the same features):
+        its switched geometry, statistics, drift following and gate go on; ``adapt_s``,
+        ``adapt_rate``, ``adapt_rotation`` and ``potato_sigma`` are then its own. Default: a
+        new one (the adaptation starts over).
     stale_s : float or None
         A window that ends more than this many seconds before the newest sample of its chunk
         is stale: no prediction is computed or sent from it. None: off (offline replays push
@@ -102,12 +108,19 @@ class Pipeline:
     def __init__(self, bundle, model, step=None, guard=None, sink=None, telemetry=None,
                  monitor=None, saturation=None, settle=100, on_prediction=None,
                  clock=time.perf_counter, adapt_s=0.0, adapt_rate=0.0, adapt_rotation=False,
-                 potato_sigma=0.0, guard_clock=None, stale_s=None):
+                 potato_sigma=0.0, guard_clock=None, stale_s=None, adaptation=None):
         self.bundle, self.model = bundle, model
         self.spec = bundle.spec
         self.step = self.spec.check_step(step)
-        self.adaptation = Adaptation(self.spec, bundle.state, self.step, adapt_s, adapt_rate,
-                                     adapt_rotation, potato_sigma)
+        if adaptation is None:
+            adaptation = Adaptation(self.spec, bundle.state, self.step, adapt_s, adapt_rate,
+                                    adapt_rotation, potato_sigma)
+        elif adaptation.step != self.step or any(
+                getattr(adaptation.spec, k) != getattr(self.spec, k)
+                for k in ("fs", "n_channels", "n_bands", "window", "hop", "seq_len")):
+            # the caller compares the features themselves (the daemon: pipeline.json's sha256)
+            raise ValueError("a carried adaptation needs the same features and step")
+        self.adaptation = adaptation
         self.features = StreamingFeatures(self.spec, bundle.state, step=self.step,
                                           invalid="skip", saturation=saturation, settle=settle,
                                           adaptation=self.adaptation)
@@ -142,6 +155,14 @@ class Pipeline:
         """Tell the guard the hand was sent to its safe pose now (on the guard's clock)."""
         if self.guard is not None:
             self.guard.enter_safe_pose(self.guard_time())
+
+    def release_session(self):
+        """Hand this session's adaptation to the pipeline that replaces this one (the
+        ``adaptation`` argument): the stream ends here for it as at a gap (what it collected
+        and its geometry stay; :meth:`edge.adapt.Adaptation.stream_reset`). This pipeline is
+        not to be pushed to afterwards."""
+        self.reset()
+        return self.adaptation
 
     def reset(self):
         """Start over after a gap, stall or reconnect: filters, windows and motion history."""

@@ -29,6 +29,8 @@ SETTLE_S = 3.0
 #: Degrees the hand may differ from the offline guarded replay once it follows again (the
 #: speed limit runs on the wall clock on the device and on the sample clock offline).
 TRACK_TOL_DEG = 0.5
+#: The default safe pose: the open hand.
+SAFE = 180.0
 
 
 class HandTape:
@@ -216,3 +218,41 @@ def compare_after(received, want, from_t):
     assert not missing, f"targets at samples the offline replay has none for: {missing[:5]}"
     diffs = np.array([np.abs(received[t] - want[t]).max() for t in ts])
     return len(ts), int((diffs <= TRACK_TOL_DEG).sum()), float(diffs.max())
+
+
+def first_after(hand, t_fault_end):
+    """The first target event whose arrival follows the monotonic time ``t_fault_end``."""
+    return next(e for e in hand.events if e[0] == "angles" and e[1] >= t_fault_end)
+
+
+def around(hand, at, what):
+    """The hand's events (no close) and the targets either side of sample ``at``: asserts a
+    safe pose came between the last target before it and the first at or after it (the
+    fault's span), and returns ``(events, first target after)``."""
+    ev = [e for e in hand.events if e[0] != "close"]
+    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < at)
+    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= at)
+    assert any(e[0] == "safe" for e in ev[last:nxt]), f"no safe pose {what}"
+    return ev, ev[nxt]
+
+
+def assert_ramps_from_safe(first, cfg):
+    """The first target after a gap is within one speed-limit step of the safe pose."""
+    step = cfg.guard.max_speed_dps * 0.1  # guard max_step_s
+    assert np.abs(first[3] - np.clip(SAFE, 0, 180)).max() <= step + 1e-6, first[3]
+
+
+def assert_tracks(hand, cfg, bundle, emg, step, from_t, start=0, to_t=None):
+    """From sample ``from_t`` on (up to ``to_t``, excluded, when given), the hand's targets
+    equal the offline guarded replay of ``emg[:, start:]`` (a pipeline started at sample
+    ``start``)."""
+    want = {t + start: v for t, v in offline_guarded(bundle, cfg, emg[:, start:], step).items()}
+    received = hand.targets()
+    if to_t is not None:
+        received = {t: v for t, v in received.items() if t < to_t}
+    n, equal, worst = compare_after(received, want, from_t)
+    print(f"after the fault: {equal} of {n} targets equal the offline guarded replay "
+          f"(max |diff| {worst:.4f} deg)")
+    assert equal == n, f"{n - equal} of {n} targets after the fault differ from the offline " \
+                       f"guarded replay (max {worst:.3f} deg)"
+    return n

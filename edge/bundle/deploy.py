@@ -172,7 +172,6 @@ def deploy_bundle(src_bundle_dir, device_dir, name=None, now=None):
         raise UserError(f"cannot create {bundles}: {exc.strerror or exc}; check --to and run "
                         "as a user who may write there (sudo)") from exc
     tmp = bundles / f".{name}.tmp-{os.getpid()}-{time.monotonic_ns()}"
-    link_tmp = device / f"{CURRENT}.tmp"
     try:
         try:
             _copy(src, tmp)
@@ -189,22 +188,61 @@ def deploy_bundle(src_bundle_dir, device_dir, name=None, now=None):
     except BaseException:
         _remove(tmp)
         raise
+    previous = switch_current(device, target)
+    log.info("deployed %s as %s; %s -> %s (was %s)", src, final, current, target, previous)
+    return Deployed(bundle_dir=final, current=current, target=target, previous=previous)
+
+
+def switch_current(device_dir, target):
+    """Point ``device_dir/current`` at ``target`` (``bundles/NAME``, relative to
+    ``device_dir``) atomically: a link ``current.tmp`` renamed onto ``current``, then the
+    directory synced. What :func:`deploy_bundle` ends with, and what the daemon's rollback
+    uses to point ``current`` back at the bundle it ran before. Returns what ``current``
+    pointed at before (None if it was no link).
+
+    Raises
+    ------
+    edge.errors.UserError
+        ``target`` is not a directory under ``bundles/``, or the link could not be switched
+        (the message gives the commands to do it by hand).
+    """
+    device = Path(device_dir)
+    current = device / CURRENT
+    target = str(target)
+    parts = Path(target).parts
+    if len(parts) != 2 or parts[0] != BUNDLES or not (device / target).is_dir():
+        raise UserError(f"{target!r} is not a deployed bundle under {device / BUNDLES}/; "
+                        f"'{CURRENT}' only points at one of those")
+    link_tmp = device / f"{CURRENT}.tmp"
     previous = os.readlink(current) if current.is_symlink() else None
     try:
-        _remove(link_tmp)  # left over by an interrupted deploy: ours to replace
+        _remove(link_tmp)  # left over by an interrupted switch: ours to replace
         os.symlink(target, link_tmp)
         os.replace(link_tmp, current)
     except OSError as exc:
         _remove(link_tmp)
-        raise UserError(f"the bundle is in {final} but {current} could not be switched "
+        raise UserError(f"{device / target} is in place but {current} could not be switched "
                         f"({exc.strerror or exc}); switch it by hand: ln -sfn {target} "
                         f"{link_tmp} && mv -T {link_tmp} {current}") from exc
     except BaseException:
         _remove(link_tmp)
         raise
     _fsync_dir(device)
-    log.info("deployed %s as %s; %s -> %s (was %s)", src, final, current, target, previous)
-    return Deployed(bundle_dir=final, current=current, target=target, previous=previous)
+    return previous
+
+
+def deployed_target(bundle_path):
+    """``(device_dir, target)`` when ``bundle_path`` is a device's ``current`` link into its
+    ``bundles/`` (what the config names on a deployed device), else None: then there is no
+    link to re-point."""
+    path = Path(bundle_path)
+    if path.name != CURRENT or not path.is_symlink():
+        return None
+    target = os.readlink(path)
+    parts = Path(target).parts
+    if len(parts) != 2 or parts[0] != BUNDLES:
+        return None
+    return path.parent, target
 
 
 def _fsync_dir(path):

@@ -69,8 +69,10 @@ class Tail:
         self.offset = 0
         self.counts = dict.fromkeys(EVENTS, 0)
         self.last = None
+        self.fresh = []  # the records the last poll read
 
     def poll(self):
+        self.fresh = []
         try:
             with open(self.path, "rb") as f:
                 f.seek(0, os.SEEK_END)
@@ -92,4 +94,5 @@ class Tail:
             if isinstance(rec, dict) and rec.get("event") in EVENTS:
                 self.counts[rec["event"]] += 1
                 self.last = rec
+                self.fresh.append(rec)
         return self.counts

@@ -16,7 +16,9 @@ Snapshot fields (the page and ``/state.json`` read them; ``docs/view.md`` lists 
 ``artifact_windows``, ``stalls``, ``reconnects``, ``sink_errors``, ``system`` (``temp_c``,
 ``freq_mhz``, ``throttled`` bits, ``throttling`` now, ``throttle_text``), ``cpu_percent``,
 ``stream`` (``streaming``, ``warming up``, ``stalled``, ``reconnecting``, ``no data``,
-``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``population`` (how many people a
+``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``learn`` (the decisions log's counts:
+``trained``, ``rejected``, ``deployed``, ``rolled_back``, ``skipped``; null before the
+daemon's first summary), ``population`` (how many people a
 population bundle was trained on, null for a personal one), ``rate_hz``, ``uptime_s``,
 ``hand`` (what the hand says about itself, :func:`hand_fields`: ``protocol``, ``answering``,
 ``state``, ``present_deg``, ``unanswered``, ``answer_timeouts``, ``last_answer_age_s``,
@@ -192,6 +194,8 @@ class DaemonState:
             "safe_pose": bool(d.safe),
             "stale": stream != "streaming",
             "adapt": p.adapt_state(),
+            # the decisions log's counts as of the daemon's last summary (it polls the log)
+            "learn": getattr(d, "learn_counts", None),
             "population": len(d.bundle.population) if d.bundle.population else None,
             "rate_hz": float(d.cfg.rate_hz),
             "source": d.source.name,

@@ -26,12 +26,17 @@ import time
 import numpy as np
 import pytest
 from handkit import (
+    SAFE,
     SETTLE_S,
     FaultySynthetic,
     HandTape,
     Running,
+    around,
+    assert_ramps_from_safe,
+    assert_tracks,
     compare_after,
     config,
+    first_after,
     offline_guarded,
     synthetic_signal,
     wait_until,
@@ -42,46 +47,11 @@ from edge.model import Model
 
 FS = 500
 CONTEXT = 600  # samples behind the first prediction of a fresh pipeline (1.2 s)
-SAFE = 180.0  # the default safe pose: the open hand
 
 
 @pytest.fixture(scope="module")
 def bundle(tiny_bundle):
     return tiny_bundle / "bundle"
-
-
-def first_after(hand, t_fault_end):
-    """The first target event whose arrival follows the monotonic time ``t_fault_end``."""
-    return next(e for e in hand.events if e[0] == "angles" and e[1] >= t_fault_end)
-
-
-def around(hand, at, what):
-    """The hand's events (no close) and the targets either side of sample ``at``: asserts a
-    safe pose came between the last target before it and the first at or after it (the
-    fault's span), and returns ``(events, first target after)``."""
-    ev = [e for e in hand.events if e[0] != "close"]
-    last = max(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] < at)
-    nxt = next(i for i, e in enumerate(ev) if e[0] == "angles" and e[2] >= at)
-    assert any(e[0] == "safe" for e in ev[last:nxt]), f"no safe pose {what}"
-    return ev, ev[nxt]
-
-
-def assert_ramps_from_safe(first, cfg):
-    """The first target after a gap is within one speed-limit step of the safe pose."""
-    step = cfg.guard.max_speed_dps * 0.1  # guard max_step_s
-    assert np.abs(first[3] - np.clip(SAFE, 0, 180)).max() <= step + 1e-6, first[3]
-
-
-def assert_tracks(hand, cfg, bundle, emg, step, from_t, start=0):
-    """From sample ``from_t`` on, the hand's targets equal the offline guarded replay of
-    ``emg[:, start:]`` (a pipeline started at sample ``start``)."""
-    want = {t + start: v for t, v in offline_guarded(bundle, cfg, emg[:, start:], step).items()}
-    n, equal, worst = compare_after(hand.targets(), want, from_t)
-    print(f"after the fault: {equal} of {n} targets equal the offline guarded replay "
-          f"(max |diff| {worst:.4f} deg)")
-    assert equal == n, f"{n - equal} of {n} targets after the fault differ from the offline " \
-                       f"guarded replay (max {worst:.3f} deg)"
-    return n
 
 
 @pytest.mark.parametrize("rate", [10, 50])

@@ -244,6 +244,8 @@ function updateRun(s) {
   el("stalls").textContent = s.stalls === undefined ? "-" : `${s.stalls} / ${s.reconnects}`;
   el("sink-errors").textContent = s.sink_errors ?? "-";
   el("adapt").textContent = s.adapt ?? "-";
+  el("learn").textContent = s.learn ? `${s.learn.deployed} deployed, ${s.learn.rejected} ` +
+    `rejected, ${s.learn.rolled_back} rolled back` : "-";
   const toWearer = { adapted: "adapted to the wearer", off: "not adapting (adapt.seconds 0)" };
   el("model-kind").textContent = s.population ? `population (${s.population} people): ` +
     (toWearer[s.adapt] ?? "adapting to the wearer") : (s.mode === "run" ? "personal" : "-");
