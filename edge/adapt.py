@@ -25,7 +25,8 @@ The switch happens at a sample index, never at a chunk boundary, so the result d
 depend on how the stream is chunked (``trr-edge replay`` and ``trr-export predict --adapt``
 agree).  Seconds count signal processed since the :class:`Adaptation` was made: a gap or
 reconnect (:meth:`stream_reset`) keeps what was collected and goes on counting; a new session
-is a new pipeline (daemon start, reload).
+is a new :class:`Adaptation` (daemon start, a reload to other features); a reload to a bundle
+with the same features hands it to the new pipeline (``Pipeline.release_session``).
 
 Options after the switch: ``rate`` > 0 moves the reference along the geodesic towards each
 accepted window's covariance, ``R <- R^1/2 (R^-1/2 C R^-1/2)^rate R^1/2`` (drift following;

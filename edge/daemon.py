@@ -36,11 +36,19 @@ pipeline replace the old ones: new filters, windows, sequences and guard history
 prediction of the new model comes from a full sequence of signal read after the swap and no
 sequence mixes the two. Either way ``READY=1`` ends the reload. A reload may change the bundle,
 ``int8``, ``guard`` (but ``guard.safe_after_ms``), ``rate_hz``, ``telemetry``,
-``stream``, ``adapt`` and ``potato`` (a reload is a new session: the adaptation starts over);
+``stream``, ``adapt`` and ``potato`` (a reload to a bundle with the running one's features
+and the same ``adapt``/``potato`` settings and rate carries the session's adaptation into the
+new pipeline; any other reload is a new session: the adaptation starts over);
 the keys in :data:`RESTART_ONLY` (the source, the hand and their options, the
 hand's own safe-pose timeout, the monitor, the log level) keep their running values, with a
 warning that they need ``systemctl restart trr-edge``. The load runs in the loop thread
 (~0.1-1 s): the hand sits in its safe pose meanwhile and its writer thread stays alive.
+
+Swaps and rollback (docs/learning.md): the bundle that ran before a reload that changed the
+model is kept in memory; :meth:`Daemon.live_error` entries judge the swap
+(:class:`edge.learning.rollback.RollbackWatch`, at the top of a loop cycle), and a swap that
+made the live error worse is rolled back as a reload does, the config's ``current`` link
+re-pointed at the previous bundle (in memory only when the config names no such link).
 
 Any other exception (a bug) still sends the safe pose first, then ends the process with its
 traceback and a non-zero status, for the service manager to restart it.
@@ -230,7 +238,7 @@ class Daemon:
         self.swaps = []
         self.watch = RollbackWatch(cfg.learn.rollback_after_s, cfg.learn.rollback_window_s,
                                    cfg.learn.rollback_margin, bundle.n_joints, cfg.rate_hz)
-        self._decisions = decisions.Tail(cfg.learn.keep_dir)
+        self._decisions = self._tail(cfg.learn.keep_dir)
         self.learn_counts = None
         self.monitor.learn_status = self._learn_text  # polled at summary time only
         # what validate() checks on a reload: as here, only what the daemon opened itself
@@ -258,6 +266,16 @@ class Daemon:
         (the rollback): only appended here, judged by the loop at the top of a cycle."""
         self.live_errors.append((int(end), float(err_sum), int(n), model_sha256))
         self.watch.add(end, err_sum, n, model_sha256)
+
+    @staticmethod
+    def _tail(keep_dir):
+        """The decisions log's reader, past what it held already (counted, not logged)."""
+        tail = decisions.Tail(keep_dir)
+        try:
+            tail.poll()
+        except Exception:  # noqa: BLE001 - a foreign file must not stop the start
+            log.warning("decisions log in %s unreadable", keep_dir, exc_info=True)
+        return tail
 
     def _learn_text(self):
         """The summary's ``learn`` part (the loop thread, at summary time): the decisions
@@ -550,7 +568,7 @@ class Daemon:
         self.watch.configure(lc.rollback_after_s, lc.rollback_window_s, lc.rollback_margin,
                              bundle.n_joints, cfg.rate_hz)
         if str(self._decisions.path.parent) != str(lc.keep_dir):
-            self._decisions = decisions.Tail(lc.keep_dir)
+            self._decisions = self._tail(lc.keep_dir)
         self.pipeline.hold_safe()  # the new guard starts where the hand is: the safe pose
         return sample, adaptation is not None
 

@@ -2,7 +2,8 @@
 
 - :mod:`edge.learning.keep`: the bounded ring of kept segments on disk (the contract between
   the daemon, which writes it, and the learner, which reads it);
-- :mod:`edge.learning.decisions`: the decisions log both of them append to, and its counts.
+- :mod:`edge.learning.decisions`: the decisions log both of them append to, and its counts;
+- :mod:`edge.learning.rollback`: the daemon's judgement of a swap by its live error.
 
 The learner itself (``trr-edge learn``) needs PyTorch, in the ``learn`` extra; the daemon
 never imports it.

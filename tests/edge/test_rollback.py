@@ -342,3 +342,26 @@ def test_a_bundle_with_other_features_starts_the_adaptation_over(bundle, tmp_pat
     assert d.reloads[0]["ok"] and not d.reloads[0]["carried"], d.reloads
     assert state.startswith("adapting"), state
     assert "the adaptation starts over" in d.reloads[0]["message"]
+
+
+def test_the_learners_decisions_are_logged_once_and_counted(bundle, tmp_path, caplog):
+    from edge.daemon import Daemon
+    from edge.sources.synthetic import SyntheticSource
+
+    keep = tmp_path / "keep"
+    decisions.append(keep, "rejected", candidate="old-one", why="from before the start")
+    cfg = learn_config(bundle, tmp_path)
+    b = load_bundle(bundle)
+    d = Daemon(cfg, b, Model(b), source=SyntheticSource(seed=9), sink=HandTape())
+    assert d.monitor.summary().count("learn 0 deployed, 1 rejected, 0 rolled back") == 1
+    for i in range(2):
+        decisions.append(keep, "deployed", candidate=f"c{i}", running_ae=4.0, candidate_ae=3.5)
+    for i in range(2):
+        decisions.append(keep, "rejected", candidate=f"r{i}", why="not better by 0.2 deg")
+    with caplog.at_level(logging.INFO, logger="edge.daemon"):
+        line = d.monitor.summary()
+    assert "| learn 2 deployed, 3 rejected, 0 rolled back" in line, line
+    assert "learner: candidate r1 rejected: not better by 0.2 deg" in caplog.text
+    assert "learner: candidate c0 deployed (running 4.0 deg, candidate 3.5 deg)" in caplog.text
+    assert "old-one" not in caplog.text  # what the log held at the start is counted only
+    assert DaemonState(d)()["learn"]["deployed"] == 2
