@@ -31,13 +31,14 @@ from handkit import (
 
 from edge.bundle import load_bundle
 from edge.bundle.deploy import deploy_bundle, deployed_target, switch_current
-from edge.daemon import bundle_dir, model_sha
+from edge.daemon import Daemon, bundle_dir, model_sha
 from edge.errors import UserError
 from edge.learning import decisions
 from edge.learning.keep import features_identity
 from edge.learning.rollback import RollbackWatch
 from edge.model import Model
 from edge.pipeline import Pipeline, adapt_options
+from edge.sources.synthetic import SyntheticSource
 from edge.view.state import DaemonState
 
 FS = 500
@@ -345,9 +346,6 @@ def test_a_bundle_with_other_features_starts_the_adaptation_over(bundle, tmp_pat
 
 
 def test_the_learners_decisions_are_logged_once_and_counted(bundle, tmp_path, caplog):
-    from edge.daemon import Daemon
-    from edge.sources.synthetic import SyntheticSource
-
     keep = tmp_path / "keep"
     decisions.append(keep, "rejected", candidate="old-one", why="from before the start")
     cfg = learn_config(bundle, tmp_path)
