@@ -363,3 +363,26 @@ def test_the_learners_decisions_are_logged_once_and_counted(bundle, tmp_path, ca
     assert "learner: candidate c0 deployed (running 4.0 deg, candidate 3.5 deg)" in caplog.text
     assert "old-one" not in caplog.text  # what the log held at the start is counted only
     assert DaemonState(d)()["learn"]["deployed"] == 2
+
+
+def test_without_a_current_link_the_rollback_is_in_memory_only(bundle, candidates, tmp_path,
+                                                               caplog):
+    cfg = learn_config(bundle, tmp_path)  # the bundle directory itself, no device link
+    sha_a = model_sha(load_bundle(bundle))
+    src, hand = FaultySynthetic(seed=9), HandTape()
+    with caplog.at_level(logging.INFO, logger="edge.daemon"), Running(cfg, src, hand) as d:
+        d.config_loader = lambda: learn_config(candidates["worse"], tmp_path)
+        wait_until(lambda: hand.count() >= 5, what="targets before the swap")
+        feed(d, d.pipeline.n_samples, 4.0, 12.0, sha_a)
+        d.request_reload()
+        wait_until(lambda: d.reloads, what="the swap")
+        swap = d.reloads[0]["sample"]
+        feed(d, swap + 3000, 8.0, 6.0, model_sha(d.bundle))
+        wait_until(lambda: d.rollbacks, what="the rollback")
+        running = model_sha(d.bundle)
+    assert running == sha_a
+    assert not d.rollbacks[0]["link"]
+    assert "rollback in memory only: the config's bundle" in caplog.text
+    assert "in memory only;" in d.rollbacks[0]["message"]
+    print(f"swap {d.reloads[0]['seconds'] * 1000:.0f} ms, rollback "
+          f"{d.rollbacks[0]['seconds'] * 1000:.0f} ms")
