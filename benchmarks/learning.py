@@ -40,6 +40,9 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.learning import decisions
+from edge.synthetic import SyntheticSubject
+
 FS = 500.0
 LABEL_FPS = 30.0
 LABEL_NOISE_DEG = 4.0
@@ -71,8 +74,6 @@ def drift_of(seed, scale):
 
 def session(seed, person, minutes, drift):
     """The live session's EMG (8, n) and true angles (15, n)."""
-    from edge.synthetic import SyntheticSubject
-
     gen = SyntheticSubject(seed, person, FS, population=True, contact_drift=drift)
     n = int(round(minutes * 60 * FS))
     parts = [gen.generate(min(5000, n - i)) for i in range(0, n, 5000)]
@@ -243,8 +244,6 @@ def load(work, args, out):
         tot = np.array([r["total_ms"] for r in rows if w0 <= r["time"] <= w1])
         ph.update(predictions=int(tot.size), p50_ms=float(np.percentile(tot, 50)),
                   p99_ms=float(np.percentile(tot, 99)), max_ms=float(tot.max()))
-    from edge.learning import decisions
-
     phases["decisions"] = decisions.count(decisions.read(device / "keep"))
     (out / "load.json").write_text(json.dumps(phases, indent=1))
     for k, v in phases.items():
@@ -380,9 +379,7 @@ def main(argv=None):
             text = (work / f"{key}.log").read_text()
             lines = [ln for ln in text.splitlines() if "run total:" in ln]
             totals[key] = lines[-1].split("run total:", 1)[1].strip() if lines else None
-        from edge.learning import decisions
-
-        recs = decisions.read(device / "keep")
+            recs = decisions.read(device / "keep")
         counts = decisions.count(recs)
         result = {
             "minutes": args.minutes, "people": args.people, "train_minutes": args.train_minutes,
