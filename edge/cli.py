@@ -68,6 +68,12 @@ def cmd_run(args):
             cfg.monitor.summary_every_s = args.summary_every
         if args.adapt is not None:
             cfg.adapt.seconds = args.adapt  # checked with the rest by validate()
+        if args.labels is not None:  # --labels, --mirror, --arm: the labels section
+            cfg.labels.source = args.labels
+        if args.mirror:
+            cfg.labels.mirror = True
+        if args.arm is not None:
+            cfg.labels.arm = args.arm
         return cfg
 
     cfg = read_config()
@@ -252,6 +258,17 @@ def build_parser():
                    help="serve a read-only live view of the hand and the device on this "
                    "port (host 127.0.0.1 unless given; 0.0.0.0:PORT for every network, with "
                    "a warning) (default: the config's view, else off; docs/view.md)")
+    r.add_argument("--labels", metavar="camera:N|lsl:NAME",
+                   help="labels while in use, kept for the learner: camera:N (a camera index "
+                   "or a video file, read by trr-export label-video) or lsl:NAME (an LSL "
+                   "stream of 15 angles) (default: the config's labels.source, else none; "
+                   "docs/learning.md)")
+    r.add_argument("--mirror", action="store_true",
+                   help="the camera sees the other hand, the one without the armband "
+                   "(default: the config's labels.mirror, else off)")
+    r.add_argument("--arm", choices=("right", "left"),
+                   help="the armband's side, for the camera's labels (default: the config's "
+                   "labels.arm, else right)")
     r.epilog = "endpoint kinds (--source; --hand, --also):\n" + "\n".join(
         registry.summaries())
     r.set_defaults(func=cmd_run)

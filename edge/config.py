@@ -28,6 +28,7 @@ from pathlib import Path
 
 from edge.endpoints import registry
 from edge.errors import UserError
+from edge.learning.labels import parse_labels
 from edge.schema import (
     DAY_S,
     MAX_BYTES,
@@ -215,6 +216,7 @@ def check_values(cfg, where=""):
     if pose is not None:
         for i, v in enumerate(pose):
             coerce(v, float, f"guard.safe_pose[{i}]", where)
+    parse_labels(cfg.labels.source, where)
     sigma = cfg.potato.threshold_sigma
     if 0 < sigma < 1:
         raise UserError(f"{where_prefix(where)}config key 'potato.threshold_sigma' is {sigma:g}: "

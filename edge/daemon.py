@@ -62,6 +62,8 @@ from edge.endpoints import registry
 from edge.endpoints.contract import SourceError
 from edge.errors import UserError
 from edge.guard import Guard, OneEuro
+from edge.learning.collect import Collector
+from edge.learning.labels import parse_labels
 from edge.model import Model
 from edge.monitor import Monitor, SystemProbe
 from edge.notify import Notifier
@@ -166,6 +168,13 @@ class Daemon:
                 self.sample_clock = self.sample_clock or SampleClock(bundle.spec.fs)
                 s.use_clock(self.sample_clock)
         self._observe = self.observers if self.observers else None
+        # labels while in use (labels.source; docs/learning.md): the collector maps their LSL
+        # stamps to the sample count through the same clock, and keeps windows and labels
+        self.collector = None
+        labels = parse_labels(cfg.labels.source, getattr(cfg, "where", ""))
+        if labels is not None:
+            self.sample_clock = self.sample_clock or SampleClock(bundle.spec.fs)
+            self.collector = Collector(self, labels)
         self.guard = make_guard(bundle, cfg)
         self.notifier = notifier if notifier is not None else Notifier()
         self.monitor = Monitor(SystemProbe(cfg.monitor.sysfs_root),
@@ -174,6 +183,8 @@ class Daemon:
         self.pipeline = self._make_pipeline(cfg, bundle, model, self.step, self.guard,
                                             self.telemetry)
         self.monitor.hand_state = self.sink.hand_state  # ResilientSink: {} for a v1 hand
+        if self.collector is not None:
+            self.monitor.labels_status = self.collector.status
         # a source that takes the ``wanted`` hint (the armband's) is told the samples the next
         # window needs before each read, and polls accordingly
         self._wants = self.source.takes_wanted
@@ -207,6 +218,12 @@ class Daemon:
         (the rollback)."""
         self.live_errors.append((int(end), float(err_sum), int(n), model_sha256))
 
+    def _learning_reloaded(self):
+        """After a successful reload: the collector keeps the new bundle's windows apart and
+        rewrites the daemon file."""
+        if self.collector is not None:
+            self.collector.reloaded()
+
     # ------------------------------------------------------------------ control
     def request_stop(self, *_):
         self.stop_event.set()
@@ -233,11 +250,16 @@ class Daemon:
         monotonic clock and predictions from signal older than ``guard.safe_after_ms`` are not
         sent; a fast replay keeps the sample clock (its time runs faster than the wall's)."""
         live = bool(self.source.paced)
+        on_prediction, on_window = self._observe, None  # LSL / --also
+        if self.collector is not None:  # the label collector keeps windows and predictions
+            on_window = self.collector.on_window
+            on_prediction = self.collector.on_prediction if on_prediction is None else \
+                Both(on_prediction, self.collector.on_prediction)
         return Pipeline(bundle, model, step, guard, self.sink, telemetry, self.monitor,
                         cfg.stream.saturation_uv, cfg.stream.settle_samples,
-                        **adapt_options(cfg), on_prediction=self._observe,  # LSL / --also
+                        **adapt_options(cfg), on_prediction=on_prediction,
                         guard_clock=time.monotonic if live else None,
-                        stale_s=guard.safe_after_s if live else None)
+                        stale_s=guard.safe_after_s if live else None, on_window=on_window)
 
     def _go_safe(self, why):
         if not self.safe:
@@ -300,6 +322,8 @@ class Daemon:
     def _loop(self, duration_s):
         self.sink.open()
         self.observers.open()  # LSL / --also: a failing open is retried in the background
+        if self.collector is not None:
+            self.collector.start()  # its own threads: the loop only fills its rings
         self._t_start = t_start = time.monotonic()
         if not self._connect(first=True):
             return
@@ -347,6 +371,8 @@ class Daemon:
                 if self.sample_clock is not None:  # LSL: where this chunk's samples sit in time
                     self.sample_clock.chunk(self.pipeline.n_samples, chunk.shape[1], arrival,
                                             self.source.stamps)
+                if self.collector is not None:  # raw EMG and a clock anchor: two copies
+                    self.collector.on_chunk(self.pipeline.n_samples, chunk)
                 if self.pipeline.push(chunk, arrival):
                     self.safe = False
                 last_data = now
@@ -401,6 +427,7 @@ class Daemon:
                 f"{self.cfg.rate_hz:g} Hz; first prediction after "
                 f"{self.bundle.spec.context / self.bundle.spec.fs:.1f} s of new signal")
         log.info("%s", text)
+        self._learning_reloaded()
         self.reloads.append({"ok": True, "started": t0, "seconds": seconds, "sample": sample,
                              "bundle": ident, "message": text})
         self.notifier.ready(text)
@@ -487,9 +514,22 @@ class Daemon:
             finally:
                 if self.telemetry is not None:
                     self.telemetry.close()
+        if self.collector is not None:
+            self.collector.stop()  # the last segment, and the daemon file removed
         for service in self.services:  # the live view: last, so it shows "stopped" meanwhile
             service.close()
         log.info("stopped: %d predictions", self.monitor.predictions)
+
+
+class Both:
+    """Two ``on_prediction`` callbacks in order (the observers, then the label collector)."""
+
+    def __init__(self, first, second):
+        self.first, self.second = first, second
+
+    def __call__(self, t, raw, guarded):
+        self.first(t, raw, guarded)
+        self.second(t, raw, guarded)
 
 
 class RateLimitedLog:

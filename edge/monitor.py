@@ -215,6 +215,7 @@ class Monitor:
         self.stale_predictions = 0  # from signal older than the bound: not sent (pipeline)
         self.hand_state = None  # callable giving the hand's answers, when the hand has any
         self.adapt_status = None  # callable giving the adaptation's state (the pipeline's)
+        self.labels_status = None  # callable giving the labels' state (the label collector's)
         self.dropped_samples = 0
         self.stalls = 0
         self.reconnects = 0
@@ -300,6 +301,7 @@ class Monitor:
             f"{self.stalls} | artifact windows {self.artifact_windows}"
             + (f" | stale {self.stale_predictions}" if self.stale_predictions else "")
             + ("" if self.adapt_status is None else f" | adapt {self.adapt_status()}")
+            + ("" if self.labels_status is None else f" | {self.labels_status()}")
             + self._hand_text()
         )
 

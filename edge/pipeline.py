@@ -80,6 +80,12 @@ class Pipeline:
         Samples after a bad one during which windows are skipped.
     on_prediction : callable, optional
         ``on_prediction(t, raw, guarded)`` after each prediction (replay records here).
+    on_window : callable, optional
+        ``on_window(end, vector, valid, adapted)`` for every window, before its prediction:
+        ``end`` on the monotonic sample count (``base`` + the window's end), ``vector`` as
+        appended to the sequence buffer (after the adaptation's switch, in the session's
+        geometry; the features' own buffer: copy what is kept), ``adapted`` whether it was
+        computed in the session's geometry (the label collector keeps them here).
     clock : callable
         High-resolution clock in seconds.
     adapt_s : float
@@ -102,7 +108,7 @@ class Pipeline:
     def __init__(self, bundle, model, step=None, guard=None, sink=None, telemetry=None,
                  monitor=None, saturation=None, settle=100, on_prediction=None,
                  clock=time.perf_counter, adapt_s=0.0, adapt_rate=0.0, adapt_rotation=False,
-                 potato_sigma=0.0, guard_clock=None, stale_s=None):
+                 potato_sigma=0.0, guard_clock=None, stale_s=None, on_window=None):
         self.bundle, self.model = bundle, model
         self.spec = bundle.spec
         self.step = self.spec.check_step(step)
@@ -114,6 +120,7 @@ class Pipeline:
         self.sequences = SequenceBuffer(self.spec, step=self.step)
         self.guard, self.sink, self.telemetry, self.monitor = guard, sink, telemetry, monitor
         self.on_prediction = on_prediction
+        self.on_window = on_window
         self.clock = clock
         self.guard_clock = guard_clock
         self.stale_s = None if stale_s is None else float(stale_s)
@@ -182,6 +189,9 @@ class Pipeline:
                 self.sequences.replace(*self.adaptation.switch_vectors)
             valid = bool(self.features.valid[i])
             self.sequences.append(end, self.features.vectors[i], valid)
+            if self.on_window is not None:
+                self.on_window(self.base + end, self.features.vectors[i], valid,
+                               self.adaptation.adapted and (switch is None or i >= switch))
             if not valid:
                 if self.monitor is not None:
                     if self.features.artifact[i]:

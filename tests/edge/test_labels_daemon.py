@@ -1,0 +1,315 @@
+"""Labels on the device (docs/learning.md, "Labels on the device"): the daemon with a real LSL
+EMG stream and a real LSL angle stream on loopback, its kept segments, its live errors, the
+label stream going away and coming back, the free-space floor, the delay estimate on the
+running buffer, and the loop's prediction count with labels on and off."""
+
+import json
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from edge.bundle import load_bundle
+from edge.config import check_values, load_config
+from edge.daemon import Daemon
+from edge.errors import UserError
+from edge.learning import keep
+from edge.learning.labels import LabelRing, parse_labels
+from edge.learning.sync import estimate_offset
+from edge.model import Model
+from edge.synthetic import SyntheticSubject, synthetic_recording
+
+lsl = pytest.importorskip("mne_lsl.lsl")
+FS = 500.0
+DELAY_MS = 80.0
+NAN_SPAN = (2500, 3000)  # sender samples whose labels say "no hand in view"
+
+
+def unique(prefix):
+    return f"{prefix}-{uuid.uuid4().hex[:8]}"
+
+
+class Hand:
+    """A hand stand-in that counts the targets it gets (labels never reach it)."""
+
+    name = "counting-hand"
+
+    def __init__(self):
+        self.targets = 0
+        self.safe = 0
+
+    def open(self):
+        pass
+
+    def write(self, t, angles):
+        self.targets += 1
+
+    def safe_pose(self):
+        self.safe += 1
+
+    def close(self):
+        pass
+
+
+class Sender:
+    """An EMG outlet (8 channels) and, optionally, an angle outlet (15 channels) fed from one
+    synthetic person: sample k of the EMG is stamped ``t0 + k/FS``; its true angles go out as
+    a label stamped ``DELAY_MS`` later, one label per sample (a row of NaN over
+    :data:`NAN_SPAN`)."""
+
+    def __init__(self, labels=True):
+        self.emg_name, self.ang_name = unique("emg"), unique("angles")
+        self.gen = SyntheticSubject(4, 1, FS)
+        self.t0 = lsl.local_clock()
+        self.k = 0
+        self.angles = []  # true angles (15, n) per chunk
+        self.labels_on = labels
+        self.emg = lsl.StreamOutlet(lsl.StreamInfo(self.emg_name, "EMG", 8, FS, "float32",
+                                                   "test-emg"), chunk_size=20)
+        self.ang = self.open_angles() if labels else None
+        self.paused = False
+
+    def open_angles(self):
+        return lsl.StreamOutlet(lsl.StreamInfo(self.ang_name, "Angles", 15, 0.0, "float32",
+                                               "test-angles"), chunk_size=20)
+
+    def push(self, n, chunk=20, speed=2.0, until=None):
+        assert self.emg.wait_for_consumers(timeout=10.0), "the daemon never connected"
+        if self.ang is not None:
+            assert self.ang.wait_for_consumers(timeout=10.0), "no label inlet connected"
+        for _ in range(n // chunk):
+            if until is not None and until():
+                return
+            emg, _, ang = self.gen.generate(chunk)
+            ks = self.k + np.arange(chunk)
+            stamps = self.t0 + ks / FS
+            self.emg.push_chunk(np.ascontiguousarray(emg.T, dtype=np.float32), stamps)
+            self.angles.append(ang)
+            if self.ang is not None and not self.paused:
+                rows = np.ascontiguousarray(ang.T, dtype=np.float32)
+                rows[(ks >= NAN_SPAN[0]) & (ks < NAN_SPAN[1])] = np.nan
+                self.ang.push_chunk(rows, stamps + DELAY_MS / 1000.0)
+            self.k += chunk
+            time.sleep(chunk / FS / speed)
+
+    def true_angles(self):
+        return np.concatenate(self.angles, axis=1)
+
+
+@pytest.fixture(scope="module")
+def loaded(tiny_bundle):
+    bundle = load_bundle(tiny_bundle / "bundle")
+    return bundle, Model(bundle)
+
+
+def config(source, keep_dir, labels=None, **learn):
+    cfg = load_config(None, {"rate_hz": 10, "source": source})
+    cfg.lsl.resolve_s = 0.5
+    cfg.stream.reconnect_min_s = 0.05
+    cfg.stream.reconnect_max_s = 0.2
+    cfg.monitor.summary_every_s = 0
+    cfg.adapt.seconds = 0
+    cfg.labels.source = labels
+    cfg.learn.keep_dir = str(keep_dir)
+    cfg.learn.segment_s = 5.0
+    for k, v in learn.items():
+        setattr(cfg.learn, k, v)
+    return cfg
+
+
+def wait_until(predicate, timeout=60.0, what="the condition"):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.02)
+    assert predicate(), f"timed out after {timeout:.0f} s waiting for {what}"
+
+
+class Running:
+    def __init__(self, daemon):
+        self.daemon = daemon
+        self.thread = threading.Thread(target=daemon.run, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self.daemon
+
+    def __exit__(self, *exc):
+        self.daemon.request_stop()
+        self.thread.join(20)
+        assert not self.thread.is_alive(), "the daemon did not stop"
+
+
+# ------------------------------------------------------------------ the grammar
+@pytest.mark.parametrize("text, words", [
+    ("camera:-1", "index is 0 or more"), ("camera:", "camera index >= 0"),
+    ("camera:no-such-clip.mp4", "existing video file"), ("lsl:", "stream's name"),
+    ("lsl: x", "surrounding spaces"), ("usb:0", "not a label source")])
+def test_bad_label_sources_are_one_line(text, words):
+    cfg = load_config(None, {})
+    cfg.labels.source = text
+    with pytest.raises(UserError) as e:
+        check_values(cfg, "config x.yaml")
+    assert words in str(e.value) and "\n" not in str(e.value)
+    assert str(e.value).startswith("config x.yaml: labels")
+
+
+def test_good_label_sources(tmp_path):
+    clip = tmp_path / "clip.mp4"
+    clip.write_bytes(b"")
+    assert parse_labels("camera:0").arg == "0"
+    assert parse_labels(f"camera:{clip}").arg == str(clip)
+    assert parse_labels("lsl:hand").text == "lsl:hand"
+
+
+# ------------------------------------------------------------------ kept segments
+def test_kept_segments_hold_the_labels_at_the_right_samples(loaded, tmp_path):
+    bundle, model = loaded
+    s = Sender()
+    d = Daemon(config(f"lsl:{s.emg_name}", tmp_path, f"lsl:{s.ang_name}"), bundle, model,
+               sink=Hand())
+    with Running(d):
+        s.push(int(12 * FS))
+        wait_until(lambda: d.samples_received >= s.k - 200, what="the samples")
+        daemon_file = json.loads((tmp_path / keep.DAEMON_FILE).read_text())
+        time.sleep(0.5)
+        status = d.monitor.labels_status()
+    assert daemon_file["model_sha256"] == bundle.manifest["files"]["model.onnx"]["sha256"]
+    assert not (tmp_path / keep.DAEMON_FILE).exists()  # removed at stop
+    segs = keep.read_segments(tmp_path, skip_bad=False)
+    assert len(segs) >= 2, [x.n_windows for x in segs]
+    k_first = int(round((d.source.first_stamp - s.t0) * FS))  # daemon sample 0 = sender's
+    true = s.true_angles()
+    ends = np.concatenate([x.end for x in segs])
+    assert (np.diff(ends) == d.step).all()  # no window twice, none lost between segments
+    labelled = in_nan = compared = 0
+    for seg in segs:
+        assert seg.meta["model_sha256"] == daemon_file["model_sha256"]
+        assert seg.meta["features_sha256"] == keep.features_identity(bundle)
+        y = keep.labels_at(seg, FS, delay_ms=DELAY_MS)
+        k = seg.end + k_first
+        nan = (k >= NAN_SPAN[0] - 80) & (k < NAN_SPAN[1] + 80)
+        have = np.isfinite(y).all(axis=1)
+        assert not have[(k >= NAN_SPAN[0]) & (k < NAN_SPAN[1])].any()  # no hand, no label
+        ok = have & ~nan & (k < true.shape[1])
+        assert np.abs(y[ok] - true[:, k[ok]].T).max() < 0.05  # the angle of that very sample
+        compared += int(ok.sum())
+        labelled += int(have.sum())
+        in_nan += int(nan.sum())
+        # the model's raw angles are kept for every window that made a prediction
+        assert np.isfinite(seg.pred[seg.valid & (seg.end >= seg.end[0] + 1000)]).all()
+    assert compared > 0.6 * len(ends)
+    assert in_nan > 0
+    # one live error per segment with labels, in degrees per labelled angle
+    assert len(d.live_errors) == sum(
+        bool(np.isfinite(keep.labels_at(x, FS)).all(axis=1).any()) for x in segs)
+    for end, err, n, sha in d.live_errors:
+        assert n > 0 and 0 < err / n < 90 and sha == daemon_file["model_sha256"]
+    assert status.startswith(f"labels lsl:{s.ang_name} ") and "% of windows" in status
+    assert "delay not estimated yet" in status and "kept " in status
+
+
+def test_label_stream_that_stops_and_comes_back(loaded, tmp_path):
+    bundle, model = loaded
+    s = Sender()
+    hand = Hand()
+    d = Daemon(config(f"lsl:{s.emg_name}", tmp_path, f"lsl:{s.ang_name}"), bundle, model,
+               sink=hand)
+    with Running(d):
+        s.push(int(3 * FS))
+        wait_until(lambda: d.collector.reader.state == "streaming", what="the labels")
+        s.ang = None  # the label stream goes away; the EMG goes on
+        before = hand.targets
+        s.push(int(6 * FS), until=lambda: d.collector.reader.state == "stopped")
+        assert d.collector.reader.state == "stopped"
+        assert "stopped" in d.monitor.labels_status()
+        s.push(int(1 * FS))
+        assert hand.targets > before  # the hand kept getting targets meanwhile
+        s.ang = s.open_angles()  # back, under the same name
+        s.push(int(8 * FS), until=lambda: d.collector.reader.state == "streaming")
+        assert d.collector.reader.state == "streaming"
+        assert d.collector.reader.appeared == 2
+        assert d.state == "running"
+    assert "stopped" not in d.monitor.labels_status()
+
+
+def test_free_space_floor_keeps_nothing_and_the_daemon_runs_on(loaded, tmp_path):
+    bundle, model = loaded
+    s = Sender()
+    d = Daemon(config(f"lsl:{s.emg_name}", tmp_path, f"lsl:{s.ang_name}",
+                      min_free_mb=1e6), bundle, model, sink=Hand())
+    with Running(d):
+        s.push(int(9 * FS))
+        wait_until(lambda: d.collector.keep.refused > 0, what="a refused segment")
+        status = d.monitor.labels_status()
+        assert d.monitor.predictions > 0 and d.state == "running"
+    assert "keeping stopped" in status and "learn.min_free_mb" in status
+    assert keep.list_segments(tmp_path) == []
+
+
+def test_predictions_with_labels_on_equal_those_without(loaded, tmp_path):
+    """The loop never waits for labels: the same samples make the same predictions."""
+    bundle, model = loaded
+    counts = []
+    for labels in (False, True):
+        s = Sender(labels=labels)
+        d = Daemon(config(f"lsl:{s.emg_name}", tmp_path / str(labels),
+                          f"lsl:{s.ang_name}" if labels else None), bundle, model,
+                   sink=Hand())
+        with Running(d):
+            s.push(int(6 * FS))
+            wait_until(lambda d=d, s=s: d.samples_received >= s.k - 1, timeout=20,
+                       what="every sample")
+            time.sleep(0.3)
+        counts.append((d.samples_received, d.monitor.predictions))
+    assert counts[0][0] == counts[1][0]
+    assert counts[0][1] == counts[1][1] > 0, counts
+
+
+# ------------------------------------------------------------------ the delay
+def test_delay_is_estimated_on_the_running_buffer(loaded, tmp_path):
+    """The collector's own buffers (raw EMG and clock anchors as the loop fills them, labels
+    as the reader does), 2 minutes of a synthetic person whose labels lag by 80 ms, a span
+    without a hand. The method measures the whole lag of the joints' speed behind the EMG's
+    move activity, so the same person's labels without a delay give its baseline (what
+    ``trr-export sync`` removes from the training recordings too): the estimate is 80 ms
+    above that, as the export side's tests check for whole recordings."""
+    bundle, model = loaded
+    cfg = config("synthetic", tmp_path, "lsl:never-opened")
+    d = Daemon(cfg, bundle, model, sink=Hand())
+    c = d.collector
+    assert c.delay_ms is None
+    emg, _, angles = synthetic_recording(seed=5, minutes=2.0, offset_ms=DELAY_MS)
+    n = emg.shape[1]
+    stamps = 500.0 + np.arange(n) / FS
+    for start in range(0, n, 50):
+        stop = min(start + 50, n)
+        d.sample_clock.chunk(start, stop - start, time.perf_counter(), stamps[start:stop])
+        c.on_chunk(start, emg[:, start:stop])
+    rows = angles.T.astype(np.float32).copy()
+    rows[int(40 * FS):int(45 * FS)] = np.nan
+    every = 16  # labels at ~31 Hz
+    c.labels.append(stamps[::every], rows[::every])
+    c._read_labels()
+    assert abs(c.label_t[0]) < 1e-6  # stamps on the sample count, through the anchors
+    assert abs(c.label_t[-1] - (n - 1) // every * every) < 1e-6
+    report = c.estimate_delay()
+    assert report is not None and report.applied, report
+    e0, _, a0 = synthetic_recording(seed=5, minutes=2.0)
+    base = estimate_offset(e0, a0, FS, n_segments=4, min_segment_s=30.0, warn=False)
+    assert base.applied
+    assert abs(c.delay_ms - base.offset_ms - DELAY_MS) <= 20.0, (c.delay_ms, base.offset_ms)
+    assert f"delay {c.delay_ms:.0f} ms" in c.status()
+
+
+def test_label_ring_wraps():
+    r = LabelRing(capacity=128, n=2)
+    for i in range(10):
+        t = np.arange(i * 50, (i + 1) * 50, dtype=float)
+        r.append(t, np.stack([t, -t], axis=1).astype(np.float32))
+    t, y, count = r.since(0)
+    assert count == 500 and t[-1] == 499 and (np.diff(t) == 1).all()
+    assert (y[:, 0] == t).all()
