@@ -71,3 +71,17 @@ synthetic:
 replay:
   realtime: true
   chunk: 25
+
+# labels while in use, kept for the learner (docs/learning.md); null: none
+labels:
+  source: null            # camera:0 (trr-export label-video) or lsl:NAME (15 angles)
+  mirror: false           # the camera sees the other hand
+  arm: right              # the armband's side: right or left
+  delay_ms: null          # null: estimated on the running buffer
+  max_gap_ms: 150
+
+learn:
+  keep_dir: /var/lib/trr-edge/keep
+  keep_minutes: 30        # the ring keeps the newest 30 minutes of windows
+  min_free_mb: 200        # below this much free space nothing more is kept
+  segment_s: 30

@@ -181,7 +181,7 @@ class LslLabels:
             if inlet is None:
                 if self._stop.wait(delay):
                     return
-                delay = min(delay * 2, 5.0)
+                delay = min(delay * 2, 2.0)
                 continue
             delay = 0.5
             try:

@@ -18,6 +18,9 @@ Snapshot fields (the page and ``/state.json`` read them; ``docs/view.md`` lists 
 ``stream`` (``streaming``, ``warming up``, ``stalled``, ``reconnecting``, ``no data``,
 ``stopped``), ``safe_pose``, ``stale``, ``adapt``, ``population`` (how many people a
 population bundle was trained on, null for a personal one), ``rate_hz``, ``uptime_s``,
+``labels`` (null without ``labels.source``; else the label collector's ``source``, ``stream``
+``waiting``/``streaming``/``stopped``/``refused``, ``message``, ``labelled_share`` of the kept
+windows, ``delay_ms``, ``delay``, ``kept_min``, ``keeping``, ``status``: the summary's words),
 ``hand`` (what the hand says about itself, :func:`hand_fields`: ``protocol``, ``answering``,
 ``state``, ``present_deg``, ``unanswered``, ``answer_timeouts``, ``last_answer_age_s``,
 ``connected``; null for a hand that tells nothing) and, when the hand reports its present
@@ -110,6 +113,18 @@ def hand_fields(sink, n_joints=None):
     return out
 
 
+def labels_fields(collector):
+    """The label collector's state for the snapshot (its counters, read without a lock), or
+    None without labels."""
+    if collector is None:
+        return None
+    try:
+        return collector.state()
+    except Exception as exc:  # noqa: BLE001 - the labels' report never breaks the view
+        log.debug("view: labels state failed: %s", exc)
+        return None
+
+
 class RateMeter:
     """Events per second over the last ``window_s``, from (time, count) readings."""
 
@@ -195,5 +210,6 @@ class DaemonState:
             "population": len(d.bundle.population) if d.bundle.population else None,
             "rate_hz": float(d.cfg.rate_hz),
             "source": d.source.name,
+            "labels": labels_fields(getattr(d, "collector", None)),
             "uptime_s": time.monotonic() - self._t0,
         }

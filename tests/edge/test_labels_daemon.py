@@ -204,9 +204,10 @@ def test_kept_segments_hold_the_labels_at_the_right_samples(loaded, tmp_path):
     assert compared > 0.6 * len(ends)
     assert in_nan > 0
     # one live error per segment with labels, in degrees per labelled angle
-    assert len(d.live_errors) == sum(
-        bool(np.isfinite(keep.labels_at(x, FS)).all(axis=1).any()) for x in segs)
-    for end, err, n, sha in d.live_errors:
+    with_labels = [int(x.end[-1]) for x in segs
+                   if np.isfinite(keep.labels_at(x, FS)).all(axis=1).any()]
+    assert [e[0] for e in d.live_errors] == with_labels
+    for _, err, n, sha in d.live_errors:
         assert n > 0 and 0 < err / n < 90 and sha == daemon_file["model_sha256"]
     assert status.startswith(f"labels lsl:{s.ang_name} ") and "% of windows" in status
     assert "delay not estimated yet" in status and "kept " in status
@@ -313,3 +314,66 @@ def test_label_ring_wraps():
     t, y, count = r.since(0)
     assert count == 500 and t[-1] == 499 and (np.diff(t) == 1).all()
     assert (y[:, 0] == t).all()
+
+
+# ------------------------------------------------------------------ camera:N
+STAND_IN = '''#!{python}
+"""A stand-in for trr-export label-video --lsl: 15 angles on the named stream for 1.5 s."""
+import sys, time
+import numpy as np
+import mne_lsl.lsl as lsl
+args = sys.argv[1:]
+assert args[0] == "label-video", args
+name = args[args.index("--lsl") + 1]
+print("stand-in camera", args[args.index("--camera") + 1], "arm", args[args.index("--arm") + 1],
+      "mirror" if "--mirror" in args else "no-mirror", file=sys.stderr, flush=True)
+out = lsl.StreamOutlet(lsl.StreamInfo(name, "Angles", 15, 0.0, "float32", "stand-in"))
+out.wait_for_consumers(timeout=10.0)
+t_end = time.monotonic() + 1.5
+while time.monotonic() < t_end:
+    out.push_sample(np.full(15, 120.0, np.float32))
+    time.sleep(0.02)
+sys.exit(3)
+'''
+
+
+def test_camera_child_is_supervised_and_ends_with_the_daemon(loaded, tmp_path, caplog):
+    import logging
+    import sys
+
+    from edge.learning.labels import CameraLabels
+
+    bundle, model = loaded
+    script = tmp_path / "label-video-stand-in"
+    script.write_text(STAND_IN.format(python=sys.executable))
+    script.chmod(0o755)
+    s = Sender(labels=False)
+    d = Daemon(config(f"lsl:{s.emg_name}", tmp_path / "keep", "camera:0"), bundle, model,
+               sink=Hand())
+    c = d.collector
+    c.reader = CameraLabels(parse_labels("camera:0"), mirror=True, arm="left", ring=c.labels,
+                            command=str(script))
+    with caplog.at_level(logging.INFO, logger="edge.learning.labels"), Running(d):
+        s.push(int(60 * FS), until=lambda: c.reader.restarts >= 1 and c.reader.appeared >= 2)
+        assert c.reader.restarts >= 1 and c.reader.appeared >= 2  # it exited, came back
+        assert len(c.label_t) > 0 and np.allclose(c.label_y, 120.0)
+        child = c.reader.child
+    assert child.poll() is not None  # ended with the daemon
+    assert "stand-in camera 0 arm left mirror" in caplog.text  # its stderr, logged
+    assert "label-video exited with 3; restarting" in caplog.text
+
+
+def test_camera_without_the_export_command_says_what_to_install(loaded, tmp_path):
+    from edge.learning.labels import CameraLabels
+
+    bundle, model = loaded
+    s = Sender(labels=False)
+    d = Daemon(config(f"lsl:{s.emg_name}", tmp_path, "camera:0"), bundle, model, sink=Hand())
+    c = d.collector
+    c.reader = CameraLabels(parse_labels("camera:0"), ring=c.labels, command=None)
+    c.reader.command = None
+    with Running(d):
+        s.push(int(3 * FS))
+        status = d.monitor.labels_status()
+        assert d.monitor.predictions > 0
+    assert "refused" in status and "record and lsl extras" in status

@@ -248,6 +248,8 @@ function updateRun(s) {
   el("model-kind").textContent = s.population ? `population (${s.population} people): ` +
     (toWearer[s.adapt] ?? "adapting to the wearer") : (s.mode === "run" ? "personal" : "-");
   el("source").textContent = s.source ?? "-";
+  el("labels").textContent = s.labels ? s.labels.status.replace(/^labels /, "") :
+    (s.mode === "run" ? "off (labels.source)" : "-");
   el("cpu").textContent = s.cpu_percent === undefined ? "-" : `${fmt(s.cpu_percent, 0)} %`;
   for (const stage of ["features", "inference", "total"]) {
     const l = (s.latency || {})[stage] || {};
