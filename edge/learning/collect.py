@@ -107,8 +107,13 @@ class Collector:
         self.reader = reader if reader is not None else open_labels(spec, cfg.labels,
                                                                     self.labels)
         learn = cfg.learn
-        self.keep = keep.KeepRing(learn.keep_dir, learn.keep_minutes, learn.min_free_mb,
-                                  self.fs)
+        try:
+            self.keep = keep.KeepRing(learn.keep_dir, learn.keep_minutes, learn.min_free_mb,
+                                      self.fs)
+        except OSError as exc:
+            raise UserError(f"learn.keep_dir {learn.keep_dir}: cannot be used for the kept "
+                            f"data ({exc.strerror or exc}); create it writable for the "
+                            "daemon's user or point learn.keep_dir elsewhere") from exc
         self.segment_samples = learn.segment_s * self.fs
         self.delay_fixed = cfg.labels.delay_ms is not None
         self.delay_ms = cfg.labels.delay_ms

@@ -377,3 +377,33 @@ def test_camera_without_the_export_command_says_what_to_install(loaded, tmp_path
         status = d.monitor.labels_status()
         assert d.monitor.predictions > 0
     assert "refused" in status and "record and lsl extras" in status
+
+
+def test_a_keep_dir_that_cannot_be_made_is_one_line(loaded, tmp_path):
+    bundle, model = loaded
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(UserError) as e:
+        Daemon(config("synthetic", blocker / "keep", "lsl:x"), bundle, model, sink=Hand())
+    assert "learn.keep_dir" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_reload_keeps_the_new_models_windows_apart(loaded, tmp_path):
+    bundle, model = loaded
+    s = Sender()
+    cfg = config(f"lsl:{s.emg_name}", tmp_path, f"lsl:{s.ang_name}")
+    cfg.bundle = str(bundle.model_path.parent)  # a reload re-reads it
+    d = Daemon(cfg, bundle, model, sink=Hand())
+    with Running(d):
+        s.push(int(4 * FS))
+        first_file = (tmp_path / keep.DAEMON_FILE).stat().st_mtime_ns
+        d.request_reload()
+        s.push(int(4 * FS), until=lambda: bool(d.reloads))
+        s.push(int(4 * FS))
+        assert d.reloads and d.reloads[-1]["ok"]
+        assert (tmp_path / keep.DAEMON_FILE).stat().st_mtime_ns > first_file  # rewritten
+    swap = d.reloads[-1]["sample"]
+    segs = keep.read_segments(tmp_path, skip_bad=False)
+    # no segment holds windows of both sides of the swap
+    assert all((x.end < swap).all() or (x.end >= swap).all() for x in segs)
+    assert any((x.end < swap).all() for x in segs) and any((x.end >= swap).all() for x in segs)
