@@ -81,9 +81,12 @@ LOG_REPEAT_S = 10.0
 #: Config keys a reload does not apply: the source, the hand and the observers (and every
 #: endpoint kind's section and key: the view binds its port once) are opened once, the hand's
 #: writer thread has its own copy of ``guard.safe_after_ms``, the monitor and the log level are
-#: set at start. They keep their running values until a restart.
+#: set at start, and so are the label collector's source and ring (``labels``, the ``learn``
+#: keys of the kept data). They keep their running values until a restart.
 RESTART_ONLY = ("source", "hand", "also", "guard.safe_after_ms", "monitor", "log_level",
-                "duration_s", *registry.restart_only_keys())
+                "duration_s", "labels", "learn.keep_dir", "learn.keep_minutes",
+                "learn.min_free_mb", "learn.segment_s",  # the label collector's, set at start
+                *registry.restart_only_keys())
 
 
 def _get(cfg, key):
