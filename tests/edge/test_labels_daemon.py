@@ -20,6 +20,7 @@ from edge.learning.labels import LabelRing, parse_labels
 from edge.learning.sync import estimate_offset
 from edge.model import Model
 from edge.synthetic import SyntheticSubject, synthetic_recording
+from edge.view.state import DaemonState
 
 lsl = pytest.importorskip("mne_lsl.lsl")
 FS = 500.0
@@ -247,6 +248,9 @@ def test_free_space_floor_keeps_nothing_and_the_daemon_runs_on(loaded, tmp_path)
         wait_until(lambda: d.collector.keep.refused > 0, what="a refused segment")
         status = d.monitor.labels_status()
         assert d.monitor.predictions > 0 and d.state == "running"
+        view = DaemonState(d)()["labels"]  # the live view's row says so too
+        assert view["keeping"] is False and view["status"] == d.monitor.labels_status()
+        assert view["source"] == f"lsl:{s.ang_name}" and view["stream"] == "streaming"
     assert "keeping stopped" in status and "learn.min_free_mb" in status
     assert keep.list_segments(tmp_path) == []
 
@@ -407,3 +411,24 @@ def test_a_reload_keeps_the_new_models_windows_apart(loaded, tmp_path):
     # no segment holds windows of both sides of the swap
     assert all((x.end < swap).all() or (x.end >= swap).all() for x in segs)
     assert any((x.end < swap).all() for x in segs) and any((x.end >= swap).all() for x in segs)
+
+
+def test_arrival_times_map_labels_within_a_millisecond(loaded, tmp_path):
+    """A source without stamps of its own (the armband, synthetic): each chunk's arrival on
+    LSL's clock is late by 0-8 ms; the smallest offset among neighbouring chunks places a
+    label within a millisecond of its sample."""
+    bundle, model = loaded
+    d = Daemon(config("synthetic", tmp_path, "lsl:never-opened"), bundle, model, sink=Hand())
+    c = d.collector
+    clock = d.sample_clock
+    rng = np.random.default_rng(1)
+    chunk = np.zeros((8, 20))
+    for start in range(0, 20 * 500, 20):
+        late = rng.uniform(0.0, 0.008)
+        # arrival on the perf_counter clock: the newest sample's time plus the lateness
+        clock.offset = 100.0
+        clock.chunk(start, 20, (start + 19) / FS + late, None)
+        c.on_chunk(start, chunk)
+    true = np.array([1000.5, 4321.0, 9000.25])
+    got = c.to_samples(100.0 + true / FS)
+    assert np.abs(got - true).max() < 0.5, got - true  # half a sample: 1 ms at 500 Hz
