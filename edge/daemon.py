@@ -73,7 +73,9 @@ from edge.endpoints.contract import SourceError
 from edge.errors import UserError
 from edge.guard import Guard, OneEuro
 from edge.learning import decisions
+from edge.learning.collect import Collector
 from edge.learning.keep import features_identity
+from edge.learning.labels import parse_labels
 from edge.learning.rollback import RollbackWatch
 from edge.model import Model
 from edge.monitor import Monitor, SystemProbe
@@ -92,9 +94,12 @@ LOG_REPEAT_S = 10.0
 #: Config keys a reload does not apply: the source, the hand and the observers (and every
 #: endpoint kind's section and key: the view binds its port once) are opened once, the hand's
 #: writer thread has its own copy of ``guard.safe_after_ms``, the monitor and the log level are
-#: set at start. They keep their running values until a restart.
+#: set at start, and so are the label collector's source and ring (``labels``, the ``learn``
+#: keys of the kept data). They keep their running values until a restart.
 RESTART_ONLY = ("source", "hand", "also", "guard.safe_after_ms", "monitor", "log_level",
-                "duration_s", *registry.restart_only_keys())
+                "duration_s", "labels", "learn.keep_dir", "learn.keep_minutes",
+                "learn.min_free_mb", "learn.segment_s",  # the label collector's, set at start
+                *registry.restart_only_keys())
 
 
 def _get(cfg, key):
@@ -216,6 +221,13 @@ class Daemon:
                 self.sample_clock = self.sample_clock or SampleClock(bundle.spec.fs)
                 s.use_clock(self.sample_clock)
         self._observe = self.observers if self.observers else None
+        # labels while in use (labels.source; docs/learning.md): the collector maps their LSL
+        # stamps to the sample count through the same clock, and keeps windows and labels
+        self.collector = None
+        labels = parse_labels(cfg.labels.source, getattr(cfg, "where", ""))
+        if labels is not None:
+            self.sample_clock = self.sample_clock or SampleClock(bundle.spec.fs)
+            self.collector = Collector(self, labels)
         self.guard = make_guard(bundle, cfg)
         self.notifier = notifier if notifier is not None else Notifier()
         self.monitor = Monitor(SystemProbe(cfg.monitor.sysfs_root),
@@ -224,6 +236,8 @@ class Daemon:
         self.pipeline = self._make_pipeline(cfg, bundle, model, self.step, self.guard,
                                             self.telemetry)
         self.monitor.hand_state = self.sink.hand_state  # ResilientSink: {} for a v1 hand
+        if self.collector is not None:
+            self.monitor.labels_status = self.collector.status
         # a source that takes the ``wanted`` hint (the armband's) is told the samples the next
         # window needs before each read, and polls accordingly
         self._wants = self.source.takes_wanted
@@ -296,6 +310,12 @@ class Daemon:
         return (f"{counts['deployed']} deployed, {counts['rejected']} rejected, "
                 f"{counts['rolled_back']} rolled back")
 
+    def _learning_reloaded(self):
+        """After a successful reload: the collector keeps the new bundle's windows apart and
+        rewrites the daemon file."""
+        if self.collector is not None:
+            self.collector.reloaded()
+
     # ------------------------------------------------------------------ control
     def request_stop(self, *_):
         self.stop_event.set()
@@ -323,11 +343,17 @@ class Daemon:
         sent; a fast replay keeps the sample clock (its time runs faster than the wall's).
         ``adaptation``: a session's, carried over (:meth:`_carry`)."""
         live = bool(self.source.paced)
+        on_prediction, on_window = self._observe, None  # LSL / --also
+        if self.collector is not None:  # the label collector keeps windows and predictions
+            on_window = self.collector.on_window
+            on_prediction = self.collector.on_prediction if on_prediction is None else \
+                Both(on_prediction, self.collector.on_prediction)
         return Pipeline(bundle, model, step, guard, self.sink, telemetry, self.monitor,
                         cfg.stream.saturation_uv, cfg.stream.settle_samples,
-                        **adapt_options(cfg), on_prediction=self._observe,  # LSL / --also
+                        **adapt_options(cfg), on_prediction=on_prediction,
                         guard_clock=time.monotonic if live else None,
-                        stale_s=guard.safe_after_s if live else None, adaptation=adaptation)
+                        stale_s=guard.safe_after_s if live else None, adaptation=adaptation,
+                        on_window=on_window)
 
     def _go_safe(self, why):
         if not self.safe:
@@ -390,6 +416,8 @@ class Daemon:
     def _loop(self, duration_s):
         self.sink.open()
         self.observers.open()  # LSL / --also: a failing open is retried in the background
+        if self.collector is not None:
+            self.collector.start()  # its own threads: the loop only fills its rings
         self._t_start = t_start = time.monotonic()
         if not self._connect(first=True):
             return
@@ -438,6 +466,8 @@ class Daemon:
                 if self.sample_clock is not None:  # LSL: where this chunk's samples sit in time
                     self.sample_clock.chunk(self.pipeline.n_samples, chunk.shape[1], arrival,
                                             self.source.stamps)
+                if self.collector is not None:  # raw EMG and a clock anchor: two copies
+                    self.collector.on_chunk(self.pipeline.n_samples, chunk)
                 if self.pipeline.push(chunk, arrival):
                     self.safe = False
                 last_data = now
@@ -496,6 +526,7 @@ class Daemon:
                    "the adaptation starts over" if self.pipeline.adaptation.enabled else
                    "no adaptation"))
         log.info("%s", text)
+        self._learning_reloaded()
         self.reloads.append({"ok": True, "started": t0, "seconds": seconds, "sample": sample,
                              "bundle": ident, "carried": carried, "message": text})
         self.notifier.ready(text)
@@ -635,6 +666,7 @@ class Daemon:
         step = step_for_rate(bundle.spec, cfg.rate_hz)
         sample, carried = self._commit_reload((cfg, bundle, model, step,
                                                make_guard(bundle, cfg), self.telemetry))
+        self._learning_reloaded()  # the collector keeps the two bundles' windows apart
         seconds = time.monotonic() - t0
         text = (f"rolled back in {seconds * 1000:.0f} ms from sample {sample}: now running "
                 f"{bundle_identity(self.bundle)} again ({verdict.why}; "
@@ -701,9 +733,22 @@ class Daemon:
             finally:
                 if self.telemetry is not None:
                     self.telemetry.close()
+        if self.collector is not None:
+            self.collector.stop()  # the last segment, and the daemon file removed
         for service in self.services:  # the live view: last, so it shows "stopped" meanwhile
             service.close()
         log.info("stopped: %d predictions", self.monitor.predictions)
+
+
+class Both:
+    """Two ``on_prediction`` callbacks in order (the observers, then the label collector)."""
+
+    def __init__(self, first, second):
+        self.first, self.second = first, second
+
+    def __call__(self, t, raw, guarded):
+        self.first(t, raw, guarded)
+        self.second(t, raw, guarded)
 
 
 class RateLimitedLog:

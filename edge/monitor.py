@@ -217,6 +217,7 @@ class Monitor:
         self.adapt_status = None  # callable giving the adaptation's state (the pipeline's)
         # callable giving the learning's counts as text, or None when there is nothing to say
         self.learn_status = None
+        self.labels_status = None  # callable giving the labels' state (the label collector's)
         self.dropped_samples = 0
         self.stalls = 0
         self.reconnects = 0
@@ -303,6 +304,7 @@ class Monitor:
             + (f" | stale {self.stale_predictions}" if self.stale_predictions else "")
             + ("" if self.adapt_status is None else f" | adapt {self.adapt_status()}")
             + self._learn_text()
+            + ("" if self.labels_status is None else f" | {self.labels_status()}")
             + self._hand_text()
         )
 
