@@ -74,6 +74,20 @@ def _add_recentre(p):
                    "behaviour before re-centring)")
 
 
+def _add_side_args(p):
+    """--arm, --mirror, --camera-mirrored: which hand the camera must see (docs/labels.md)."""
+    p.add_argument("--arm", choices=["right", "left"], default="right",
+                   help="the arm the armband is on; the camera must see that hand (or, with "
+                   "--mirror, the other one); a hand of the wrong side counts as no hand")
+    p.add_argument("--mirror", action="store_true",
+                   help="the camera watches the OTHER hand doing the same movement (no hand "
+                   "on the armband's side, e.g. a prosthesis): its angles are taken as the "
+                   "armband side's")
+    p.add_argument("--camera-mirrored", action="store_true",
+                   help="the frames are mirror images (a selfie view saved mirrored); "
+                   "default: an ordinary camera or video, not mirrored")
+
+
 def _add_record_args(p, record_only=False, minutes_help=None):
     """The options of record and session; ``record_only``: those only record has (none now);
     ``minutes_help``: --minutes has no fixed default and this help (session's)."""
@@ -97,6 +111,7 @@ def _add_record_args(p, record_only=False, minutes_help=None):
                    help="serve a read-only live view of the recording on this port (host "
                    "127.0.0.1 unless given): the camera's image with the hand's landmarks, "
                    "the counters and how much of each joint's range was seen")
+    _add_side_args(p)
 
 
 def build_parser():
@@ -275,14 +290,31 @@ def build_parser():
               "--dir/bundle is always re-used)")
     d.set_defaults(func=cmd_demo)
 
-    lv = add_command(sub, "label-video", help="joint angles of the hand in a video",
+    lv = add_command(sub, "label-video", help="joint angles of the hand in a video, or live "
+                     "from a camera over LSL",
                      description="Run the MediaPipe Hands model (world landmarks) on every "
                      "frame of a video and write an npz with 't' (n, seconds, the file's "
                      "frame times), 'angles' (n x 15 interior angles in degrees, bundle "
-                     "joint order, NaN where no hand) and 'detected' (n, bool). Needs the "
-                     "record extra: pip install 'trr-edge[record]'.")
-    add_operand(lv, "--input", "VIDEO", "video file (e.g. .mp4, .avi, .gif)")
-    lv.add_argument("--out", required=True, help="output file, must end in .npz")
+                     "joint order, NaN where no hand), 'detected' and 'refused' (n, bool: a "
+                     "hand of the wrong side) and 'side' (JSON). Or live: --camera N|FILE "
+                     "--lsl [NAME] streams each frame's angles (NaN: no hand) to an LSL outlet "
+                     "stamped with the frame's capture time, until Ctrl-C/SIGTERM. Needs the "
+                     "record extra (and lsl for --lsl): pip install 'trr-edge[record,lsl]'. "
+                     "See docs/labels.md.")
+    add_operand(lv, "--input", "VIDEO", "video file (e.g. .mp4, .avi, .gif) to label into "
+                "--out", required=False)
+    lv.add_argument("--out", help="output file, must end in .npz (with --input)")
+    lv.add_argument("--camera", metavar="N|FILE",
+                    help="live: a camera device index or node, or a video file played in real "
+                    "time; needs --lsl")
+    lv.add_argument("--lsl", nargs="?", const="trr-labels", metavar="NAME",
+                    help="live: stream the angles as the LSL stream NAME (default trr-labels)")
+    lv.add_argument("--loop", action="store_true",
+                    help="live: play a video file given as --camera again when it ends")
+    lv.add_argument("--duration", type=positive_float, metavar="S",
+                    help="live: stop after S seconds (default: until Ctrl-C/SIGTERM or the "
+                    "end of a file)")
+    _add_side_args(lv)
     add_force(lv, "an existing --out")
     lv.set_defaults(func=cmd_label_video)
 

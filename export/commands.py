@@ -6,6 +6,7 @@ modules when it runs, so ``--help`` and the light commands never import torch, m
 mediapipe.
 """
 
+import signal
 import sys
 
 from edge.cliutil import input_file, output_dir, output_file, save_npz
@@ -410,16 +411,50 @@ def cmd_demo(args):
     return run_demo(args.dir, args.seconds, args.minutes, args.epochs)
 
 
+def _side(args):
+    from export.labels.hands import HandSide  # numpy only; with the command that uses it
+
+    return HandSide(args.arm, args.mirror, args.camera_mirrored)
+
+
 def cmd_label_video(args):
     # each command loads its own modules (torch, mne, mediapipe behind them): the
     # others and --help stay fast
+    if args.camera is not None or args.lsl is not None:
+        return _label_live(args)
+    if args.input is None:
+        raise UserError("label-video needs --input VIDEO --out FILE.npz, or live --camera "
+                        "N|FILE --lsl [NAME]")
+    if args.out is None:
+        raise UserError("label-video --input needs --out FILE.npz (the angles' file)")
+    if args.loop or args.duration is not None:
+        raise UserError("--loop and --duration are for the live mode (--camera --lsl); "
+                        "leave them out with --input")
     from export.labels.video import label_video, save_labels
 
     out = output_file(args.out, args.force, suffix=".npz")
-    labels = label_video(input_file(args.input), progress=print)
+    labels = label_video(input_file(args.input), progress=print, side=_side(args))
     save_labels(out, labels)
+    wrong = (f", {int(labels.refused.sum())} refused (a hand of the wrong side)"
+             if labels.refused.any() else "")
     print(f"{len(labels.t)} frames ({labels.t[-1]:.1f} s): hand in "
-          f"{int(labels.detected.sum())} ({labels.share_detected:.0%}); angles written to {out}")
+          f"{int(labels.detected.sum())} ({labels.share_detected:.0%}){wrong}; angles written "
+          f"to {out}")
+
+
+def _label_live(args):
+    # the light path (the record and lsl extras only): no torch, mne's training code, pyriemann
+    from export.labels.live import stream_labels
+
+    if args.camera is None or args.lsl is None:
+        raise UserError("the live mode needs both --camera N|FILE and --lsl [NAME], e.g. "
+                        "trr-export label-video --camera 0 --lsl trr-labels")
+    if args.input is not None or args.out is not None:
+        raise UserError("--input/--out label a file into an npz; --camera --lsl streams "
+                        "live: give one or the other")
+    _, stopped_by = stream_labels(args.camera, args.lsl, side=_side(args), loop=args.loop,
+                                  duration=args.duration, progress=print)
+    return 130 if stopped_by == signal.SIGINT else 0
 
 
 def cmd_sync(args):
@@ -476,7 +511,7 @@ def cmd_record(args):
     check_session_dir(args.out, args.force)
     result = record(args.out, args.minutes, source=args.source, camera=args.camera,
                     hand=args.hand, preview=args.preview, force=args.force, progress=print,
-                    view=args.view, loop=args.loop)
+                    view=args.view, loop=args.loop, side=_side(args))
     if result.status == "interrupted":
         raise KeyboardInterrupt(f"{result.message}; the session so far is in {result.out}")
     if result.status == "fault":
@@ -510,7 +545,7 @@ def cmd_session(args):
                           min_labelled_minutes=args.min_labelled_minutes,
                           source=args.source, camera=args.camera, hand=args.hand,
                           preview=args.preview, view=args.view, loop=args.loop,
-                          init=args.init)
+                          init=args.init, side=_side(args))
     if outcome.exit_code == 130:
         raise KeyboardInterrupt(f"the session so far is in {outcome.out}")
     return outcome.exit_code

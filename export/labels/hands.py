@@ -27,9 +27,23 @@ lens; :meth:`HandTracker.landmarks` gives the image landmarks of the same hand b
 That release bundles the palm and hand models in its wheel; nothing here downloads.
 mediapipe is imported only when a tracker is made; without it the tracker raises a
 :class:`~edge.errors.UserError` naming the extra to install.
+
+The armband's side (:class:`HandSide`, docs/labels.md "Which hand"): a tracker given a
+``side`` looks for up to two hands and keeps the one of the wanted side; a hand of the other
+side is *refused* (the frame counts as one without a hand, and :attr:`HandTracker.counts`
+says how many were).  The wanted hand is the armband's (``arm``), or with ``mirror`` the other
+one (the camera watches the other hand doing the same movement: the prosthesis case).  The
+model's handedness label assumes a mirrored (selfie) image; frames from an ordinary camera or
+file are not mirrored, so the real hand is the *opposite* of the label, unless
+``camera_mirrored`` says the frames are mirrored.  Joint angles do not depend on the side
+(:func:`landmarks_to_angles` gives the same angles for a hand and its mirror image), so the
+other hand's angles stand for the armband side's.
 """
 
+import logging
+import time
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -38,7 +52,12 @@ from edge.synthetic import JOINT_NAMES
 
 from .camera import _broken, import_cv2
 
+log = logging.getLogger(__name__)
+
 N_LANDMARKS = 21
+ARMS = ("right", "left")
+REFUSED_SHARE = 0.5  # a file whose hands are more than this share of the wrong side: refused
+MESSAGE_EVERY_S = 10.0  # the wrong-side message, at most once per this many seconds
 PALM_CENTRE = -1  # stands for the palm centre in JOINT_TRIPLETS
 PALM_LANDMARKS = (0, 1, 5, 9, 13, 17)
 INSTALL_HINT = "pip install 'trr-edge[record]'"
@@ -123,6 +142,60 @@ def _import_mediapipe():
     return mp
 
 
+def other(hand):
+    """``"left"`` for ``"right"`` and the reverse."""
+    return "left" if hand == "right" else "right"
+
+
+@dataclass(frozen=True)
+class HandSide:
+    """Which hand the camera must see (see the module docstring).
+
+    arm : ``"right"`` or ``"left"``, the armband's arm (``--arm``).
+    mirror : the camera watches the other hand, whose angles stand for the armband side's
+        (``--mirror``).
+    camera_mirrored : the frames are mirror images (a selfie view saved mirrored), so the
+        model's handedness label is the real hand (``--camera-mirrored``).
+    """
+
+    arm: str = "right"
+    mirror: bool = False
+    camera_mirrored: bool = False
+
+    def __post_init__(self):
+        if self.arm not in ARMS:
+            raise UserError(f"--arm {self.arm!r}: give the armband's arm, right or left")
+
+    @property
+    def wanted(self):
+        """The real hand the camera must see: the armband's, or with ``mirror`` the other."""
+        return other(self.arm) if self.mirror else self.arm
+
+    def real_hand(self, label):
+        """The real hand (``"right"``/``"left"``) behind the model's handedness ``label``."""
+        hand = str(label).strip().lower()
+        if hand not in ARMS:
+            return None
+        return hand if self.camera_mirrored else other(hand)
+
+    def accepts(self, label):
+        return self.real_hand(label) == self.wanted
+
+    def refusal(self, seen):
+        """The one-line message for a hand ``seen`` (real side) that is not the wanted one."""
+        if self.mirror:
+            return (f"the camera sees a {seen} hand but with --mirror it must watch the "
+                    f"{self.wanted} hand (the armband is on the {self.arm} arm): use --arm "
+                    f"{other(self.arm)}, or leave out --mirror if the camera watches the "
+                    "armband's hand")
+        return (f"the camera sees a {seen} hand but the armband is on the {self.arm} arm: use "
+                f"--arm {seen}, or --mirror if the camera watches the other hand")
+
+    def as_dict(self):
+        return {"arm": self.arm, "mirror": self.mirror, "camera_mirrored": self.camera_mirrored,
+                "camera_hand": self.wanted}
+
+
 class HandTracker:
     """MediaPipe Hands on RGB frames -> world landmarks of one hand, or None.
 
@@ -135,14 +208,29 @@ class HandTracker:
         video): detect once, then track it from frame to frame until tracking is lost.
     min_detection_confidence, min_tracking_confidence : float
         The model's thresholds (0.5, as the paper's authors used them).
+    side : HandSide, optional
+        Keep only a hand of this side (the model looks for two); None: the one hand the model
+        finds, of either side (``max_num_hands=1``, as the paper's authors ran it).
+    warn : callable, optional
+        ``warn(line)`` gets the wrong-side message, at most once per :data:`MESSAGE_EVERY_S`;
+        default: a warning in the log.
+
+    ``counts``: frames ``accepted`` (a hand of the wanted side), ``refused`` (hands, none of
+    that side; ``refused_sides`` counts the real sides seen) and ``none`` (no hand).
     """
 
     def __init__(self, static_image_mode=False, min_detection_confidence=0.5,
-                 min_tracking_confidence=0.5):
+                 min_tracking_confidence=0.5, side=None, warn=None):
         mp = _import_mediapipe()
+        self.side = side
+        self.counts = {"accepted": 0, "refused": 0, "none": 0}
+        self.refused_sides = {"left": 0, "right": 0}
+        self.last_refusal = None  # the message for the last refused frame
+        self._warn = warn or log.warning
+        self._warned_at = -float("inf")
         self._hands = mp.solutions.hands.Hands(
-            static_image_mode=static_image_mode, max_num_hands=1, model_complexity=1,
-            min_detection_confidence=min_detection_confidence,
+            static_image_mode=static_image_mode, max_num_hands=1 if side is None else 2,
+            model_complexity=1, min_detection_confidence=min_detection_confidence,
             min_tracking_confidence=min_tracking_confidence)
 
     def world_landmarks(self, rgb):
@@ -164,12 +252,41 @@ class HandTracker:
         result = self._hands.process(np.ascontiguousarray(rgb))
         hands = result.multi_hand_world_landmarks
         if not hands:
+            self.counts["none"] += 1
             return None, None
-        world = np.array([(p.x, p.y, p.z) for p in hands[0].landmark], dtype=float)
+        i = self._pick(result.multi_handedness or [], len(hands))
+        if i is None:
+            self.counts["refused"] += 1
+            return None, None
+        self.counts["accepted"] += 1
+        world = np.array([(p.x, p.y, p.z) for p in hands[i].landmark], dtype=float)
         flat = result.multi_hand_landmarks
-        image = (np.array([(p.x, p.y) for p in flat[0].landmark], dtype=float) if flat
+        image = (np.array([(p.x, p.y) for p in flat[i].landmark], dtype=float) if flat
                  else None)
         return world, image
+
+    def _pick(self, handedness, n):
+        """The index of the hand to keep, None when every hand is of the wrong side."""
+        if self.side is None:
+            return 0
+        labels = [h.classification[0].label if h.classification else "" for h in handedness]
+        labels += [""] * (n - len(labels))
+        for i, label in enumerate(labels):
+            if self.side.accepts(label):
+                return i
+        seen = next((s for s in map(self.side.real_hand, labels) if s is not None), None)
+        if seen is not None:
+            self.refused_sides[seen] += 1
+            self.last_refusal = self.side.refusal(seen)
+            now = time.monotonic()
+            if now - self._warned_at >= MESSAGE_EVERY_S:
+                self._warned_at = now
+                self._warn(self.last_refusal)
+        return None
+
+    def refused_doc(self):
+        """The counts for a labels file's or session's metadata."""
+        return {**self.counts, "refused_sides": dict(self.refused_sides)}
 
     def close(self):
         if self._hands is not None:

@@ -61,20 +61,22 @@ class CameraLabels:
     the frames end), and may have ``landmarks(rgb) -> (world, image)``
     (:meth:`~export.labels.hands.HandTracker.landmarks`: the image landmarks too, for the
     live view); default a :class:`~export.labels.hands.HandTracker` in video mode, made in
-    the labelling thread.  The camera may be open already (the pre-flight check opened a
-    device: it goes on from there).  ``video_end``: once a file has ended, the time of its end
-    on the session's clock (``start`` + the seconds played, all passes).
+    the labelling thread (keeping the hand of ``side``, a
+    :class:`~export.labels.hands.HandSide`).  The camera may be open already (the pre-flight
+    check opened a device: it goes on from there).  ``video_end``: once a file has ended, the
+    time of its end on the session's clock (``start`` + the seconds played, all passes).
     """
 
-    def __init__(self, camera, tracker=None):
+    def __init__(self, camera, tracker=None, side=None):
         self.camera = camera
         self.tracker = tracker
+        self.side = side  # for a tracker made here: the hand to keep (HandSide)
         self.kind = "file" if camera.is_file else "device"
         self.video_end = None
 
     def frames(self, start, stop):
         tracker = self.tracker if self.tracker is not None else HandTracker(
-            static_image_mode=False)
+            static_image_mode=False, side=self.side)
         try:
             with self.camera as cam:
                 while not stop.is_set():

@@ -95,7 +95,8 @@ class Checked:
 
 
 def preflight(out, seconds, src, source_text, camera="0", labels=None, tracker=None,
-              capture=None, loop=False, camera_timeout_s=2.0, timeout_s=5.0, progress=print):
+              capture=None, loop=False, camera_timeout_s=2.0, timeout_s=5.0, progress=print,
+              side=None):
     """Check the output, camera, hand model, disk room and EMG source (see the module
     docstring) -> :class:`Checked`; raises :class:`UserError` with nothing left open."""
     out = Path(out)
@@ -107,14 +108,14 @@ def preflight(out, seconds, src, source_text, camera="0", labels=None, tracker=N
         rate = ASSUMED_FPS
         if labels is None:
             cam = Camera(camera, timeout=camera_timeout_s, capture=capture, loop=loop)
-            checked.labels = CameraLabels(cam, None)
+            checked.labels = CameraLabels(cam, None, side=side)
             frame, line = _check_camera(cam)
             checked.video_s = _video_seconds(cam) if cam.is_file and not loop else None
             if cam.is_file:
                 rate = cam.fps if cam.fps > 0 else rate
                 cam.close()  # the session reads the file from its start
             say(f"pre-flight: camera ok ({line})")
-            checked.labels.tracker, line = _check_model(tracker, frame)
+            checked.labels.tracker, line = _check_model(tracker, frame, side)
             say(f"pre-flight: hand model ok ({line})")
         planned = seconds if checked.video_s is None else min(seconds, checked.video_s)
         say(f"pre-flight: disk ok ({_check_room(out, planned, src, rate)})")
@@ -190,11 +191,12 @@ def _video_seconds(cam):
     return None
 
 
-def _check_model(tracker, frame):
+def _check_model(tracker, frame, side=None):
     t0 = time.monotonic()
     made = tracker is None
     if made:
-        tracker = HandTracker(static_image_mode=False)  # UserError: the extra to install
+        # UserError: the extra to install; side: keep only the hand the camera must see
+        tracker = HandTracker(static_image_mode=False, side=side)
     try:
         lm = tracker.world_landmarks(np.ascontiguousarray(frame.image[..., ::-1]))
     except Exception as exc:

@@ -151,7 +151,7 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
            force=False, config=None, labels=None, tracker=None, capture=None,
            progress=print, drop_limit_s=DROP_LIMIT_S, progress_every_s=PROGRESS_EVERY_S,
            camera_timeout_s=2.0, install_signals=True, view=None, stream_every_s=1.0,
-           loop=False, first_samples_s=FIRST_SAMPLES_S, check_source=None):
+           loop=False, first_samples_s=FIRST_SAMPLES_S, check_source=None, side=None):
     """Record a session into the directory ``out`` (see the module docstring).
 
     Parameters
@@ -188,6 +188,11 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
         ``check_source(source)`` once the pre-flight passed, before anything is recorded: the
         caller's own check of the armband (``session --init``: the init run's channels and
         rate); a :class:`UserError` there ends the session as a failed pre-flight check does.
+    side : HandSide, optional
+        The hand the camera must see (``--arm``, ``--mirror``, ``--camera-mirrored``:
+        :class:`~export.labels.hands.HandSide`; the command line always gives one): a hand of
+        the other side counts as no hand.  Written to ``session.json`` as ``side`` with the
+        counts of frames accepted, refused and without a hand (None: any hand is taken).
 
     Returns
     -------
@@ -212,7 +217,7 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     teleop, sink = open_teleop(hand, cfg)
     checked = preflight(out, seconds, src, source_text, camera, labels, tracker, capture,
                         loop=loop, camera_timeout_s=camera_timeout_s,
-                        timeout_s=first_samples_s, progress=progress)
+                        timeout_s=first_samples_s, progress=progress, side=side)
     labels = checked.labels
     pv = server = rv = stream = None
     try:
@@ -241,6 +246,7 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
         if force:
             remove_old_session(out)  # before anything new is written: never two sessions mixed
         info["seconds"] = target
+        info["side"] = _side_doc(side, labels)
         stream = SessionStream(Path(out) / PARTIAL_DIR, {"format": STREAM_FORMAT, **info},
                                store, lstore, teleop, stream_every_s, src).open()
         start_mono, start_unix = time.monotonic(), time.time()
@@ -299,13 +305,27 @@ def record(out, minutes=8.0, source="mindrove", camera="0", hand="none", preview
     info["source_dropped"] = int(getattr(src, "dropped", 0))
     info["targets"] = teleop.targets if teleop is not None else None
     info["labelling"] = _labelling_doc(lt, labels)
+    info["side"] = _side_doc(side, labels)
     partial = Path(out) / PARTIAL_DIR
     then = (f"run 'trr-export recover --input {partial} --out DIR' to write the session from what "
             "reached the disk")
     summary = write_session(out, store, lstore, info, status, message, progress, then=then,
-                            n_samples=n_keep)
+                            n_samples=n_keep, extra={"side": info["side"]})
     stream.remove()  # the session's files hold everything it streamed
     return SessionResult(status, message, out, summary)
+
+
+def _side_doc(side, labels):
+    """session.json's ``side``: which hand the camera watched (so a training knows the labels
+    came mirrored) and, for a camera, how many frames were accepted, refused, without a hand;
+    None when no side was given (any hand the model found was taken)."""
+    if side is None:
+        return None
+    doc = side.as_dict()
+    tracker = getattr(labels, "tracker", None)
+    if hasattr(tracker, "refused_doc"):
+        doc.update(tracker.refused_doc())
+    return doc
 
 
 def _labelling_doc(lt, labels):

@@ -118,6 +118,8 @@ def recover(partial, out, force=False, progress=print):
     # session's own end cuts it
     planned = planned_samples(float(meta["seconds"]) / 60.0, fs) if meta.get("seconds") else None
     return write_session(out_path, store, lstore, info, "interrupted", message, progress,
-                         extra={"recovery": recovery},
+                         # the side the camera watched (the counts are the start's)
+                         extra={"recovery": recovery,
+                                **({"side": meta["side"]} if meta.get("side") else {})},
                          then="run 'trr-export recover' again (or choose another --out)",
                          n_samples=planned)
