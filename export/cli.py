@@ -84,8 +84,8 @@ def _add_side_args(p):
                    "on the armband's side, e.g. a prosthesis): its angles are taken as the "
                    "armband side's")
     p.add_argument("--camera-mirrored", action="store_true",
-                   help="the frames are mirror images (a selfie view saved mirrored); "
-                   "default: an ordinary camera or video, not mirrored")
+                   help="the frames are mirror images (a selfie view saved mirrored) "
+                   "(default: an ordinary camera or video, not mirrored)")
 
 
 def _add_record_args(p, record_only=False, minutes_help=None):
@@ -308,7 +308,7 @@ def build_parser():
                     help="live: a camera device index or node, or a video file played in real "
                     "time; needs --lsl")
     lv.add_argument("--lsl", nargs="?", const="trr-labels", metavar="NAME",
-                    help="live: stream the angles as the LSL stream NAME (default trr-labels)")
+                    help="live: stream the angles as the LSL stream NAME (default: trr-labels)")
     lv.add_argument("--loop", action="store_true",
                     help="live: play a video file given as --camera again when it ends")
     lv.add_argument("--duration", type=positive_float, metavar="S",

@@ -430,6 +430,7 @@ def cmd_label_video(args):
     if args.loop or args.duration is not None:
         raise UserError("--loop and --duration are for the live mode (--camera --lsl); "
                         "leave them out with --input")
+    # mediapipe behind it: loaded when the command runs
     from export.labels.video import label_video, save_labels
 
     out = output_file(args.out, args.force, suffix=".npz")

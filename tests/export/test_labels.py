@@ -6,6 +6,7 @@ their NOTICE.md gives the detection counts) and skip only when mediapipe is not 
 """
 
 import importlib.util
+import json
 import subprocess
 import sys
 import threading
@@ -405,7 +406,11 @@ def test_label_video_writes_the_npz(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "80 frames" in printed and "hand in" in printed
     with np.load(out) as z:
-        assert sorted(z.files) == ["angles", "detected", "t"]
+        assert sorted(z.files) == ["angles", "detected", "refused", "side", "t"]
+        # --arm right by default: the GIF's hand is a right one, a few frames say otherwise
+        side = json.loads(str(z["side"]))
+        assert side["arm"] == "right" and side["mirror"] is False
+        assert side["refused"] == z["refused"].sum() < z["detected"].sum()
         assert z["t"].shape == (80,) and z["angles"].shape == (80, 15)
         assert z["detected"].shape == (80,) and z["detected"].dtype == bool
         assert np.isnan(z["angles"][~z["detected"]]).all()
