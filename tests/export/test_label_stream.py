@@ -157,3 +157,21 @@ def test_the_live_mode_refusals(tmp_path, capsys, monkeypatch, hand_video):
     monkeypatch.setitem(sys.modules, "mne_lsl", None)
     fails(export_main, capsys, ["label-video", "--camera", str(hand_video), "--lsl"],
           "needs the lsl extra", "pip install 'trr-edge[lsl]'")
+
+
+@needs_model
+def test_a_file_without_loop_ends_the_stream_at_its_end(hand_video, capsys):
+    name = f"trr-labels-test-{uuid.uuid4().hex[:8]}"
+    assert export_main(["label-video", "--camera", str(hand_video), "--lsl", name,
+                        "--arm", "left"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("streaming the angles of the left hand")
+    assert lines[-1].endswith("; end of file")
+    # every frame of the video is streamed or skipped (late), none lost; at --arm left the
+    # GIF's right hand is refused, with the fix said once (at most every 10 s)
+    m = re.match(r"(\d+) frames in .* hand in (\d+)%, (\d+) refused \(wrong side\)"
+                 r"(?:, (\d+) skipped \(late\))?", lines[-1])
+    assert m, lines[-1]
+    frames, refused, skipped = int(m[1]), int(m[3]), int(m[4] or 0)
+    assert frames + skipped == 80 and refused > 0
+    assert sum("--arm right" in line for line in lines) == 1
