@@ -20,7 +20,10 @@ everything costly happens in the collector's thread, :data:`TICK_S` apart:
   |prediction - label| over the labelled angles of its windows (when there is at least one);
 - the delay (``labels.delay_ms``; null: estimated by :func:`edge.learning.sync.estimate_offset`
   on the last :data:`EMG_S` s of raw EMG and the labels resampled to the EMG rate, first after
-  :data:`DELAY_FIRST_S` s of labelled signal, then every :data:`DELAY_EVERY_S` s);
+  :data:`DELAY_FIRST_S` s of labelled signal, then every :data:`DELAY_EVERY_S` s), measured
+  from the model's own timing: the method's lag on the labels minus its lag on the model's
+  predictions over the same buffer (the muscles lead the joints by some tens of ms, and a
+  model is trained to that lead; what is left is the labels' own delay);
 - ``keep_dir/daemon.json`` (:data:`edge.learning.keep.DAEMON_FILE`): pid, bundle, model sha256,
   written at start and after each reload, removed at stop.
 """
@@ -119,6 +122,7 @@ class Collector:
         self.delay_ms = cfg.labels.delay_ms
         self.delay_note = "fixed" if self.delay_fixed else "not estimated yet"
         self.delay_first_s, self.delay_every_s = DELAY_FIRST_S, DELAY_EVERY_S
+        self.delay_ref_ms = None  # the same method's lag on the model's own predictions
         self._next_estimate = None  # labelled seconds at which the next estimate runs
         self.gap = cfg.labels.max_gap_ms * self.fs / 1000.0
         # the loop's rings
@@ -144,7 +148,10 @@ class Collector:
     def _ring(self, bundle):
         step = self.daemon.step
         per_s = self.fs / step
-        return WindowRing(bundle, int((self.learn_cfg.segment_s + 2 * HOLD_S + 30.0) * per_s))
+        # a segment and its hold-back, and at least the EMG buffer's span: the delay's
+        # reference is the model's predictions over that buffer
+        span = max(self.learn_cfg.segment_s + 2 * HOLD_S + 30.0, EMG_S)
+        return WindowRing(bundle, int(span * per_s))
 
     # ------------------------------------------------------------------ the loop's side
     def on_chunk(self, start, chunk):
@@ -401,8 +408,13 @@ class Collector:
                                  warn=False)
         if report.applied:
             old = self.delay_ms
-            self.delay_ms = float(report.offset_ms)
-            self.delay_note = "estimated"
+            # the method's lag on the model's own predictions is the timing the model was
+            # trained to (the muscles lead the joints): the labels' delay is measured from it
+            ref = self._prediction_lag(emg, lo, hi, n_seg)
+            self.delay_ms = float(report.offset_ms) - (ref or 0.0)
+            self.delay_ref_ms = ref
+            self.delay_note = "estimated" if ref is not None else \
+                "estimated (not referenced to the model's own timing)"
             if old is None or abs(old - self.delay_ms) >= 5.0:
                 log.info("labels %s: delay %s%.0f ms (correlation %.2f over %.0f s)",
                          self.spec.text, "" if old is None else f"{old:.0f} -> ",
@@ -412,6 +424,29 @@ class Collector:
             log.info("labels %s: delay estimate not applied: %s", self.spec.text,
                      report.reason)
         return report
+
+    def _prediction_lag(self, emg, lo, hi, n_seg):
+        """The sync method's lag between the EMG and the model's own predictions over the
+        same buffer (ms), or None when there are too few or they are too flat to tell."""
+        ring = self.windows
+        end, pred = ring.end.copy(), ring.pred.copy()
+        ok = (end >= lo) & (end < hi) & np.isfinite(pred).all(axis=1)
+        if ok.sum() < 100:
+            return None
+        order = np.argsort(end[ok])
+        t, y = end[ok][order].astype(float), pred[ok][order]
+        grid = np.arange(lo, hi, dtype=float)
+        g = keep.labels_between(t, y, grid, 4.0 * ring.bundle.spec.hop).astype(float)
+        have = np.isfinite(g).all(axis=1)
+        if have.mean() < 0.5:
+            return None
+        first = int(np.argmax(have))
+        g[:first] = g[first]
+        idx = np.where(have, np.arange(len(grid)), 0)
+        np.maximum.accumulate(idx, out=idx)
+        rep = estimate_offset(emg, g[idx].T, self.fs, n_segments=n_seg, min_segment_s=30.0,
+                              warn=False)
+        return float(rep.offset_ms) if rep.applied else None
 
     # ------------------------------------------------------------------ status
     def kept_minutes(self):

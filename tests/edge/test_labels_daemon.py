@@ -308,6 +308,19 @@ def test_delay_is_estimated_on_the_running_buffer(loaded, tmp_path):
     assert base.applied
     assert abs(c.delay_ms - base.offset_ms - DELAY_MS) <= 20.0, (c.delay_ms, base.offset_ms)
     assert f"delay {c.delay_ms:.0f} ms" in c.status()
+    assert c.delay_ref_ms is None and "not referenced" in c.delay_note
+    # with the model's predictions in the ring (here a model that is exactly right: the true,
+    # undelayed angles at every window's end) the lag on them is the baseline, and what is
+    # left is the labels' own delay
+    ring = c.windows
+    ends = np.arange(600, n, 50)
+    ring.end[: len(ends)] = ends
+    ring.pred[: len(ends)] = a0[:, ends].T
+    ring.count = len(ends)
+    c.estimate_delay()
+    assert c.delay_ref_ms is not None and abs(c.delay_ref_ms - base.offset_ms) <= 20.0
+    assert abs(c.delay_ms - DELAY_MS) <= 20.0, (c.delay_ms, c.delay_ref_ms)
+    assert c.delay_note == "estimated"
 
 
 def test_label_ring_wraps():
