@@ -175,3 +175,42 @@ def test_a_file_without_loop_ends_the_stream_at_its_end(hand_video, capsys):
     frames, refused, skipped = int(m[1]), int(m[3]), int(m[4] or 0)
     assert frames + skipped == 80 and refused > 0
     assert sum("--arm right" in line for line in lines) == 1
+
+
+@needs_model
+def test_the_daemons_camera_labels_come_from_label_video_and_are_kept(hand_video, tiny_bundle,
+                                                                      tmp_path):
+    """``labels: camera:FILE`` end to end: the daemon runs the real ``trr-export label-video
+    --camera FILE --lsl NAME`` as its child (restarted when the file ends), reads its stream,
+    and keeps segments whose labels are the hand's angles (whole rows of numbers, rows of NaN
+    where the hand was not found); the hand gets its targets meanwhile and the child ends
+    with the daemon."""
+    from handkit import HandTape, Running
+
+    from edge.config import load_config
+    from edge.learning import keep
+
+    cfg = load_config(None, {"rate_hz": 10, "source": "synthetic",
+                             "bundle": str(tiny_bundle / "bundle")})
+    cfg.monitor.summary_every_s = 0
+    cfg.adapt.seconds = 0
+    cfg.labels.source = f"camera:{hand_video}"
+    cfg.learn.keep_dir = str(tmp_path / "keep")
+    cfg.learn.segment_s = 5.0
+    hand = HandTape()
+    found = []
+    with Running(cfg, None, hand) as daemon:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not found:
+            time.sleep(0.5)
+            found = [s for s in keep.read_segments(tmp_path / "keep")
+                     if np.isfinite(s.label_y).all(axis=1).any()]
+        status = daemon.collector.status()
+        child = daemon.collector.reader.child
+    assert found, f"no kept segment with camera labels; labels: {status}"
+    y = found[0].label_y
+    assert (np.isfinite(y).all(axis=1) | np.isnan(y).all(axis=1)).all()  # a hand or none
+    good = y[np.isfinite(y).all(axis=1)]
+    assert ((good >= 0) & (good <= 180)).all()
+    assert hand.count() > 0
+    assert child is not None and child.poll() is not None  # ended with the daemon
