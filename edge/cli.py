@@ -1,8 +1,10 @@
-"""``trr-edge``: the device commands (run, replay, check, record-playback, deploy).
+"""``trr-edge``: the device commands (run, replay, check, record-playback, deploy, learn).
 
 ``run`` reloads its config file and bundle on SIGHUP (``systemctl reload trr-edge``); the
 command-line flags given at start stay applied on every reload (see :mod:`edge.daemon`).
 ``deploy`` puts a bundle in place next to the running one (:mod:`edge.bundle.deploy`).
+``learn`` is the learner beside the daemon; it needs torch, so its body lives outside
+``edge`` and is found through the entry-point group :data:`LEARNER_GROUP`.
 
 One dialect (:mod:`edge.cliutil`): what a command reads is an option (``--bundle``,
 ``--input``), what it writes ``--out`` (deploy's target ``--to``); the int8 model is ``--int8``.
@@ -35,6 +37,9 @@ from edge.errors import UserError
 from edge.validate import validate
 
 PROG = "trr-edge"
+#: Where ``trr-edge learn`` finds its implementation (pyproject's entry points).
+LEARNER_GROUP = "trr_edge.learner"
+LEARN_EXTRA = "trr-edge learn needs the learn extra: pip install 'trr-edge[learn]'"
 log = logging.getLogger("trr-edge")
 
 
@@ -213,6 +218,24 @@ def cmd_deploy(args):
     return 0
 
 
+def find_learner():
+    """The learner's callable from :data:`LEARNER_GROUP`, or :class:`UserError` (one line)."""
+    from importlib.metadata import entry_points  # only `learn` looks plug-ins up by group
+
+    for ep in sorted(entry_points(group=LEARNER_GROUP), key=lambda e: e.name):
+        try:
+            return ep.load()
+        except ImportError as exc:  # torch (or the learner itself) is not installed
+            log.debug("learner %s cannot be loaded: %s", ep.value, exc)
+            raise UserError(LEARN_EXTRA) from exc
+    raise UserError(LEARN_EXTRA)
+
+
+def cmd_learn(args):
+    learner = find_learner()
+    return learner(args.config, once=args.once, every=args.every, device_dir=args.device_dir)
+
+
 def build_parser():
     p = ArgumentParser(prog=PROG, description="TRR Edge device runtime: EMG in, finger "
                        "joint angles out.")
@@ -311,6 +334,23 @@ def build_parser():
     dp.add_argument("--reload", action="store_true", help="then ask the running service to "
                     "take it: 'systemctl reload trr-edge' (SIGHUP)")
     dp.set_defaults(func=cmd_deploy)
+
+    ln = add_command(sub, "learn", help="fine-tune on the kept data, deploy only if better",
+                     description="The learner beside the daemon: after learn.every_labelled_s "
+                     "of new labelled signal kept by the daemon, fine-tune the running model, "
+                     "compare both on the newest learn.holdout_s, and deploy the candidate "
+                     "(then SIGHUP the daemon) only if it is better by learn.margin_deg. "
+                     "Needs the learn extra; see docs/learning.md.")
+    ln.add_argument("--config", required=True, help="the daemon's YAML config: 'bundle:' must "
+                    "be a deploy directory's 'current' link; its learn: and labels: sections "
+                    "are used")
+    ln.add_argument("--once", action="store_true", help="one round (or one look at the kept "
+                    "data when there is not enough), then exit")
+    ln.add_argument("--every", type=positive_float, metavar="SECONDS", help="seconds of new "
+                    "labelled signal per round (default: the config's learn.every_labelled_s)")
+    ln.add_argument("--device-dir", metavar="DIR", help="where candidates are deployed "
+                    "(default: the directory holding the config's 'current' link)")
+    ln.set_defaults(func=cmd_learn)
     return p
 
 

@@ -29,6 +29,7 @@ from edge.bundle import (
     INPUT_NAME,
     MODEL,
     MODEL_INT8,
+    NETWORK,
     OUTPUT_NAME,
     PIPELINE,
     SCHEMA_VERSION,
@@ -71,6 +72,45 @@ def export_onnx(module, seq_len, n_features, path):
             dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
             opset_version=OPSET, dynamo=False,
         )
+
+
+#: Version of ``network.npz``'s layout (its ``network`` JSON entry says it).
+NETWORK_FORMAT = 1
+
+
+def save_network(module, arch, path):
+    """Write ``network.npz``: the :class:`~export.nets.Degrees` module's state_dict as float32
+    arrays (``net.*``, ``y_mean``, ``y_std``) and a JSON entry ``network`` with what rebuilds
+    it (``format``, ``arch``, ``hparams``). Nothing is pickled."""
+    arrays = {k: v.detach().cpu().numpy().astype(np.float32)
+              for k, v in module.state_dict().items()}
+    if "network" in arrays:
+        raise ValueError("a weight named 'network' would clash with the JSON entry")
+    info = {"format": NETWORK_FORMAT, "arch": arch, "hparams": module.net.hparams}
+    with open(path, "wb") as f:
+        np.savez(f, network=np.array(json.dumps(info)), **arrays)
+
+
+def load_network(path):
+    """Rebuild the degrees-output module of ``network.npz`` (eval mode): ``(module, info)``.
+
+    Raises :class:`UserError` naming the file for one that cannot be read or rebuilt."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            info = json.loads(str(z["network"]))
+            arrays = {k: z[k] for k in z.files if k != "network"}
+        if info.get("format") != NETWORK_FORMAT:
+            raise ValueError(f"format {info.get('format')!r}, this version reads "
+                             f"{NETWORK_FORMAT}")
+        net = nets.build(info["arch"], info["hparams"])
+        module = nets.Degrees(net, arrays["y_mean"], arrays["y_std"])
+        module.load_state_dict({k: torch.from_numpy(np.array(v, dtype=np.float32))
+                                for k, v in arrays.items()})
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
+        raise UserError(f"{path} cannot be rebuilt into a network ({str(exc).splitlines()[0]}); "
+                        "re-write the bundle with 'trr-export bundle --run RUN --out DIR'"
+                        ) from exc
+    return module.eval(), info
 
 
 def check_gru_nodes(path):
@@ -245,6 +285,7 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False
         export_onnx(module, seq_len, n_features, tmp / MODEL)
         n_gru = check_gru_nodes(tmp / MODEL)
         say(f"exported {MODEL}: {n_gru} GRU node(s), all linear_before_reset=1")
+        save_network(module, run["arch"], tmp / NETWORK)  # what the device's learner tunes
         pipeline = {
             "schema_version": SCHEMA_VERSION,
             "model": {"kind": run["kind"], "file": MODEL, "input": INPUT_NAME,

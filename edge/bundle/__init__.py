@@ -5,6 +5,7 @@ A bundle is a directory::
     model.onnx        input "features" float32 [batch, seq_len, F] -> "angles" float32
                       [batch, n_joints] in degrees
     model.int8.onnx   optional dynamically quantised model
+    network.npz       optional: the network's weights for the learner (never run here)
     pipeline.json     schema version, feature spec (every SOS coefficient), fitted state
                       (z-score, references and their inverse square roots; schema 2 adds
                       whether training was re-centred and the log-distance statistics of
@@ -74,6 +75,7 @@ from edge.bundle.schema import (
     MIN_STD,
     MODEL,
     MODEL_INT8,
+    NETWORK,
     OUTPUT_NAME,
     PIPELINE,
     SCHEMA2_FITTED,
@@ -106,6 +108,7 @@ __all__ = [
     "MIN_STD",
     "MODEL",
     "MODEL_INT8",
+    "NETWORK",
     "OUTPUT_NAME",
     "PIPELINE",
     "SCHEMA2_FITTED",

@@ -13,7 +13,7 @@ from pathlib import Path
 from edge.bundle.files import parse_json
 from edge.bundle.manifest import _verify, int8_deltas
 from edge.bundle.onnx_wire import _model_infos
-from edge.bundle.schema import MANIFEST, MODEL, MODEL_INT8, PIPELINE, BundleError
+from edge.bundle.schema import MANIFEST, MODEL, MODEL_INT8, NETWORK, PIPELINE, BundleError
 from edge.bundle.spec import Joints, validate_pipeline
 from edge.features import FeatureSpec, FeatureState
 
@@ -32,6 +32,8 @@ class Bundle:
     int8_path: Path = field(default=None)
     #: The int8 model's differences from the float one, per platform (:func:`int8_deltas`).
     int8_deltas: tuple = ()
+    #: ``network.npz`` when the manifest lists it (the learner's weights), else None.
+    network_path: Path = field(default=None)
 
     @property
     def n_joints(self):
@@ -111,6 +113,8 @@ def load_bundle(path):
     spec, state, joints = validate_pipeline(pipeline, where, models)
     int8 = root / MODEL_INT8 if MODEL_INT8 in manifest["files"] else None
     deltas = int8_deltas(manifest, path / MANIFEST)
+    network = root / NETWORK if NETWORK in manifest["files"] else None
     return Bundle(path=path, spec=spec, state=state, joints=joints, model_path=root / MODEL,
-                  pipeline=pipeline, manifest=manifest, int8_path=int8, int8_deltas=deltas)
+                  pipeline=pipeline, manifest=manifest, int8_path=int8, int8_deltas=deltas,
+                  network_path=network)
 

@@ -17,6 +17,9 @@ MANIFEST = "manifest.json"
 PIPELINE = "pipeline.json"
 MODEL = "model.onnx"
 MODEL_INT8 = "model.int8.onnx"
+#: Optional: the network's weights (float32 arrays, no pickle) for the learner to fine-tune;
+#: the device runs only the ONNX model and never reads it.
+NETWORK = "network.npz"
 INPUT_NAME = "features"
 OUTPUT_NAME = "angles"
 

@@ -112,7 +112,8 @@ def test_pipeline_spec_contents(workdir):
     assert all(lo < hi for lo, hi in zip(p["joints"]["lower"], p["joints"]["upper"],
                                            strict=True))
     m = json.loads((workdir / "bundle" / "manifest.json").read_text())
-    assert set(m["files"]) == {"model.onnx", "model.int8.onnx", "pipeline.json"}
+    assert set(m["files"]) == {"model.onnx", "model.int8.onnx", "pipeline.json",
+                           "network.npz"}
     assert {"torch", "onnxruntime", "numpy", "trr-edge"} <= set(m["versions"])
 
 
