@@ -3,6 +3,8 @@
 #
 #   sudo systemd/install.sh                  install or update, enable, start if a bundle exists
 #   sudo systemd/install.sh --realtime       also install the real-time scheduling drop-in
+#   sudo systemd/install.sh --learn          also install the learner (trr-edge-learn.service,
+#                                            the learn extra: torch)
 #   sudo systemd/install.sh --uninstall      remove the service, keep config and bundles
 #   sudo systemd/install.sh --purge          remove everything, config and bundles included
 #   DESTDIR=/tmp/stage systemd/install.sh --no-venv
@@ -16,6 +18,7 @@ set -euo pipefail
 
 readonly SERVICE=trr-edge
 readonly UNIT_NAME=trr-edge.service
+readonly LEARN_UNIT_NAME=trr-edge-learn.service
 readonly DEFAULT_PREFIX=/opt/trr-edge
 
 PROG=$(basename "$0")
@@ -42,6 +45,9 @@ Options:
   --python PYTHON   the interpreter that creates the virtual environment (default python3)
   --no-venv         do not create the virtual environment or pip install the package
   --realtime        also install the real-time scheduling drop-in
+  --learn           also install the learner beside the daemon (trr-edge-learn.service and
+                    the learn extra, torch, in the venv); it deploys into bundles/, so that
+                    directory becomes the service user's
   --no-enable       do not enable the service at boot
   --no-start        do not start or restart the service
   --uninstall       remove the unit, udev rule, virtual environment and user; keep
@@ -64,6 +70,7 @@ SOURCE=
 PYTHON=python3
 WITH_VENV=1
 REALTIME=0
+LEARN=0
 ENABLE=1
 START=1
 UNINSTALL=0
@@ -83,6 +90,7 @@ while [[ $# -gt 0 ]]; do
         --python=*) PYTHON=${1#*=}; shift ;;
         --no-venv) WITH_VENV=0; shift ;;
         --realtime) REALTIME=1; shift ;;
+        --learn) LEARN=1; shift ;;
         --no-enable) ENABLE=0; shift ;;
         --no-start) START=0; shift ;;
         --uninstall) UNINSTALL=1; shift ;;
@@ -119,6 +127,7 @@ fi
 ETC_UNIT=$DESTDIR/etc/systemd/system/$UNIT_NAME
 ETC_DROPIN_DIR=$DESTDIR/etc/systemd/system/$UNIT_NAME.d
 ETC_DROPIN=$ETC_DROPIN_DIR/realtime.conf
+ETC_LEARN_UNIT=$DESTDIR/etc/systemd/system/$LEARN_UNIT_NAME
 ETC_RULE=$DESTDIR/etc/udev/rules.d/99-trr-edge.rules
 CONFIG_DIR=$DESTDIR/etc/trr-edge
 CONFIG=$CONFIG_DIR/config.yaml
@@ -201,6 +210,10 @@ uninstall() {
         # A unit that is already gone makes disable fail; that is the goal reached.
         sys systemctl disable --now "$UNIT_NAME" || warn "could not disable $UNIT_NAME"
     fi
+    if [[ -f $ETC_LEARN_UNIT ]]; then
+        sys systemctl disable --now "$LEARN_UNIT_NAME" || warn "could not disable $LEARN_UNIT_NAME"
+    fi
+    remove_file "$ETC_LEARN_UNIT"
     remove_file "$ETC_UNIT"
     remove_file "$ETC_DROPIN"
     remove_empty_dirs "$ETC_DROPIN_DIR"
@@ -308,8 +321,10 @@ create_venv() {
     STAGE=$(mktemp -d)
     tar -C "$SOURCE" --exclude=./.git --exclude=./build --exclude='./*.egg-info' \
         --exclude=./.venv -cf - . | tar -C "$STAGE" -xf -
-    log "installing trr-edge[hand] from $SOURCE into $VENV (this takes a while the first time)"
-    "$VENV/bin/python" -m pip install --disable-pip-version-check --quiet "${STAGE}[hand]"
+    local extras=hand
+    if [[ $LEARN -eq 1 ]]; then extras=hand,learn; fi
+    log "installing trr-edge[$extras] from $SOURCE into $VENV (this takes a while the first time)"
+    "$VENV/bin/python" -m pip install --disable-pip-version-check --quiet "${STAGE}[$extras]"
     # New code only runs after a restart.
     CHANGED=1
 }
@@ -324,6 +339,15 @@ install_files() {
         install_file "$SOURCE/systemd/trr-edge-realtime.conf" "$ETC_DROPIN" 0644
     elif [[ -f $ETC_DROPIN ]]; then
         log "left in place: $ETC_DROPIN (real-time scheduling stays on; delete it and run 'systemctl daemon-reload' to turn it off)"
+    fi
+
+    if [[ $LEARN -eq 1 ]]; then
+        [[ -f $SOURCE/systemd/$LEARN_UNIT_NAME ]] \
+            || die "'$SOURCE' has no systemd/$LEARN_UNIT_NAME, which --learn installs"
+        sed "s#$DEFAULT_PREFIX#$PREFIX#g" "$SOURCE/systemd/$LEARN_UNIT_NAME" >"$RENDERED"
+        install_file "$RENDERED" "$ETC_LEARN_UNIT" 0644
+    elif [[ -f $ETC_LEARN_UNIT ]]; then
+        log "left in place: $ETC_LEARN_UNIT (the learner stays installed; --uninstall removes it)"
     fi
 
     install_file "$SOURCE/systemd/99-trr-edge.rules" "$ETC_RULE" 0644
@@ -348,6 +372,10 @@ install_files() {
     install -d -m 0750 "$STATE_DIR"
     install -d -m 0755 "$BUNDLES_DIR"
     sys chown "$SERVICE:$SERVICE" "$STATE_DIR"
+    if [[ $LEARN -eq 1 ]]; then
+        # the learner (the service user) deploys its candidates there
+        sys chown "$SERVICE:$SERVICE" "$BUNDLES_DIR"
+    fi
 }
 
 install_all() {
@@ -364,6 +392,7 @@ install_all() {
 
     if [[ $ENABLE -eq 1 ]]; then
         sys systemctl enable "$UNIT_NAME"
+        if [[ $LEARN -eq 1 ]]; then sys systemctl enable "$LEARN_UNIT_NAME"; fi
     else
         log "not enabling $UNIT_NAME (--no-enable)"
     fi
@@ -378,8 +407,10 @@ install_all() {
         log "  'systemctl start $UNIT_NAME' (docs/deploy-pi.md)"
     elif [[ $CHANGED -eq 1 ]]; then
         sys systemctl restart "$UNIT_NAME"
+        if [[ $LEARN -eq 1 ]]; then sys systemctl restart "$LEARN_UNIT_NAME"; fi
     else
         sys systemctl start "$UNIT_NAME"
+        if [[ $LEARN -eq 1 ]]; then sys systemctl start "$LEARN_UNIT_NAME"; fi
     fi
     log "done"
 }

@@ -35,7 +35,8 @@ def source(tmp_path) -> Path:
     """A minimal trr-edge source tree with the real installer and systemd files."""
     src = tmp_path / "src"
     (src / "systemd").mkdir(parents=True)
-    for name in ("install.sh", "trr-edge.service", "trr-edge-realtime.conf", "99-trr-edge.rules"):
+    for name in ("install.sh", "trr-edge.service", "trr-edge-realtime.conf", "99-trr-edge.rules",
+                 "trr-edge-learn.service"):
         shutil.copy2(SYSTEMD / name, src / "systemd" / name)
     (src / "systemd" / "config.example.yaml").write_text(EXAMPLE_CONFIG)
     (src / "docs").mkdir()
@@ -226,6 +227,27 @@ def test_realtime_installs_the_drop_in(run, source, destdir):
     proc = run("--no-venv")
     assert drop_in.is_file()
     assert "left in place" in proc.stdout
+
+
+def test_learn_installs_the_learner(run, destdir):
+    proc = run("--no-venv", "--prefix", "/srv/trr")
+    learn_unit = destdir / "etc/systemd/system/trr-edge-learn.service"
+    assert not learn_unit.exists()  # only with --learn
+    assert "trr-edge-learn" not in proc.stdout
+    make_bundle(destdir)
+    proc = run("--no-venv", "--prefix", "/srv/trr", "--learn")
+    unit = learn_unit.read_text()
+    assert "ExecStart=/srv/trr/venv/bin/trr-edge learn --config /etc/trr-edge/config.yaml" in unit
+    assert "/opt/trr-edge" not in unit and mode(learn_unit) == 0o644
+    out = proc.stdout
+    assert f"would run: chown trr-edge:trr-edge {destdir}/var/lib/trr-edge/bundles" in out
+    assert "would run: systemctl enable trr-edge-learn.service" in out
+    assert "systemctl restart trr-edge-learn.service" in out
+    # a later run without --learn leaves it, --uninstall removes it
+    assert "left in place" in run("--no-venv", "--prefix", "/srv/trr").stdout
+    proc = run("--uninstall", "--prefix", "/srv/trr")
+    assert not learn_unit.exists()
+    assert "would run: systemctl disable --now trr-edge-learn.service" in proc.stdout
 
 
 def test_start_once_a_bundle_and_config_exist(run, destdir):

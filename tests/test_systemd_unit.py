@@ -330,3 +330,64 @@ def test_udev_parser_rejects_a_typo():
         udev_rules('SUBSYSTEM=="tty", SYMLNK+="trr-hand"\n')
     with pytest.raises(AssertionError):
         udev_rules('SUBSYSTEM="tty", SYMLINK+="trr-hand"\n')
+
+
+# --- the learner's unit (trr-edge-learn.service) --------------------------------------------
+
+LEARN_UNIT = REPO / "systemd" / "trr-edge-learn.service"
+LEARN_EXEC = f"ExecStart={EXEC_BINARY} learn --config /etc/trr-edge/config.yaml"
+
+
+def render_learn_unit(directory: Path, text: str | None = None) -> Path:
+    """The learner's unit beside the daemon's (it names it in After= and PartOf=)."""
+    render_unit(directory)
+    text = LEARN_UNIT.read_text() if text is None else text
+    assert text.count(LEARN_EXEC) == 1, "the learner's ExecStart= line changed: update the test"
+    unit = directory / "trr-edge-learn.service"
+    unit.write_text(text.replace(EXEC_BINARY, existing_executable(), 1))
+    return unit
+
+
+@needs_analyze
+def test_learn_unit_verifies_cleanly(tmp_path):
+    code, ours = verify(render_learn_unit(tmp_path))
+    assert code == 0
+    assert ours == [], "\n".join(ours)
+
+
+@needs_analyze
+@pytest.mark.parametrize(
+    ("replace", "by", "reported"),
+    [
+        ("CPUQuota=80%", "CPUQuota=80 percent", "80 percent"),
+        ("MemoryMax=1.5G", "MemoryMax=1.5Q", "1.5Q"),
+        ("IOWeight=10", "IOWeigth=10", "Unknown key 'IOWeigth'"),
+    ],
+)
+def test_learn_unit_verify_reports_a_broken_directive(tmp_path, replace, by, reported):
+    text = LEARN_UNIT.read_text()
+    assert replace in text
+    _code, ours = verify(render_learn_unit(tmp_path, text.replace(replace, by, 1)))
+    assert any(reported in line for line in ours), ours
+
+
+@needs_analyze
+def test_learn_unit_exposure_is_low(tmp_path):
+    score, label = overall_exposure(render_learn_unit(tmp_path))
+    print(f"systemd-analyze security (learner): overall exposure {score} {label}")
+    assert score <= EXPOSURE_THRESHOLD, f"exposure {score} {label} > {EXPOSURE_THRESHOLD}"
+
+
+def test_learn_unit_stays_off_the_daemons_cores():
+    d = directives(LEARN_UNIT.read_text())
+    daemon = directives(UNIT.read_text())
+    assert d["ExecStart"] == [LEARN_EXEC.partition("=")[2]]
+    assert d["User"] == daemon["User"] and d["Group"] == daemon["Group"]
+    assert d["StateDirectory"] == daemon["StateDirectory"]
+    assert not set(d["CPUAffinity"][0].split()) & set(daemon["CPUAffinity"][0].split())
+    assert int(d["Nice"][0]) >= 10 and int(d["CPUWeight"][0]) < 100
+    assert d["CPUQuota"] == ["80%"] and d["MemoryMax"] == ["1.5G"]
+    assert int(d["IOWeight"][0]) < 100
+    assert d["PartOf"] == ["trr-edge.service"] and "trr-edge.service" in d["After"][0]
+    assert d["PrivateNetwork"] == ["yes"]
+    assert "OMP_NUM_THREADS=1" in " ".join(d["Environment"]).split()
