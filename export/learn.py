@@ -144,7 +144,7 @@ def daemon_pid(keep_dir):
 class Learner:
     """The learner of one daemon config (see the module's docstring)."""
 
-    def __init__(self, config_path, every=None, device_dir=None, stop=None):
+    def __init__(self, config_path, every=None, device_dir=None, stop=None, tune=None):
         self.cfg = load_config(config_path)
         self.config_path = config_path
         link = self.cfg.bundle
@@ -163,6 +163,8 @@ class Learner:
         self.keep_dir = Path(self.learn.keep_dir)
         self.stop = stop or (lambda: False)
         self.poll_s = min(30.0, max(0.2, self.every / 6.0))
+        #: builds the candidate, :func:`fine_tune`'s signature (tests give a worse one)
+        self.tune = tune or fine_tune
 
     # -- the kept data --------------------------------------------------------------------
     def _last_until(self):
@@ -259,7 +261,7 @@ class Learner:
                    f"{n_val}, holding out {int(hold.sum())}; at most "
                    f"{self.learn.epochs} epoch(s) at lr {self.learn.lr:g}")
         t0 = time.monotonic()
-        cand, info = fine_tune(running, xt[:-n_val], yt[:-n_val], xt[-n_val:], yt[-n_val:],
+        cand, info = self.tune(running, xt[:-n_val], yt[:-n_val], xt[-n_val:], yt[-n_val:],
                                self.learn.epochs, self.learn.lr, stop=self.stop, say=log.info)
         seconds = round(time.monotonic() - t0, 2)
         decisions.append(self.keep_dir, "trained", windows=n_tr - n_val, validation=n_val,
@@ -313,7 +315,9 @@ class Learner:
     def run(self, once=False):
         while True:
             rec = self.round()
-            if once or self.stop():
+            if self.stop():
+                raise Stopped
+            if once:
                 return rec
             wait = self.poll_s if rec is None else max(self.poll_s, 1.0)
             end = time.monotonic() + wait

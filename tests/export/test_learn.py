@@ -206,21 +206,69 @@ def test_a_better_candidate_is_deployed(tiny_bundle, windows, tmp_path):
         daemon.stop()
 
 
-def test_a_rolled_back_model_is_not_deployed_again(tiny_bundle, windows, tmp_path):
+def test_a_noisier_candidate_is_rejected(tiny_bundle, windows, tmp_path):
+    """A candidate builder that spoils the fine-tuned weights: worse on the held-out part,
+    rejected with both AEs."""
+    from export.learn import fine_tune
+
     bundle, ends, x, pred = windows
     dev, cfg = device(tmp_path, tiny_bundle)
     keep(tmp_path / "keep", bundle, ends, x, pred, pred + 5.0)
+
+    def spoiled(*args, **kw):
+        cand, info = fine_tune(*args, **kw)
+        gen = torch.Generator().manual_seed(3)
+        with torch.no_grad():
+            for p in cand.net.parameters():
+                p.add_(0.5 * torch.randn(p.shape, generator=gen))
+        return cand, info
+
+    rec = Learner(cfg, tune=spoiled).round()
+    assert rec["event"] == "rejected"
+    assert rec["candidate_ae"] > rec["running_ae"] > 4
+    assert f"candidate {rec['candidate_ae']:.3f} deg vs running {rec['running_ae']:.3f}" \
+        in rec["why"]
+    assert os.readlink(dev / "current") == "bundles/first"
+
+
+def test_a_rolled_back_model_is_not_deployed_again(tiny_bundle, windows, tmp_path):
+    """The same data gives the same candidate; once the daemon rolled that model back, a
+    learner that makes it again does not deploy it."""
+    bundle, ends, x, pred = windows
+    dev, cfg = device(tmp_path / "a", tiny_bundle)
+    keep(tmp_path / "a" / "keep", bundle, ends, x, pred, pred + 5.0)
     first = Learner(cfg).round()
     assert first["event"] == "deployed"
-    # the daemon rolled it back: current is the parent again, the model named as rolled back
-    os.unlink(dev / "current")
-    os.symlink("bundles/first", dev / "current")
-    decisions.append(tmp_path / "keep", "rolled_back", bundle=first["bundle"],
+    dev, cfg = device(tmp_path / "b", tiny_bundle)
+    keep(tmp_path / "b" / "keep", bundle, ends, x, pred, pred + 5.0)
+    decisions.append(tmp_path / "b" / "keep", "rolled_back", bundle=first["bundle"],
                      model_sha256=first["candidate"])
-    rec = Learner(cfg).round()  # the same data is not new: waits
-    assert rec is None
-    for r in decisions.read(tmp_path / "keep"):
-        assert r["event"] != "trained" or r["until"] == first["until"]
+    rec = Learner(cfg).round()
+    assert rec["event"] == "rejected" and "rolled back" in rec["why"]
+    assert os.readlink(dev / "current") == "bundles/first"
+
+
+def test_an_int8_bundle_gets_an_int8_candidate(tiny_bundle, windows, tmp_path):
+    from export.bundle_writer import write_bundle
+
+    bundle, ends, x, pred = windows
+    work = tmp_path / "work"
+    work.mkdir()
+    write_bundle(tiny_bundle / "run", work / "bundle", quantize="int8")
+    dev, cfg = device(tmp_path, work)
+    # the same run's features; the segments name this bundle's pipeline.json
+    keep(tmp_path / "keep", load_bundle(work / "bundle"), ends, x, pred, pred + 5.0)
+    rec = Learner(cfg).round()
+    assert rec["event"] == "deployed"
+    new = load_bundle(dev / "current")
+    assert new.int8_path is not None
+    assert new.manifest["int8"]["scheme"] == load_bundle(work / "bundle").manifest["int8"][
+        "scheme"]
+    q = Model(new, quantized=True).predict_batched(x[None, :10])
+    f = Model(new).predict_batched(x[None, :10])
+    assert np.max(np.abs(q - f)) < 2.0  # the int8 copy of the new network, not the old one
+    old = Model(load_bundle(work / "bundle"), quantized=True).predict_batched(x[None, :10])
+    assert np.max(np.abs(q - old)) > 1.0
 
 
 def run_cli(args, env_extra=None, timeout=300):
