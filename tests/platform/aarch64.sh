@@ -26,7 +26,11 @@
 #     aarch64 library streaming its playback board) and on the synthetic source;
 #   - the aarch64 replays against the x86 ones; the int8 replays against the float ones on
 #     each platform and against each other (the aarch64 difference is printed as an entry of
-#     the manifest's int8.platforms, run/aarch64-int8.json).
+#     the manifest's int8.platforms, run/aarch64-int8.json);
+#   - with TRR_AARCH64_LEARN=1 (bookworm's default): the learn extra's aarch64 wheels (torch
+#     pinned to the host's version, CPU-only on PyPI, and onnx), a tiny keep directory made on
+#     the host from the demo bundle (which holds network.npz) and the recording, and one
+#     'trr-edge learn --once' round (2 epochs) in the emulated Python: a decision logged.
 # Downloads that fail make the run fail ("could not download ...: check the network"): this
 # proof lives in CI and is never skipped silently.
 #
@@ -40,6 +44,7 @@
 #   TRR_AARCH64_RUN_S   seconds of each emulated 'trr-edge run' (default: 5)
 #   TRR_AARCH64_LIMIT_S seconds any one download or emulated command may take (default: 900;
 #                       past it the step fails, so a hung mirror never holds CI to its limit)
+#   TRR_AARCH64_LEARN   1: also the learner's round (default 1 for bookworm, 0 for trixie)
 set -euo pipefail
 
 REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
@@ -69,6 +74,11 @@ case $SUITE in
         "or trixie (13)" ;;
 esac
 INCLUDE=python3,python$PYVER,libstdc++6,libgomp1
+case $SUITE in
+    bookworm) LEARN=${TRR_AARCH64_LEARN:-1} ;;
+    *) LEARN=${TRR_AARCH64_LEARN:-0} ;;
+esac
+[[ $LEARN == 0 || $LEARN == 1 ]] || die "TRR_AARCH64_LEARN='$LEARN' must be 0 or 1"
 if ! [[ $RUN_S =~ ^[0-9]+$ ]] || ((RUN_S < 2)); then
     die "TRR_AARCH64_RUN_S='$RUN_S' must be a whole number of seconds, at least 2"
 fi
@@ -92,6 +102,7 @@ WORK=$(cd "$WORK" && pwd)  # absolute: the emulated Python is given host paths
 TOOLS=$WORK/tools
 ROOT=$WORK/root-$SUITE
 DEPS=$WORK/site-$SUITE
+LEARN_DEPS=$WORK/learn-$SUITE
 RUN=$WORK/run
 LOGS=$RUN/logs
 PROJECT=$RUN/project
@@ -160,7 +171,7 @@ step() {
 # The emulated Python: the root's interpreter, this run's project wheel, the cached wheels.
 guest() {
     bounded env -u PYTHONDONTWRITEBYTECODE -u PYTHONHOME PYTHONNOUSERSITE=1 \
-        PYTHONPATH="$PROJECT:$DEPS" \
+        PYTHONPATH="$PROJECT:$DEPS:$LEARN_DEPS" \
         "$QEMU" -cpu cortex-a76 -L "$ROOT" "$ROOT/usr/bin/python3" "$@"
 }
 
@@ -301,6 +312,28 @@ get_deps() {
     mv "$DEPS.tmp" "$DEPS"
 }
 
+get_learn_deps() {
+    local reqs=$RUN/learn-requirements.txt cons=$RUN/learn-constraints.txt key torch_version
+    torch_version=$("$HOST_PY" -c 'import torch; print(torch.__version__)')
+    "$HOST_PY" "$HERE/compare.py" learn-requirements "$(wheel_file)" --torch "$torch_version" \
+        >"$reqs"
+    # what the device site already has stays as it is (numpy above all)
+    find "$DEPS" -maxdepth 1 -name '*.dist-info' -printf '%f\n' \
+        | sed -E 's/^(.+)-([^-]+)\.dist-info$/\1==\2/' >"$cons"
+    key="$SUITE $PYVER ${PLATFORMS[*]} $(tr '\n' ' ' <"$reqs") $(md5sum <"$cons")"
+    if cached "$LEARN_DEPS/.trr-deps" "$key"; then
+        { echo cached; cat "$reqs"; } >"$NOTE"
+        return
+    fi
+    rm -rf "$LEARN_DEPS" "$LEARN_DEPS.tmp"
+    bounded "$HOST_PY" -m pip install -q --only-binary=:all: "${PLATFORMS[@]}" \
+        --python-version "$PYVER" --implementation cp --target "$LEARN_DEPS.tmp" \
+        -c "$cons" -r "$reqs"
+    { cat "$reqs"; du -sh "$LEARN_DEPS.tmp" | cut -f1; } >"$NOTE"
+    echo "$key" >"$LEARN_DEPS.tmp/.trr-deps"
+    mv "$LEARN_DEPS.tmp" "$LEARN_DEPS"
+}
+
 install_project() {
     "$HOST_PY" -m pip install -q --no-deps --target "$PROJECT" "$(wheel_file)"
     [[ -f $PROJECT/bin/trr-edge ]] || { echo "the wheel installed no trr-edge script"; return 1; }
@@ -323,6 +356,17 @@ host_replays() {
     "$HOST_BIN/trr-edge" replay --bundle "$BUNDLE" --input "$CSV" --out "$RUN/x86-csv.npz"
     "$HOST_BIN/trr-edge" replay --bundle "$BUNDLE" --input "$FIF" --int8 \
         --out "$RUN/x86-fif-int8.npz"
+}
+
+host_keep() {
+    "$HOST_PY" "$HERE/compare.py" keep "$RUN/learn" --bundle "$BUNDLE" --recording "$FIF" \
+        --epochs 2 | tee "$NOTE"
+}
+
+guest_learn() {
+    guest "$PROJECT/bin/trr-edge" learn --config "$RUN/learn/config.yaml" --once 2>&1 \
+        | tee "$RUN/learn.log"
+    "$HOST_PY" "$HERE/compare.py" decided "$RUN/learn/keep" | tee "$NOTE"
 }
 
 guest_imports() {
@@ -391,10 +435,18 @@ step "project wheel (pip wheel --no-deps)" \
     "could not build the project wheel (pip fetches the build backend: $NET)" build_wheel
 step "aarch64 wheels of the device dependencies" \
     "could not download the aarch64 wheels: $NET and the package index" get_deps
+if ((LEARN)); then
+    step "aarch64 wheels of the learn extra (torch, onnx)" \
+        "could not download the aarch64 torch or onnx wheels: $NET and the package index" \
+        get_learn_deps
+fi
 step "project wheel into the aarch64 site" "" install_project
 step "x86: demo bundle with int8 (trr-export demo, bundle --int8)" "" host_bundle
 step "x86: recording and its playback CSV" "" host_recording
 step "x86: replay of the FIF and of the CSV, the FIF with --int8" "" host_replays
+if ((LEARN)); then
+    step "x86: a tiny keep directory and the learner's config" "" host_keep
+fi
 step "aarch64: import every edge and firmware_bridge module" "" guest_imports
 step "aarch64: trr-edge --version" "" guest_version
 step "aarch64: trr-edge check" "" guest_check
@@ -404,6 +456,10 @@ step "aarch64: trr-edge replay of the playback CSV" "" \
 step "aarch64: trr-edge replay --int8 of the FIF" "" guest_int8_replay
 step "aarch64: trr-edge run, playback source (MindRove SDK)" "" guest_run "playback:$CSV" playback
 step "aarch64: trr-edge run, synthetic source" "" guest_run synthetic synthetic
+if ((LEARN)); then
+    step "aarch64: trr-edge learn --once (one round, 2 epochs)" \
+        "the learner does not run on aarch64" guest_learn
+fi
 step "aarch64 replays = x86 replays" "the device computes other angles on aarch64" \
     compare_replays
 step "aarch64 int8 = float within $INT8_BOUND_DEG deg, = x86 int8" \

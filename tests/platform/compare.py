@@ -13,6 +13,13 @@ Host-side commands (the project's virtualenv):
   max |diff|.
 - ``predictions TELEMETRY.jsonl`` counts the predictions a ``trr-edge run`` wrote (each with
   finite angles) and fails below ``--at-least``.
+- ``learn-requirements WHEEL`` prints the learn extra's requirements (``trr-edge learn``) with
+  torch pinned to the host's version (PyPI's aarch64 torch wheels are CPU-only).
+- ``keep DIR --bundle BUNDLE --recording FIF`` lays out a tiny learner's world in ``DIR``:
+  the bundle deployed into ``DIR/dev`` (``current``), kept segments of the recording's windows
+  in ``DIR/keep`` (labels: the recording's angles) and ``DIR/config.yaml`` (1-2 epochs).
+- ``decided KEEP_DIR`` checks that a learner round logged ``trained`` and then ``rejected``
+  or ``deployed``, and prints them.
 - ``int8 X86_FLOAT X86_INT8 ARM_FLOAT ARM_INT8`` measures the int8 model on each platform
   against that platform's float replay and the two int8 replays against each other (mean
   and max |diff|), prints them beside what the bundle's manifest records (``--bundle``), and
@@ -167,6 +174,75 @@ def device_requirements(wheel, extras=DEVICE_EXTRAS, extra_packages=None):
     if not lines:
         raise CheckFailed(f"{wheel} declares no requirements; is it the trr-edge wheel?")
     return lines
+
+
+def learn_requirements(wheel, torch_version):
+    """The learn extra's requirement lines, torch pinned to ``torch_version`` (no local
+    ``+cpu`` label)."""
+    base = set(device_requirements(wheel, extras=(), extra_packages={}))
+    lines = [r for r in device_requirements(wheel, extras=("learn",), extra_packages={})
+             if r not in base]
+    if not any(_name(r) == "torch" for r in lines):
+        raise CheckFailed(f"{wheel} has no learn extra with torch; is it this version's wheel?")
+    pin = f"torch=={torch_version.split('+')[0]}"
+    return [pin if _name(r) == "torch" else r for r in lines]
+
+
+def make_keep(directory, bundle_dir, recording, epochs=2):
+    """A deploy directory, kept segments of ``recording`` and a learner's config in
+    ``directory`` (host side; see the module's docstring)."""
+    import numpy as np
+    import yaml
+
+    from edge.bundle import load_bundle
+    from edge.bundle.deploy import deploy_bundle
+    from edge.features import batch_features
+    from edge.learning.keep import Segment, features_identity, write_segment
+    from edge.model import Model
+    from edge.recordings import read_recording
+
+    d = Path(directory)
+    deploy_bundle(bundle_dir, d / "dev", name="first")
+    bundle = load_bundle(d / "dev" / "current")
+    rec = read_recording(recording)
+    spec = bundle.spec
+    ends, feats = batch_features(spec, bundle.state, rec.emg)
+    ends, x = np.asarray(ends, np.int64), np.asarray(feats, np.float32)
+    k = spec.seq_len
+    pred = np.full((len(ends), bundle.n_joints), np.nan, np.float32)
+    pred[k - 1:] = Model(bundle).predict_batched(
+        np.stack([x[i - k + 1:i + 1] for i in range(k - 1, len(ends))]))
+    angles = np.asarray(rec.angles, np.float32).T  # (n_times, J): the label at each end
+    labels = angles[np.minimum(ends - 1, angles.shape[0] - 1)]
+    meta = {"fs": spec.fs, "hop": spec.hop, "seq_len": k, "joints": list(bundle.joints.names),
+            "features_sha256": features_identity(bundle), "delay_ms": 0.0,
+            "model_sha256": bundle.manifest["files"]["model.onnx"]["sha256"]}
+    (d / "keep").mkdir(parents=True, exist_ok=True)
+    for i, part in enumerate(np.array_split(np.arange(len(ends)), 3)):
+        write_segment(d / "keep" / f"seg-{i + 1:06d}.npz", Segment(
+            end=ends[part], x=x[part], valid=np.ones(len(part), bool),
+            adapted=np.zeros(len(part), bool), pred=pred[part],
+            label_t=ends[part].astype(np.float64), label_y=labels[part], meta=meta))
+    seconds = len(ends) * spec.hop / spec.fs
+    cfg = {"bundle": str(d / "dev" / "current"),
+           "learn": {"keep_dir": str(d / "keep"), "every_labelled_s": 10, "holdout_s": 10,
+                     "epochs": epochs, "margin_deg": 0.0}}
+    (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    return f"{len(ends)} windows ({seconds:.0f} s) in 3 segments"
+
+
+def decided(keep_dir):
+    from edge.learning import decisions
+
+    recs = decisions.read(keep_dir)
+    events = [r["event"] for r in recs]
+    if len(events) < 2 or events[0] != "trained" or events[-1] not in ("rejected", "deployed"):
+        raise CheckFailed(f"{keep_dir}: the learner logged {events or 'nothing'}, expected "
+                          "trained then rejected or deployed")
+    last = recs[-1]
+    return (f"{last['event']}: running {last.get('running_ae', float('nan')):.2f} deg, "
+            f"candidate {last.get('candidate_ae', float('nan')):.2f} deg, trained "
+            f"{recs[0]['windows']} windows in {recs[0]['seconds']:.0f} s")
 
 
 # --- results ---------------------------------------------------------------------------------
@@ -353,6 +429,19 @@ def build_parser():
     p = sub.add_parser("requirements", help="the device's requirements, one a line")
     p.add_argument("wheel", help="the project's wheel")
     p.set_defaults(func=lambda a: print("\n".join(device_requirements(a.wheel))))
+    p = sub.add_parser("learn-requirements", help="the learn extra's requirements, one a line")
+    p.add_argument("wheel", help="the project's wheel")
+    p.add_argument("--torch", required=True, help="the torch version to pin (the host's)")
+    p.set_defaults(func=lambda a: print("\n".join(learn_requirements(a.wheel, a.torch))))
+    p = sub.add_parser("keep", help="a tiny learner's world: deploy dir, kept data, config")
+    p.add_argument("dir", help="where to lay it out")
+    p.add_argument("--bundle", required=True, help="the bundle to deploy (with network.npz)")
+    p.add_argument("--recording", required=True, help="a FIF recording with angles")
+    p.add_argument("--epochs", type=int, default=2, help="learn.epochs of the config")
+    p.set_defaults(func=lambda a: print(make_keep(a.dir, a.bundle, a.recording, a.epochs)))
+    p = sub.add_parser("decided", help="check the learner's decisions log")
+    p.add_argument("keep_dir", help="the learner's keep directory")
+    p.set_defaults(func=lambda a: print(decided(a.keep_dir)))
     p = sub.add_parser("angles", help="compare host and guest replays")
     p.add_argument("files", nargs="+", help="HOST.npz GUEST.npz pairs")
     p.add_argument("--tol", type=float, default=1e-3, help="degrees")

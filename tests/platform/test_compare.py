@@ -96,6 +96,26 @@ def test_device_requirements_are_base_hand_and_mne(tmp_path):
         'tomli>=2; python_version < "3.11"']
 
 
+def test_learn_requirements_pin_the_hosts_torch(tmp_path):
+    wheel = _wheel(tmp_path, [
+        "numpy>=1.24", 'torch>=2.3; extra == "export"', 'torch>=2.3; extra == "learn"',
+        'onnx<1.23,>=1.15; extra == "learn"', 'dynamixel-sdk>=3.7; extra == "hand"'])
+    assert compare.learn_requirements(wheel, "2.13.0+cpu") == [
+        "torch==2.13.0", "onnx<1.23,>=1.15"]
+    with pytest.raises(compare.CheckFailed, match="no learn extra"):
+        compare.learn_requirements(_wheel(tmp_path, ["numpy>=1.24"]), "2.13.0")
+
+
+def test_decided_wants_trained_then_a_decision(tmp_path):
+    from edge.learning import decisions
+
+    with pytest.raises(compare.CheckFailed, match="logged nothing"):
+        compare.decided(tmp_path)
+    decisions.append(tmp_path, "trained", windows=100, seconds=2.0)
+    decisions.append(tmp_path, "rejected", why="x", running_ae=3.0, candidate_ae=3.1)
+    assert compare.decided(tmp_path).startswith("rejected: running 3.00 deg, candidate 3.10")
+
+
 def test_device_requirements_of_a_bad_wheel(tmp_path):
     bad = tmp_path / "x.whl"
     bad.write_text("not a zip")
