@@ -28,7 +28,7 @@
 #     each platform and against each other (the aarch64 difference is printed as an entry of
 #     the manifest's int8.platforms, run/aarch64-int8.json);
 #   - with TRR_AARCH64_LEARN=1 (bookworm's default): the learn extra's aarch64 wheels (torch
-#     pinned to the host's version, CPU-only on PyPI, and onnx), a tiny keep directory made on
+#     pinned to TRR_AARCH64_TORCH, a CPU-only aarch64 wheel, and onnx), a tiny keep directory made on
 #     the host from the demo bundle (which holds network.npz) and the recording, and one
 #     'trr-edge learn --once' round (2 epochs) in the emulated Python: a decision logged.
 # Downloads that fail make the run fail ("could not download ...: check the network"): this
@@ -45,6 +45,10 @@
 #   TRR_AARCH64_LIMIT_S seconds any one download or emulated command may take (default: 900;
 #                       past it the step fails, so a hung mirror never holds CI to its limit)
 #   TRR_AARCH64_LEARN   1: also the learner's round (default 1 for bookworm, 0 for trixie)
+#   TRR_AARCH64_TORCH   the torch version of the emulated learner (default 2.9.0): PyPI's
+#                       aarch64 torch wheels up to 2.9 are CPU-only (about 100 MB); later ones
+#                       (2.13.0, the host's here, checked) link CUDA 13 (libtorch_cuda.so needs
+#                       libcudart.so.13, cuDNN, NCCL: gigabytes of nvidia wheels) and are refused
 set -euo pipefail
 
 REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
@@ -79,6 +83,9 @@ case $SUITE in
     *) LEARN=${TRR_AARCH64_LEARN:-0} ;;
 esac
 [[ $LEARN == 0 || $LEARN == 1 ]] || die "TRR_AARCH64_LEARN='$LEARN' must be 0 or 1"
+TORCH_VERSION=${TRR_AARCH64_TORCH:-2.9.0}
+[[ $TORCH_VERSION =~ ^[0-9]+\.[0-9]+(\.[0-9]+)?$ ]] \
+    || die "TRR_AARCH64_TORCH='$TORCH_VERSION' must be a release number, e.g. 2.9.0"
 if ! [[ $RUN_S =~ ^[0-9]+$ ]] || ((RUN_S < 2)); then
     die "TRR_AARCH64_RUN_S='$RUN_S' must be a whole number of seconds, at least 2"
 fi
@@ -313,9 +320,8 @@ get_deps() {
 }
 
 get_learn_deps() {
-    local reqs=$RUN/learn-requirements.txt cons=$RUN/learn-constraints.txt key torch_version
-    torch_version=$("$HOST_PY" -c 'import torch; print(torch.__version__)')
-    "$HOST_PY" "$HERE/compare.py" learn-requirements "$(wheel_file)" --torch "$torch_version" \
+    local reqs=$RUN/learn-requirements.txt cons=$RUN/learn-constraints.txt key
+    "$HOST_PY" "$HERE/compare.py" learn-requirements "$(wheel_file)" --torch "$TORCH_VERSION" \
         >"$reqs"
     # what the device site already has stays as it is (numpy above all)
     find "$DEPS" -maxdepth 1 -name '*.dist-info' -printf '%f\n' \
@@ -326,9 +332,19 @@ get_learn_deps() {
         return
     fi
     rm -rf "$LEARN_DEPS" "$LEARN_DEPS.tmp"
-    bounded "$HOST_PY" -m pip install -q --only-binary=:all: "${PLATFORMS[@]}" \
-        --python-version "$PYVER" --implementation cp --target "$LEARN_DEPS.tmp" \
-        -c "$cons" -r "$reqs"
+    local pip=("$HOST_PY" -m pip install -q --only-binary=:all: "${PLATFORMS[@]}"
+        --python-version "$PYVER" --implementation cp --target "$LEARN_DEPS.tmp" -c "$cons")
+    # torch alone first: pip evaluates its requirements' markers on this x86_64 host, so it
+    # would ask for the x86_64 CUDA packages; compare.py torch-deps lists the ones aarch64 needs
+    bounded "${pip[@]}" --no-deps "$(grep '^torch==' "$reqs")"
+    "$HOST_PY" "$HERE/compare.py" torch-deps "$LEARN_DEPS.tmp" >"$RUN/torch-deps.txt"
+    grep -v '^torch==' "$reqs" >>"$RUN/torch-deps.txt"
+    bounded "${pip[@]}" -r "$RUN/torch-deps.txt"
+    if compgen -G "$LEARN_DEPS.tmp/torch/lib/libtorch_cuda*.so" >/dev/null; then
+        echo "torch $TORCH_VERSION's aarch64 wheel links CUDA; set TRR_AARCH64_TORCH to a" \
+            "CPU-only release (2.9.0)"
+        return 1
+    fi
     { cat "$reqs"; du -sh "$LEARN_DEPS.tmp" | cut -f1; } >"$NOTE"
     echo "$key" >"$LEARN_DEPS.tmp/.trr-deps"
     mv "$LEARN_DEPS.tmp" "$LEARN_DEPS"

@@ -13,8 +13,11 @@ Host-side commands (the project's virtualenv):
   max |diff|.
 - ``predictions TELEMETRY.jsonl`` counts the predictions a ``trr-edge run`` wrote (each with
   finite angles) and fails below ``--at-least``.
-- ``learn-requirements WHEEL`` prints the learn extra's requirements (``trr-edge learn``) with
-  torch pinned to the host's version (PyPI's aarch64 torch wheels are CPU-only).
+- ``learn-requirements WHEEL --torch VERSION`` prints the learn extra's requirements
+  (``trr-edge learn``) with torch pinned to VERSION (a CPU-only aarch64 release).
+- ``torch-deps SITE`` prints the requirements of the torch installed (``--no-deps``) in the
+  site directory SITE that an aarch64 CPU install needs: pip evaluates environment markers on
+  the host, not for ``--platform``, so the x86_64-only CUDA packages would be asked for.
 - ``keep DIR --bundle BUNDLE --recording FIF`` lays out a tiny learner's world in ``DIR``:
   the bundle deployed into ``DIR/dev`` (``current``), kept segments of the recording's windows
   in ``DIR/keep`` (labels: the recording's angles) and ``DIR/config.yaml`` (1-2 epochs).
@@ -186,6 +189,27 @@ def learn_requirements(wheel, torch_version):
         raise CheckFailed(f"{wheel} has no learn extra with torch; is it this version's wheel?")
     pin = f"torch=={torch_version.split('+')[0]}"
     return [pin if _name(r) == "torch" else r for r in lines]
+
+
+#: Packages of a torch wheel's requirements that are GPU runtimes, never needed on the Pi.
+GPU_PACKAGES = re.compile(r"^(nvidia-|cuda-|triton$)")
+
+
+def torch_deps(site):
+    """The requirement lines of ``SITE/torch-*.dist-info`` a CPU-only aarch64 install needs:
+    no extras, nothing only for x86_64, no GPU runtime."""
+    metas = sorted(Path(site).glob("torch-*.dist-info/METADATA"))
+    if not metas:
+        raise CheckFailed(f"no torch in {site}: install it there first (pip install --no-deps "
+                          "--target)")
+    msg = email.parser.Parser().parsestr(metas[-1].read_text())
+    lines = []
+    for req in msg.get_all("Requires-Dist") or []:
+        spec, _, marker = req.partition(";")
+        if "extra" in marker or "x86_64" in marker or GPU_PACKAGES.match(_name(spec)):
+            continue
+        lines.append(req.strip())
+    return lines
 
 
 def make_keep(directory, bundle_dir, recording, epochs=2):
@@ -431,8 +455,11 @@ def build_parser():
     p.set_defaults(func=lambda a: print("\n".join(device_requirements(a.wheel))))
     p = sub.add_parser("learn-requirements", help="the learn extra's requirements, one a line")
     p.add_argument("wheel", help="the project's wheel")
-    p.add_argument("--torch", required=True, help="the torch version to pin (the host's)")
+    p.add_argument("--torch", required=True, help="the torch version to pin")
     p.set_defaults(func=lambda a: print("\n".join(learn_requirements(a.wheel, a.torch))))
+    p = sub.add_parser("torch-deps", help="an aarch64 CPU torch's requirements, one a line")
+    p.add_argument("site", help="the site directory torch was installed into (--no-deps)")
+    p.set_defaults(func=lambda a: print("\n".join(torch_deps(a.site))))
     p = sub.add_parser("keep", help="a tiny learner's world: deploy dir, kept data, config")
     p.add_argument("dir", help="where to lay it out")
     p.add_argument("--bundle", required=True, help="the bundle to deploy (with network.npz)")

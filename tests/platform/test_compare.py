@@ -106,6 +106,24 @@ def test_learn_requirements_pin_the_hosts_torch(tmp_path):
         compare.learn_requirements(_wheel(tmp_path, ["numpy>=1.24"]), "2.13.0")
 
 
+def test_torch_deps_leave_out_the_gpu_and_x86_only_packages(tmp_path):
+    with pytest.raises(compare.CheckFailed, match="no torch in"):
+        compare.torch_deps(tmp_path)
+    info = tmp_path / "torch-2.9.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(
+        "Metadata-Version: 2.1\nName: torch\nVersion: 2.9.0\n"
+        "Requires-Dist: filelock\nRequires-Dist: sympy>=1.13.3\n"
+        'Requires-Dist: nvidia-cudnn-cu12==9.10.2.21; platform_system == "Linux" and '
+        'platform_machine == "x86_64"\n'
+        'Requires-Dist: cuda-bindings<14,>=13.0.3; platform_system == "Linux"\n'
+        'Requires-Dist: triton==3.5.0; platform_system == "Linux"\n'
+        'Requires-Dist: opt-einsum>=3.3; extra == "opt-einsum"\n'
+        'Requires-Dist: setuptools; python_version >= "3.12"\n')
+    assert compare.torch_deps(tmp_path) == [
+        "filelock", "sympy>=1.13.3", 'setuptools; python_version >= "3.12"']
+
+
 def test_decided_wants_trained_then_a_decision(tmp_path):
     from edge.learning import decisions
 
