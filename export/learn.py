@@ -42,8 +42,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from edge.bundle import MODEL, MODEL_INT8, NETWORK, PIPELINE, load_bundle, write_manifest
-from edge.bundle.deploy import CURRENT, check_device_dir, deploy_bundle
+from edge.bundle import (
+    MANIFEST,
+    MODEL,
+    MODEL_INT8,
+    NETWORK,
+    PIPELINE,
+    load_bundle,
+    write_manifest,
+)
+from edge.bundle.deploy import BUNDLES, CURRENT, check_device_dir, deploy_bundle
 from edge.config import load_config
 from edge.errors import UserError
 from edge.learning import decisions
@@ -123,11 +131,26 @@ def fine_tune(module, x_tr, y_tr, x_val, y_val, epochs, lr, seed=0, stop=None, s
                          "val_ae_deg": [round(v, 4) for v in history]}
 
 
-def same_features(bundle):
+def same_features(bundle, device_dir=None):
     """The ``features_sha256`` values whose kept windows this bundle's network reads: its own
-    and its learned ancestors' (a candidate changes the network only)."""
+    and its learned ancestors' (a candidate changes the network only), and, with
+    ``device_dir``, those of the learned bundles deployed there that list one of them (a
+    candidate rolled back to this bundle ran on the same features)."""
     learned = bundle.pipeline.get("training", {}).get("learned") or {}
-    return {features_identity(bundle), *learned.get("same_features", [])}
+    ids = {features_identity(bundle), *learned.get("same_features", [])}
+    if device_dir is None:
+        return ids
+    for pipeline in sorted(Path(device_dir, BUNDLES).glob(f"*/{PIPELINE}")):
+        try:
+            info = json.loads(pipeline.read_text())
+            theirs = set(info["training"]["learned"]["same_features"])
+            sha = json.loads((pipeline.parent / MANIFEST).read_text())["files"][PIPELINE][
+                "sha256"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # not a learned bundle (or not readable): its windows are not counted
+        if theirs & ids:
+            ids.add(sha)
+    return ids
 
 
 def daemon_pid(keep_dir):
@@ -198,7 +221,7 @@ class Learner:
         segs = read_segments(self.keep_dir)  # a bad segment is named in the log and skipped
         if not segs:
             return None, f"no kept segments in {self.keep_dir} yet"
-        ids = same_features(bundle)
+        ids = same_features(bundle, self.device_dir)
         mine = [s for s in segs if s.meta.get("features_sha256") in ids]
         if len(mine) < len(segs):
             log.info("%d of %d kept segment(s) were made with other features; not used",

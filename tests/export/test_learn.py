@@ -248,6 +248,26 @@ def test_a_rolled_back_model_is_not_deployed_again(tiny_bundle, windows, tmp_pat
     assert os.readlink(dev / "current") == "bundles/first"
 
 
+def test_after_a_roll_back_the_candidates_windows_still_count(tiny_bundle, windows, tmp_path):
+    """Windows kept while a learned candidate ran carry its features_sha256; rolled back to
+    the parent, the learner still reads them (same features, other network)."""
+    bundle, ends, x, pred = windows
+    dev, cfg = device(tmp_path, tiny_bundle)
+    keep(tmp_path / "keep", bundle, ends, x, pred, pred + 5.0)
+    first = Learner(cfg).round()
+    assert first["event"] == "deployed"
+    cand = load_bundle(dev / "current")
+    os.unlink(dev / "current")
+    os.symlink("bundles/first", dev / "current")  # the daemon's roll-back
+    # the candidate's windows, kept after the round (later ends)
+    later = ends + int(ends.max()) + bundle.spec.hop
+    keep(tmp_path / "keep2", cand, later, x, pred, pred + 5.0)
+    for i, p in enumerate(sorted((tmp_path / "keep2").glob("seg-*.npz"))):
+        p.rename(tmp_path / "keep" / f"seg-{i + 10:06d}.npz")
+    got, why = Learner(cfg).data(load_bundle(dev / "current"))
+    assert why is None and got[3] == len(got[2]) // 2  # the candidate's half is new
+
+
 def test_an_int8_bundle_gets_an_int8_candidate(tiny_bundle, windows, tmp_path):
     from export.bundle_writer import write_bundle
 
