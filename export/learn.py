@@ -76,7 +76,7 @@ VALIDATION_SHARE = 0.2
 MIN_HELD_OUT = 20
 MIN_TRAIN = 40
 NO_WEIGHTS = ("bundle {path} has no network weights to learn from: re-write it with "
-              "trr-export bundle RUN --out DIR (this version)")
+              "trr-export bundle --run RUN --out DIR (this version)")
 
 
 class Stopped(Exception):
@@ -197,15 +197,22 @@ class Learner:
         return max(ends, default=-1)
 
     def _rolled_back(self):
-        shas, names = set(), set()
+        """The sha256 of every model.onnx the daemon rolled back (named by its sha256, or by
+        its bundle under the device directory)."""
+        shas = set()
         for r in decisions.read(self.keep_dir):
-            if r["event"] == "rolled_back":
-                for k in ("model_sha256", "candidate"):
-                    if isinstance(r.get(k), str):
-                        shas.add(r[k])
-                if isinstance(r.get("bundle"), str):
-                    names.add(Path(r["bundle"]).name)
-        return shas, names
+            if r["event"] != "rolled_back":
+                continue
+            for k in ("model_sha256", "candidate"):
+                if isinstance(r.get(k), str):
+                    shas.add(r[k])
+            if isinstance(r.get("bundle"), str):
+                manifest = self.device_dir / BUNDLES / Path(r["bundle"]).name / MANIFEST
+                try:
+                    shas.add(json.loads(manifest.read_text())["files"][MODEL]["sha256"])
+                except (OSError, ValueError, KeyError, TypeError):
+                    pass  # a bundle no longer there cannot be deployed again either
+        return shas
 
     def running(self):
         bundle = load_bundle(self.link)
@@ -313,8 +320,7 @@ class Learner:
         try:
             self.check("writing the candidate bundle")
             sha = write_candidate(bundle, cand, tmp, record, x[hold])
-            shas, names = self._rolled_back()
-            if sha in shas:
+            if sha in self._rolled_back():
                 why = "this model was rolled back before; not deployed again"
                 log.info("rejected: %s", why)
                 return decisions.append(self.keep_dir, "rejected", why=why, **aes, **base)

@@ -143,8 +143,8 @@ def test_a_bundle_without_weights_still_loads_and_the_learner_refuses_it(tiny_bu
                                    "learn": {"keep_dir": str(tmp_path / "keep")}}))
     with pytest.raises(Exception) as err:
         Learner(cfg).round()
-    assert "has no network weights to learn from: re-write it with trr-export bundle" \
-        in str(err.value)
+    assert "has no network weights to learn from: re-write it with trr-export bundle --run " \
+        "RUN --out DIR (this version)" in str(err.value)
 
 
 def test_a_worse_candidate_is_rejected(tiny_bundle, windows, tmp_path):
@@ -241,8 +241,12 @@ def test_a_rolled_back_model_is_not_deployed_again(tiny_bundle, windows, tmp_pat
     assert first["event"] == "deployed"
     dev, cfg = device(tmp_path / "b", tiny_bundle)
     keep(tmp_path / "b" / "keep", bundle, ends, x, pred, pred + 5.0)
-    decisions.append(tmp_path / "b" / "keep", "rolled_back", bundle=first["bundle"],
-                     model_sha256=first["candidate"])
+    # named by its bundle only: the learner finds its model in the device directory
+    import shutil
+
+    shutil.copytree(tmp_path / "a" / "dev" / "bundles" / first["bundle"],
+                    dev / "bundles" / first["bundle"])
+    decisions.append(tmp_path / "b" / "keep", "rolled_back", bundle=first["bundle"])
     rec = Learner(cfg).round()
     assert rec["event"] == "rejected" and "rolled back" in rec["why"]
     assert os.readlink(dev / "current") == "bundles/first"
