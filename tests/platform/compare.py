@@ -13,6 +13,16 @@ Host-side commands (the project's virtualenv):
   max |diff|.
 - ``predictions TELEMETRY.jsonl`` counts the predictions a ``trr-edge run`` wrote (each with
   finite angles) and fails below ``--at-least``.
+- ``learn-requirements WHEEL --torch VERSION`` prints the learn extra's requirements
+  (``trr-edge learn``) with torch pinned to VERSION (a CPU-only aarch64 release).
+- ``torch-deps SITE`` prints the requirements of the torch installed (``--no-deps``) in the
+  site directory SITE that an aarch64 CPU install needs: pip evaluates environment markers on
+  the host, not for ``--platform``, so the x86_64-only CUDA packages would be asked for.
+- ``keep DIR --bundle BUNDLE --recording FIF`` lays out a tiny learner's world in ``DIR``:
+  the bundle deployed into ``DIR/dev`` (``current``), kept segments of the recording's windows
+  in ``DIR/keep`` (labels: the recording's angles) and ``DIR/config.yaml`` (1-2 epochs).
+- ``decided KEEP_DIR`` checks that a learner round logged ``trained`` and then ``rejected``
+  or ``deployed``, and prints them.
 - ``int8 X86_FLOAT X86_INT8 ARM_FLOAT ARM_INT8`` measures the int8 model on each platform
   against that platform's float replay and the two int8 replays against each other (mean
   and max |diff|), prints them beside what the bundle's manifest records (``--bundle``), and
@@ -167,6 +177,96 @@ def device_requirements(wheel, extras=DEVICE_EXTRAS, extra_packages=None):
     if not lines:
         raise CheckFailed(f"{wheel} declares no requirements; is it the trr-edge wheel?")
     return lines
+
+
+def learn_requirements(wheel, torch_version):
+    """The learn extra's requirement lines, torch pinned to ``torch_version`` (no local
+    ``+cpu`` label)."""
+    base = set(device_requirements(wheel, extras=(), extra_packages={}))
+    lines = [r for r in device_requirements(wheel, extras=("learn",), extra_packages={})
+             if r not in base]
+    if not any(_name(r) == "torch" for r in lines):
+        raise CheckFailed(f"{wheel} has no learn extra with torch; is it this version's wheel?")
+    pin = f"torch=={torch_version.split('+')[0]}"
+    return [pin if _name(r) == "torch" else r for r in lines]
+
+
+#: Packages of a torch wheel's requirements that are GPU runtimes, never needed on the Pi.
+GPU_PACKAGES = re.compile(r"^(nvidia-|cuda-|triton$)")
+
+
+def torch_deps(site):
+    """The requirement lines of ``SITE/torch-*.dist-info`` a CPU-only aarch64 install needs:
+    no extras, nothing only for x86_64, no GPU runtime."""
+    metas = sorted(Path(site).glob("torch-*.dist-info/METADATA"))
+    if not metas:
+        raise CheckFailed(f"no torch in {site}: install it there first (pip install --no-deps "
+                          "--target)")
+    msg = email.parser.Parser().parsestr(metas[-1].read_text())
+    lines = []
+    for req in msg.get_all("Requires-Dist") or []:
+        spec, _, marker = req.partition(";")
+        if "extra" in marker or "x86_64" in marker or GPU_PACKAGES.match(_name(spec)):
+            continue
+        lines.append(req.strip())
+    return lines
+
+
+def make_keep(directory, bundle_dir, recording, epochs=2):
+    """A deploy directory, kept segments of ``recording`` and a learner's config in
+    ``directory`` (host side; see the module's docstring)."""
+    import numpy as np
+    import yaml
+
+    from edge.bundle import load_bundle
+    from edge.bundle.deploy import deploy_bundle
+    from edge.features import batch_features
+    from edge.learning.keep import Segment, features_identity, write_segment
+    from edge.model import Model
+    from edge.recordings import read_recording
+
+    d = Path(directory)
+    deploy_bundle(bundle_dir, d / "dev", name="first")
+    bundle = load_bundle(d / "dev" / "current")
+    rec = read_recording(recording)
+    spec = bundle.spec
+    ends, feats = batch_features(spec, bundle.state, rec.emg)
+    ends, x = np.asarray(ends, np.int64), np.asarray(feats, np.float32)
+    k = spec.seq_len
+    pred = np.full((len(ends), bundle.n_joints), np.nan, np.float32)
+    pred[k - 1:] = Model(bundle).predict_batched(
+        np.stack([x[i - k + 1:i + 1] for i in range(k - 1, len(ends))]))
+    angles = np.asarray(rec.angles, np.float32).T  # (n_times, J): the label at each end
+    labels = angles[np.minimum(ends - 1, angles.shape[0] - 1)]
+    meta = {"fs": spec.fs, "hop": spec.hop, "seq_len": k, "joints": list(bundle.joints.names),
+            "features_sha256": features_identity(bundle), "delay_ms": 0.0,
+            "model_sha256": bundle.manifest["files"]["model.onnx"]["sha256"]}
+    (d / "keep").mkdir(parents=True, exist_ok=True)
+    for i, part in enumerate(np.array_split(np.arange(len(ends)), 3)):
+        write_segment(d / "keep" / f"seg-{i + 1:06d}.npz", Segment(
+            end=ends[part], x=x[part], valid=np.ones(len(part), bool),
+            adapted=np.zeros(len(part), bool), pred=pred[part],
+            label_t=ends[part].astype(np.float64), label_y=labels[part], meta=meta))
+    seconds = len(ends) * spec.hop / spec.fs
+    cfg = {"bundle": str(d / "dev" / "current"),
+           "learn": {"keep_dir": str(d / "keep"), "every_labelled_s": 10, "holdout_s": 10,
+                     "epochs": epochs, "margin_deg": 0.0}}
+    (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    return f"{len(ends)} windows ({seconds:.0f} s) in 3 segments"
+
+
+def decided(keep_dir):
+    from edge.learning import decisions
+
+    recs = decisions.read(keep_dir)
+    events = [r["event"] for r in recs]
+    if len(events) < 2 or events[0] != "trained" or events[-1] not in ("rejected", "deployed"):
+        raise CheckFailed(f"{keep_dir}: the learner logged {events or 'nothing'}, expected "
+                          "trained then rejected or deployed")
+    last = recs[-1]
+    return (f"{last['event']}: running {last.get('running_ae', float('nan')):.2f} deg, "
+            f"candidate {last.get('candidate_ae', float('nan')):.2f} deg, trained "
+            f"{recs[0]['windows']} windows in {recs[0]['seconds']:.0f} s")
 
 
 # --- results ---------------------------------------------------------------------------------
@@ -353,6 +453,22 @@ def build_parser():
     p = sub.add_parser("requirements", help="the device's requirements, one a line")
     p.add_argument("wheel", help="the project's wheel")
     p.set_defaults(func=lambda a: print("\n".join(device_requirements(a.wheel))))
+    p = sub.add_parser("learn-requirements", help="the learn extra's requirements, one a line")
+    p.add_argument("wheel", help="the project's wheel")
+    p.add_argument("--torch", required=True, help="the torch version to pin")
+    p.set_defaults(func=lambda a: print("\n".join(learn_requirements(a.wheel, a.torch))))
+    p = sub.add_parser("torch-deps", help="an aarch64 CPU torch's requirements, one a line")
+    p.add_argument("site", help="the site directory torch was installed into (--no-deps)")
+    p.set_defaults(func=lambda a: print("\n".join(torch_deps(a.site))))
+    p = sub.add_parser("keep", help="a tiny learner's world: deploy dir, kept data, config")
+    p.add_argument("dir", help="where to lay it out")
+    p.add_argument("--bundle", required=True, help="the bundle to deploy (with network.npz)")
+    p.add_argument("--recording", required=True, help="a FIF recording with angles")
+    p.add_argument("--epochs", type=int, default=2, help="learn.epochs of the config")
+    p.set_defaults(func=lambda a: print(make_keep(a.dir, a.bundle, a.recording, a.epochs)))
+    p = sub.add_parser("decided", help="check the learner's decisions log")
+    p.add_argument("keep_dir", help="the learner's keep directory")
+    p.set_defaults(func=lambda a: print(decided(a.keep_dir)))
     p = sub.add_parser("angles", help="compare host and guest replays")
     p.add_argument("files", nargs="+", help="HOST.npz GUEST.npz pairs")
     p.add_argument("--tol", type=float, default=1e-3, help="degrees")
