@@ -366,14 +366,20 @@ def main(argv=None):
             stop(proc)
         for f in logs.values():
             f.close()
-        rows, errs = {}, {}
-        sample_sets = []
+        # scored per second of the session (a swap restarts the windows at another phase,
+        # so the three daemons' predictions do not share samples): the seconds where all
+        # three made predictions, each second's mean error, then means over those seconds
+        per_s = {}
         for key, _ in CONDITIONS:
             t, raw = telemetry(work / f"{key}.jsonl")
-            rows[key], err, ts = per_minute(t, raw, angles, args.minutes)
-            errs[key] = dict(zip(ts.tolist(), err.tolist(), strict=True))
-            sample_sets.append(set(ts.tolist()))
-        common = sorted(set.intersection(*sample_sets))
+            _, err, ts = per_minute(t, raw, angles, args.minutes)
+            sec = ts // int(FS)
+            per_s[key] = {int(k): float(err[sec == k].mean()) for k in np.unique(sec)}
+        common = sorted(set.intersection(*(set(v) for v in per_s.values())))
+        rows = {k: [float(np.mean([per_s[k][c] for c in common if c // 60 == m]))
+                    if any(c // 60 == m for c in common) else float("nan")
+                    for m in range(int(args.minutes))] for k, _ in CONDITIONS}
+        last5 = [c for c in common if c >= (args.minutes - 5) * 60]
         totals = {}
         for key, _ in CONDITIONS:  # every daemon read the session from its first sample on
             text = (work / f"{key}.log").read_text()
@@ -387,11 +393,10 @@ def main(argv=None):
             "label_noise_deg": LABEL_NOISE_DEG, "stamp_lag_ms": STAMP_LAG_MS,
             "gap_share": GAP_SHARE, "labelled_share": float(np.isfinite(labels[:, 0]).mean()),
             "per_minute": rows,
-            "common_samples": len(common),
-            "mean_common": {k: float(np.mean([errs[k][s] for s in common]))
+            "common_seconds": len(common),
+            "mean_common": {k: float(np.mean([per_s[k][c] for c in common]))
                             for k, _ in CONDITIONS},
-            "last5_common": {k: float(np.mean([errs[k][s] for s in common
-                                               if s >= (args.minutes - 5) * 60 * FS]))
+            "last5_common": {k: float(np.mean([per_s[k][c] for c in last5]))
                              for k, _ in CONDITIONS},
             "decisions": counts, "decision_log": recs, "run_totals": totals,
             "wall_s": round(time.time() - t_start, 1),
@@ -407,7 +412,7 @@ def main(argv=None):
         for m in range(int(args.minutes)):
             lines.append(f"| {m + 1} | " + " | ".join(f"{rows[k][m]:.2f}"
                                                       for k, _ in CONDITIONS) + " |")
-        lines.append("| all (same samples) | " + " | ".join(
+        lines.append("| whole session (the same seconds) | " + " | ".join(
             f"{result['mean_common'][k]:.2f}" for k, _ in CONDITIONS) + " |")
         lines.append("| last 5 min | " + " | ".join(
             f"{result['last5_common'][k]:.2f}" for k, _ in CONDITIONS) + " |")

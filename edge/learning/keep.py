@@ -34,6 +34,7 @@ A sequence for a target window ending at ``e`` is the windows ending at
 ``e - (seq_len-1)·hop, ..., e``, all present and valid (:func:`sequences`).
 """
 
+import hashlib
 import json
 import logging
 import os
@@ -83,10 +84,17 @@ class Segment:
         return int(self.end.shape[0])
 
 
+#: pipeline.json's records that say how a bundle came to be, not what its windows mean.
+HISTORY_KEYS = ("training", "created")
+
+
 def features_identity(bundle):
     """What the kept vectors mean: the sha256 of the bundle's pipeline.json (filters, bands,
-    windows, fitted state). A candidate that changes only the network keeps it."""
-    return bundle.manifest["files"]["pipeline.json"]["sha256"]
+    windows, fitted state, joints) without its history (:data:`HISTORY_KEYS`). A learned
+    candidate, which changes only the network and adds to the training record, keeps it."""
+    doc = {k: v for k, v in bundle.pipeline.items() if k not in HISTORY_KEYS}
+    text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _fsync_dir(path):

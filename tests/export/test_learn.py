@@ -295,32 +295,34 @@ def test_an_int8_bundle_gets_an_int8_candidate(tiny_bundle, windows, tmp_path):
     assert np.max(np.abs(q - old)) > 1.0
 
 
-def run_cli(args, env_extra=None, timeout=300):
+def run_cli(args, env_extra=None, timeout=300, cwd=ROOT):
     env = {**os.environ, "PYTHONPATH": str(ROOT), **(env_extra or {})}
     return subprocess.run([PY, "-m", "edge.cli", *args], capture_output=True, text=True,
-                          env=env, timeout=timeout, cwd=ROOT)
+                          env=env, timeout=timeout, cwd=cwd)
 
 
 def entry_point_dir(tmp_path, target):
     d = tmp_path / "ep"
-    info = d / "trr_edge_learner_here-0.dist-info"
+    # named as the project: first on the path, it hides the installed one's entry points
+    info = d / "trr_edge-0.dist-info"
     info.mkdir(parents=True)
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: trr-edge-learner-here\n"
-                                   "Version: 0\n")
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: trr-edge\nVersion: 0\n")
     (info / "entry_points.txt").write_text(f"[trr_edge.learner]\ntorch = {target}\n")
     return str(d)
 
 
 def test_cli_without_the_learner_says_which_extra(tmp_path):
+    """A learner that cannot be imported (torch absent: here an entry point, first on the
+    path, whose module does not exist) is the one line naming the extra."""
     cfg = tmp_path / "c.yaml"
     cfg.write_text("{}\n")
-    done = run_cli(["learn", "--config", str(cfg)])
+    ep = entry_point_dir(tmp_path, "no_such_learner_module:learn")
+    # run outside the checkout, whose own metadata (an editable install's) would come first
+    done = run_cli(["learn", "--config", str(cfg)], {"PYTHONPATH": f"{ep}:{ROOT}"},
+                   cwd=tmp_path)
     assert done.returncode != 0
     assert "trr-edge learn needs the learn extra: pip install 'trr-edge[learn]'" in done.stderr
     assert "Traceback" not in done.stderr
-    ep = entry_point_dir(tmp_path, "no_such_learner_module:learn")
-    done = run_cli(["learn", "--config", str(cfg)], {"PYTHONPATH": f"{ROOT}:{ep}"})
-    assert "needs the learn extra" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_cli_bad_inputs_one_line(tiny_bundle, windows, tmp_path):
