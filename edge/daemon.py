@@ -516,6 +516,10 @@ class Daemon:
             self.notifier.ready(text)
             return False
         old_sha = model_sha(self.bundle)
+        # a swap of the network alone (a learner's candidate: the same features) is judged by
+        # its live error; a bundle with other features (an operator's new model) is not: its
+        # adaptation starts over, so its first minute is not comparable with the last one
+        same = features_identity(new[1]) == features_identity(self.bundle)
         sample, carried = self._commit_reload(new)
         seconds = time.monotonic() - t0
         ident = bundle_identity(self.bundle)
@@ -530,7 +534,12 @@ class Daemon:
         self.reloads.append({"ok": True, "started": t0, "seconds": seconds, "sample": sample,
                              "bundle": ident, "carried": carried, "message": text})
         self.notifier.ready(text)
-        if model_sha(self.bundle) != old_sha:
+        if model_sha(self.bundle) != old_sha and not same:
+            log.info("swap at sample %d not judged by its live error: the new bundle's "
+                     "features differ (not a learned candidate of the running one)", sample)
+            self.watch.swapped(old_sha, model_sha(self.bundle), sample)
+            self.watch.cancel()
+        elif model_sha(self.bundle) != old_sha:
             now, superseded = self.watch.swapped(old_sha, model_sha(self.bundle), sample)
             for verdict in (superseded, now):
                 if verdict is not None:
@@ -655,13 +664,15 @@ class Daemon:
         t0 = time.monotonic()
         prev = self.previous
         worse = bundle_identity(self.bundle)
-        worse_dir = bundle_dir(self.bundle)
+        worse_dir, worse_sha = bundle_dir(self.bundle), model_sha(self.bundle)
         self.notifier.reloading(f"rolling back {worse}: {verdict.why}")
         self.safe = False
         self._go_safe("rolling back to the previous bundle")
         link = self._point_current_back(prev["directory"])
-        cfg = copy.deepcopy(prev["cfg"])
-        cfg.telemetry = self.cfg.telemetry  # the telemetry file stays the running one
+        # the running config (the operator's reloads since the swap included), the previous
+        # bundle: only the model goes back
+        cfg = copy.deepcopy(self.cfg)
+        cfg.bundle, cfg.int8 = prev["cfg"].bundle, prev["cfg"].int8
         bundle, model = prev["bundle"], prev["model"]
         step = step_for_rate(bundle.spec, cfg.rate_hz)
         sample, carried = self._commit_reload((cfg, bundle, model, step,
@@ -682,8 +693,9 @@ class Daemon:
                  "message": text}
         self.rollbacks.append(entry)
         try:
-            decisions.append(self.cfg.learn.keep_dir, "rolled_back", bundle=prev["directory"],
-                             candidate=worse_dir, running_ae=round(verdict.before, 4),
+            decisions.append(self.cfg.learn.keep_dir, "rolled_back",
+                             model_sha256=worse_sha, candidate=worse_dir,
+                             restored=prev["directory"], running_ae=round(verdict.before, 4),
                              candidate_ae=round(verdict.after, 4),
                              before_s=round(verdict.before_s, 1),
                              after_s=round(verdict.after_s, 1), why=verdict.why, link=link,

@@ -203,11 +203,12 @@ class Learner:
         for r in decisions.read(self.keep_dir):
             if r["event"] != "rolled_back":
                 continue
-            for k in ("model_sha256", "candidate"):
-                if isinstance(r.get(k), str):
-                    shas.add(r[k])
-            if isinstance(r.get("bundle"), str):
-                manifest = self.device_dir / BUNDLES / Path(r["bundle"]).name / MANIFEST
+            if isinstance(r.get("model_sha256"), str):
+                shas.add(r["model_sha256"])
+            # the daemon names the rolled-back bundle ``candidate`` (its directory) and the one
+            # it went back to ``restored``: only the first is refused
+            if isinstance(r.get("candidate"), str):
+                manifest = self.device_dir / BUNDLES / Path(r["candidate"]).name / MANIFEST
                 try:
                     shas.add(json.loads(manifest.read_text())["files"][MODEL]["sha256"])
                 except (OSError, ValueError, KeyError, TypeError):
@@ -242,7 +243,7 @@ class Learner:
         x, y, ends = sequences(mine, spec.seq_len, spec.hop, targets)
         until = self._last_until()
         n_new = int(np.sum(ends > until))
-        return (x, y, ends, n_new), None
+        return (x, y, ends, n_new, window_step(mine, spec.hop)), None
 
     # -- a round --------------------------------------------------------------------------
     def check(self, what):
@@ -259,8 +260,8 @@ class Learner:
         if got is None:
             log.info("waiting: %s", why)
             return None
-        x, y, ends, n_new = got
-        new_s = n_new * spec.hop / spec.fs
+        x, y, ends, n_new, step = got  # a sequence per kept window: every `step` samples
+        new_s = n_new * step / spec.fs
         if new_s < self.every:
             log.info("waiting: %.0f s of new labelled signal kept, a round needs %.0f s "
                      "(learn.every_labelled_s)", new_s, self.every)
@@ -268,7 +269,7 @@ class Learner:
         until = int(ends.max())
         order = np.argsort(ends, kind="stable")
         x, y, ends = x[order], y[order], ends[order]
-        n_hold = int(round(self.learn.holdout_s * spec.fs / spec.hop))
+        n_hold = int(round(self.learn.holdout_s * spec.fs / step))
         hold = np.zeros(len(ends), bool)
         hold[max(0, len(ends) - n_hold):] = True
         # no training sequence shares a window with a held-out one
@@ -286,7 +287,7 @@ class Learner:
         n_val = max(1, int(round(VALIDATION_SHARE * n_tr)))
         running = load_network(bundle.network_path)[0]
         torch.set_num_threads(1)
-        secs = (n_tr - n_val) * spec.hop / spec.fs
+        secs = (n_tr - n_val) * step / spec.fs
         self.check(f"training on {n_tr - n_val} sequences ({secs:.0f} s), validating on "
                    f"{n_val}, holding out {int(hold.sum())}; at most "
                    f"{self.learn.epochs} epoch(s) at lr {self.learn.lr:g}")
@@ -302,7 +303,7 @@ class Learner:
         aes = {"running_ae": round(running_ae, 4), "candidate_ae": round(cand_ae, 4)}
         self.check(f"held-out AE: running {running_ae:.3f} deg, candidate {cand_ae:.3f} deg "
                    f"(margin {self.learn.margin_deg:g})")
-        if running_ae - cand_ae < self.learn.margin_deg:
+        if running_ae - cand_ae < self.learn.margin_deg or running_ae - cand_ae <= 0.0:
             why = (f"not better by the margin: candidate {cand_ae:.3f} deg vs running "
                    f"{running_ae:.3f} deg on {int(hold.sum())} held-out sequences, needs "
                    f"{self.learn.margin_deg:g} deg less")
@@ -324,12 +325,20 @@ class Learner:
                 why = "this model was rolled back before; not deployed again"
                 log.info("rejected: %s", why)
                 return decisions.append(self.keep_dir, "rejected", why=why, **aes, **base)
+            if os.path.realpath(self.link) != os.path.realpath(bundle.path):
+                # the daemon rolled back (or a person deployed) while this round trained: the
+                # candidate's parent and its comparison are not the running model's any more
+                why = (f"{self.link} changed during the round (now "
+                       f"{os.path.realpath(self.link)}); the next round starts from it")
+                log.info("skipped: %s", why)
+                return decisions.append(self.keep_dir, "skipped", why=why, **aes, **base)
             self.check("deploying the candidate")
             name = f"learned-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-r{record['rounds']}"
             done = deploy_bundle(tmp, self.device_dir, name=name)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         log.info("deployed %s; %s -> %s", done.bundle_dir, done.current, done.target)
+        prune_learned(self.device_dir, keep=(done.target, done.previous))
         pid = daemon_pid(self.keep_dir)
         if pid is None:
             log.info("no running daemon in %s: the daemon loads %s at its next start",
@@ -397,6 +406,35 @@ def write_candidate(bundle, module, out, learned, x_check):
     return manifest["files"][MODEL]["sha256"]
 
 
+def window_step(segments, default):
+    """Samples between the kept windows (the daemon's prediction step: ``fs / rate_hz``),
+    the most common spacing inside the segments; ``default`` when there is none."""
+    d = np.concatenate([np.diff(s.end) for s in segments if s.n_windows > 1] or [np.zeros(0)])
+    d = d[d > 0]
+    if not len(d):
+        return int(default)
+    values, counts = np.unique(d, return_counts=True)
+    return int(values[np.argmax(counts)])
+
+
+#: Learned bundles kept in the device directory (the newest; ``current`` and the one before
+#: it are never removed: the daemon's rollback goes back to that one).
+KEEP_LEARNED = 5
+
+
+def prune_learned(device_dir, keep=(), n=KEEP_LEARNED):
+    """Remove all but the newest ``n`` learned bundles (``learned-*``) of ``device_dir``,
+    never one named in ``keep`` (link targets ``bundles/NAME``)."""
+    base = Path(device_dir) / BUNDLES
+    spared = {Path(k).name for k in keep if k}
+    found = sorted((p for p in base.glob("learned-*") if p.is_dir()),
+                   key=lambda p: p.stat().st_mtime)
+    for p in found[:-n] if n else found:
+        if p.name not in spared:
+            shutil.rmtree(p, ignore_errors=True)
+            log.info("removed the old learned bundle %s (the newest %d are kept)", p.name, n)
+
+
 def learn(config_path, once=False, every=None, device_dir=None):
     """``trr-edge learn``: rounds until SIGTERM (or one with ``once``). Returns 0."""
     stopping = []
@@ -415,6 +453,11 @@ def learn(config_path, once=False, every=None, device_dir=None):
         learner.run(once=once)
     except Stopped:
         log.info("stopped")
+    except OSError as exc:  # the keep or device directory cannot be written: one line
+        raise UserError(f"trr-edge learn: {exc.strerror or exc}"
+                        + (f": {exc.filename}" if exc.filename else "")
+                        + "; make the keep and device directories writable for the "
+                        "learner's user") from exc
     finally:
         signal.signal(signal.SIGTERM, old)
     return 0

@@ -39,6 +39,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter1d
 
 from edge.errors import UserError
+from edge.joints import JOINT_NAMES
 from edge.learning import keep
 from edge.learning.labels import LabelRing, open_labels
 from edge.learning.sync import estimate_offset
@@ -55,6 +56,8 @@ DELAY_EVERY_S = 180.0
 HOLD_S = 3.0
 #: Labels this far (ms) around a segment's windows (beyond the delay range) go with it.
 LABEL_MARGIN_MS = 1000.0
+#: Seconds between the newest kept window of an earlier run and this run's first on disk.
+RUN_GAP_S = 60.0
 #: Chunks remembered for the clock mapping.
 ANCHORS = 4096
 
@@ -104,6 +107,12 @@ class Collector:
         cfg = daemon.cfg
         self.labels_cfg, self.learn_cfg = cfg.labels, cfg.learn
         bundle = daemon.bundle
+        if tuple(bundle.joints.names) != tuple(JOINT_NAMES):
+            raise UserError(f"labels {spec.text}: the bundle's joints "
+                            f"({len(bundle.joints.names)}: {', '.join(bundle.joints.names[:3])}, "
+                            "...) are not the 15 the camera labels give, in their order "
+                            "(edge.joints); learning while in use needs a 15-angle bundle, or "
+                            "run without labels.source")
         self.fs = float(bundle.spec.fs)
         self.n_channels = int(bundle.spec.n_channels)
         self.labels = LabelRing()
@@ -118,6 +127,7 @@ class Collector:
                             f"data ({exc.strerror or exc}); create it writable for the "
                             "daemon's user or point learn.keep_dir elsewhere") from exc
         self.segment_samples = learn.segment_s * self.fs
+        self.run_offset = self._run_offset()
         self.delay_fixed = cfg.labels.delay_ms is not None
         self.delay_ms = cfg.labels.delay_ms
         self.delay_note = "fixed" if self.delay_fixed else "not estimated yet"
@@ -144,6 +154,18 @@ class Collector:
         self._stop = threading.Event()
         self._thread = None
         self._lock = threading.Lock()  # one writer of segments: the thread, or stop()
+
+    def _run_offset(self):
+        """Where this run's sample count starts on disk: a minute after the newest kept
+        window of an earlier run (0 for an empty ring)."""
+        for path in reversed(keep.list_segments(self.keep.dir)):
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    if z["end"].shape[0]:
+                        return int(z["end"][-1]) + int(RUN_GAP_S * self.fs)
+            except (OSError, ValueError, KeyError, EOFError):
+                continue
+        return 0
 
     def _ring(self, bundle):
         step = self.daemon.step
@@ -283,6 +305,14 @@ class Collector:
                 return  # no EMG yet: a label of nothing
             if rows.shape[1] != self.label_y.shape[1]:
                 return
+            # the labels stay in time order: after a stall the sample count stood still while
+            # the clock went on, and labels mapped across it could come out of order
+            last = self.label_t[-1] if len(self.label_t) else -np.inf
+            order = t > np.maximum.accumulate(np.r_[last, t[:-1]])
+            if not order.all():
+                t, rows = t[order], rows[order]
+                if not len(t):
+                    return
             ok = np.isfinite(rows).all(axis=1)
             if len(self.label_t):  # the span from the last label before these counts too
                 t = np.r_[self.label_t[-1], t]
@@ -354,9 +384,11 @@ class Collector:
                     delay_source=("fixed" if self.delay_fixed else
                                   "estimated" if self.delay_ms is not None else "none"),
                     labels=self.spec.text)
-        seg = keep.Segment(end=end, x=x, valid=valid, adapted=adapted, pred=pred,
-                           label_t=self.label_t[a:b].copy(), label_y=self.label_y[a:b].copy(),
-                           meta=meta)
+        # on disk the sample count goes on from the ring's newest (a restarted daemon counts
+        # from 0 again): later segments end later, and no sequence joins two runs
+        seg = keep.Segment(end=end + self.run_offset, x=x, valid=valid, adapted=adapted,
+                           pred=pred, label_t=self.label_t[a:b] + self.run_offset,
+                           label_y=self.label_y[a:b].copy(), meta=meta)
         y = keep.labels_at(seg, self.fs, max_gap_ms=self.labels_cfg.max_gap_ms)
         self.windows_kept += len(end)
         self.windows_labelled += int(np.isfinite(y).all(axis=1).sum())

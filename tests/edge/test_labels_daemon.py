@@ -445,3 +445,25 @@ def test_arrival_times_map_labels_within_a_millisecond(loaded, tmp_path):
     true = np.array([1000.5, 4321.0, 9000.25])
     got = c.to_samples(100.0 + true / FS)
     assert np.abs(got - true).max() < 0.5, got - true  # half a sample: 1 ms at 500 Hz
+
+
+def test_a_restarted_daemon_keeps_counting_on_from_the_rings_newest_window(loaded, tmp_path):
+    """The sample count starts at 0 in every daemon process; on disk it goes on a minute after
+    the newest kept window, so the ring prunes its oldest and no sequence joins two runs."""
+    bundle, model = loaded
+    n, f, j = 20, bundle.spec.n_features, bundle.n_joints
+    old = keep.Segment(end=np.arange(n, dtype=np.int64) * 50 + 90_000,
+                       x=np.zeros((n, f), np.float32), valid=np.ones(n, bool),
+                       adapted=np.ones(n, bool), pred=np.full((n, j), np.nan, np.float32),
+                       label_t=np.zeros(0), label_y=np.zeros((0, j), np.float32), meta={})
+    keep.write_segment(tmp_path / keep.segment_name(1), old)
+    d = Daemon(config("synthetic", tmp_path, "lsl:never-opened"), bundle, model, sink=Hand())
+    c = d.collector
+    assert c.run_offset == 90_000 + 19 * 50 + 60 * 500
+    ring = c.windows
+    for k in range(3):  # this run's first windows, from sample 0 on
+        c.on_window(600 + 50 * k, np.zeros(f, np.float32), True, False)
+    c._segment(ring, 0, ring.count)
+    segs = keep.read_segments(tmp_path)
+    assert [s.path.name for s in segs] == ["seg-000001.npz", "seg-000002.npz"]
+    assert segs[1].end[0] == c.run_offset + 600 > segs[0].end[-1]

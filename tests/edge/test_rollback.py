@@ -206,7 +206,10 @@ def test_a_swap_that_makes_the_live_error_worse_is_rolled_back(bundle, candidate
     assert rb["before"] == pytest.approx(4.0) and rb["after"] == pytest.approx(8.0)
     assert [v.decision for v in d.swaps] == ["rolled_back"]
     recs = [r for r in decisions.read(tmp_path / "keep") if r["event"] == "rolled_back"]
-    assert len(recs) == 1 and recs[0]["bundle"] == a_dir, recs
+    assert len(recs) == 1 and recs[0]["restored"] == a_dir, recs
+    assert recs[0]["candidate"] == os.path.realpath(dev / "bundles" / "b")
+    assert recs[0]["model_sha256"] == load_bundle(dev / "bundles" / "b").manifest[
+        "files"]["model.onnx"]["sha256"]  # what the learner refuses to deploy again
     assert recs[0]["running_ae"] == pytest.approx(4.0)
     assert recs[0]["candidate_ae"] == pytest.approx(8.0)
     # counted: the summary line and the live view

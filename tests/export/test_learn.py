@@ -246,7 +246,10 @@ def test_a_rolled_back_model_is_not_deployed_again(tiny_bundle, windows, tmp_pat
 
     shutil.copytree(tmp_path / "a" / "dev" / "bundles" / first["bundle"],
                     dev / "bundles" / first["bundle"])
-    decisions.append(tmp_path / "b" / "keep", "rolled_back", bundle=first["bundle"])
+    # as the daemon writes it: the rolled-back bundle's directory, and the one it went back to
+    decisions.append(tmp_path / "b" / "keep", "rolled_back",
+                     candidate=str(dev / "bundles" / first["bundle"]),
+                     restored=str(dev / "bundles" / "first"))
     rec = Learner(cfg).round()
     assert rec["event"] == "rejected" and "rolled back" in rec["why"]
     assert os.readlink(dev / "current") == "bundles/first"
