@@ -216,10 +216,10 @@ def load(work, args, out):
         return time.time(), c.user + c.system
 
     total = args.load_minutes * 60
-    marks = {"without the learner": (60.0, total / 2 - 10),
-             "with the learner training": (total / 2 + 20, total - 10)}
-    for name, (a, b) in marks.items():
-        if name.startswith("with") and learner is None:
+    marks = {"without the learner": (60.0, total / 2 - 10, False),
+             "with the learner training": (total / 2 + 20, total - 10, True)}
+    for name, (a, b, learning) in marks.items():
+        if learning and learner is None:
             learner = start(["nice", "-n", "15", BIN / "trr-edge", "learn", "--config", cfg],
                             logs["learner"])
             lproc = psutil.Process(learner.pid)
@@ -271,7 +271,16 @@ def per_minute(t, raw, angles, minutes):
             for m in range(int(minutes))], err, t
 
 
-def plot(rows, path):
+def swaps_of(log_text):
+    """Minutes of the session at which the learning daemon swapped models (its log)."""
+    import re
+
+    return [int(m.group(1)) / FS / 60.0
+            for m in re.finditer(r"(?:reloaded|rolled back) in \d+ ms from sample (\d+)",
+                                 log_text)]
+
+
+def plot(rows, path, swaps=()):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -280,6 +289,9 @@ def plot(rows, path):
     fig, ax = plt.subplots(figsize=(7, 3.6))
     for key, label in CONDITIONS:
         ax.plot(np.arange(1, len(rows[key]) + 1), rows[key], marker="o", label=label)
+    for i, m in enumerate(swaps):
+        ax.axvline(m + 0.5, color="tab:green", alpha=0.25, lw=1,
+                   label="a learned model deployed" if i == 0 else None)
     ax.set_xlabel("minute of the session")
     ax.set_ylabel("mean absolute error (deg)")
     ax.grid(alpha=0.3)
@@ -399,6 +411,7 @@ def main(argv=None):
             "last5_common": {k: float(np.mean([per_s[k][c] for c in last5]))
                              for k, _ in CONDITIONS},
             "decisions": counts, "decision_log": recs, "run_totals": totals,
+            "swaps_min": swaps_of((work / "learn.log").read_text()),
             "wall_s": round(time.time() - t_start, 1),
         }
         (out / "results.json").write_text(json.dumps(result, indent=1))
@@ -419,7 +432,7 @@ def main(argv=None):
         lines.append("")
         lines.append("decisions: " + ", ".join(f"{v} {k}" for k, v in counts.items()))
         (out / "table.md").write_text("\n".join(lines) + "\n")
-        plot(rows, out / "learning.png")
+        plot(rows, out / "learning.png", result["swaps_min"])
         print("\n".join(lines))
         log(f"wrote {out}/results.json, results.csv, table.md, learning.png")
     finally:

@@ -346,6 +346,9 @@ def test_a_bundle_with_other_features_starts_the_adaptation_over(bundle, tmp_pat
     assert d.reloads[0]["ok"] and not d.reloads[0]["carried"], d.reloads
     assert state.startswith("adapting"), state
     assert "the adaptation starts over" in d.reloads[0]["message"]
+    # an operator's new model (other features) is not judged by its live error: its first
+    # minute is unadapted, so it is not compared with the adapted one before it
+    assert d.watch.pending is None
 
 
 def test_the_learners_decisions_are_logged_once_and_counted(bundle, tmp_path, caplog):
