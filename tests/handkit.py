@@ -177,16 +177,13 @@ def offline_guarded(bundle_dir, cfg, emg, step, chunk=10):
     return out
 
 
-class Running:
-    """The daemon in a thread, stopped (and joined) on exit."""
+class Started:
+    """A daemon already made, run in a thread, stopped (and joined) on exit."""
 
-    def __init__(self, cfg, source, hand, duration_s=120.0, model=None):
-        bundle = load_bundle(cfg.bundle)
-        model = Model(bundle) if model is None else model(bundle)
-        self.daemon = Daemon(cfg, bundle, model, source=source, sink=hand)
-        hand.newest = lambda: self.daemon.pipeline.n_samples
-        self.thread = threading.Thread(target=self.daemon.run,
-                                       kwargs={"duration_s": duration_s}, daemon=True)
+    def __init__(self, daemon, duration_s=None):
+        self.daemon = daemon
+        self.thread = threading.Thread(target=daemon.run, kwargs={"duration_s": duration_s},
+                                       daemon=True)
 
     def __enter__(self):
         self.thread.start()
@@ -194,8 +191,18 @@ class Running:
 
     def __exit__(self, *exc):
         self.daemon.request_stop()
-        self.thread.join(15)
+        self.thread.join(20)
         assert not self.thread.is_alive(), "the daemon did not stop"
+
+
+class Running(Started):
+    """The daemon of ``cfg`` on ``source`` and ``hand``, in a thread, stopped on exit."""
+
+    def __init__(self, cfg, source, hand, duration_s=120.0, model=None):
+        bundle = load_bundle(cfg.bundle)
+        model = Model(bundle) if model is None else model(bundle)
+        super().__init__(Daemon(cfg, bundle, model, source=source, sink=hand), duration_s)
+        hand.newest = lambda: self.daemon.pipeline.n_samples
 
 
 def wait_until(predicate, timeout=120.0, what="the condition"):

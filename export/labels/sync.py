@@ -1,34 +1,14 @@
-"""Label/EMG synchronisation: estimate the constant delay of the angle labels and remove it.
+"""Label/EMG synchronisation of a recording: estimate the constant delay of the angle labels
+and remove it (``trr-export sync``).
 
-Camera angle labels reach the recording later than the EMG that caused the motion, by a fixed
-but unknown system latency.  The procedure (the authors' method, written anew here):
-
-1. EMG: Butterworth band-pass 15–50 Hz, order 4, applied **zero-phase** (forward and
-   backward; this is offline, and a causal filter's group delay would bias the estimate),
-   then the Hilbert envelope ``S`` per channel.
-2. Move and hold commands: ``M_i = S_i − H_{i−1}``, ``H_i = H_{i−1} + M_i / fs`` (a leaky
-   integrator with a one-second time constant; ``H_{−1}`` is the mean envelope of the first
-   second, so the move command does not start with a step). ``a(t) = max over channels |M|``.
-3. Angles: Gaussian-smoothed (sigma 40 ms, 20 samples at 500 Hz), differentiated (central
-   differences, deg/s), smoothed again with the same sigma; ``b(t) = max over joints |v|``.
-4. Per quarter of the recording: the shift ``s`` in −400 … +1000 ms (−200 … +500 samples at
-   500 Hz) in steps of 10 ms (5 samples) that maximises the Pearson correlation of ``a(t)``
-   (over the quarter) and ``b(t + s)`` (``b`` may reach past the quarter's end; ``a`` and
-   ``b`` are computed once over the whole recording, no filter restarts at the borders).
-5. The overall shift is the peak of the mean correlation curve of the confident quarters.
+The estimate is :func:`edge.learning.sync.estimate_offset` (its docstring gives the method:
+move activity of the EMG against the joints' speed, per quarter, and when a report is not
+applicable); this module adds what a recording needs.
 
 Sign convention: a positive shift means the labels lag the EMG (they were recorded late);
 :func:`apply_offset` moves them back with ``label[t] <- label[t + shift]``.  The ``shift``
 samples that would come from beyond the end (or, for a negative shift, before the start) hold
 the nearest label and :func:`sync_recording` marks them with a ``BAD_sync`` annotation.
-
-No guessing: a quarter is confident when its peak correlation reaches ``min_correlation``
-(:data:`MIN_CORRELATION`, chosen from the peaks of matched and mismatched EMG/angle pairs,
-see ``docs/sync.md``).  The report is not applicable (``applied`` False, ``status`` and ``reason``
-say why, the shift to apply is 0) when fewer than two quarters are confident ("weak"), when a
-confident quarter's shift is more than ``agree_ms`` from the overall shift ("disagree"), or
-when the overall peak lies on the edge of the search range ("edge": the true delay may lie
-outside it).
 """
 
 from dataclasses import replace

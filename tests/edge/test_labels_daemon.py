@@ -4,12 +4,13 @@ label stream going away and coming back, the free-space floor, the delay estimat
 running buffer, and the loop's prediction count with labels on and off."""
 
 import json
-import threading
 import time
 import uuid
 
 import numpy as np
 import pytest
+from handkit import Started as Running
+from handkit import wait_until
 
 from edge.bundle import load_bundle
 from edge.config import check_values, load_config
@@ -118,30 +119,6 @@ def config(source, keep_dir, labels=None, **learn):
     for k, v in learn.items():
         setattr(cfg.learn, k, v)
     return cfg
-
-
-def wait_until(predicate, timeout=60.0, what="the condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return
-        time.sleep(0.02)
-    assert predicate(), f"timed out after {timeout:.0f} s waiting for {what}"
-
-
-class Running:
-    def __init__(self, daemon):
-        self.daemon = daemon
-        self.thread = threading.Thread(target=daemon.run, daemon=True)
-
-    def __enter__(self):
-        self.thread.start()
-        return self.daemon
-
-    def __exit__(self, *exc):
-        self.daemon.request_stop()
-        self.thread.join(20)
-        assert not self.thread.is_alive(), "the daemon did not stop"
 
 
 # ------------------------------------------------------------------ the grammar
