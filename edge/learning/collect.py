@@ -42,7 +42,6 @@ from edge.errors import UserError
 from edge.joints import JOINT_NAMES
 from edge.learning import keep
 from edge.learning.labels import LabelRing, open_labels
-from edge.learning.sync import estimate_offset
 
 log = logging.getLogger(__name__)
 
@@ -436,6 +435,10 @@ class Collector:
         idx = np.where(ok, np.arange(n), 0)
         np.maximum.accumulate(idx, out=idx)
         y = y[idx]
+        # scipy.signal (and what it imports) only once a delay is estimated: the daemon's
+        # cold start stays without it
+        from edge.learning.sync import estimate_offset
+
         report = estimate_offset(emg, y.T, self.fs, n_segments=n_seg, min_segment_s=30.0,
                                  warn=False)
         if report.applied:
@@ -476,6 +479,8 @@ class Collector:
         g[:first] = g[first]
         idx = np.where(have, np.arange(len(grid)), 0)
         np.maximum.accumulate(idx, out=idx)
+        from edge.learning.sync import estimate_offset  # scipy.signal: as estimate_delay
+
         rep = estimate_offset(emg, g[idx].T, self.fs, n_segments=n_seg, min_segment_s=30.0,
                               warn=False)
         return float(rep.offset_ms) if rep.applied else None
