@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from edge.bundle.load import load_bundle
+from edge.durable import fsync_dir
 from edge.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -227,7 +228,7 @@ def switch_current(device_dir, target):
     except BaseException:
         _remove(link_tmp)
         raise
-    _fsync_dir(device)
+    fsync_dir(device)
     return previous
 
 
@@ -243,17 +244,3 @@ def deployed_target(bundle_path):
     if len(parts) != 2 or parts[0] != BUNDLES:
         return None
     return path.parent, target
-
-
-def _fsync_dir(path):
-    """Make the switch durable (a power cut right after must not bring the old link back)."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass  # some file systems refuse fsync on a directory; the rename is still atomic
-    finally:
-        os.close(fd)

@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.durable import write_durable
 from edge.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -97,35 +98,11 @@ def features_identity(bundle):
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _fsync_dir(path):
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def write_segment(path, seg):
-    """Write ``seg`` to ``path`` atomically (a temporary name, fsync, rename)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
+    """Write ``seg`` to ``path`` atomically (:func:`edge.durable.write_durable`)."""
     arrays = {k: np.asarray(getattr(seg, k)) for k in ARRAYS}
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(seg.meta)), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-    return path
+    return write_durable(path, lambda f: np.savez(f, meta=np.array(json.dumps(seg.meta)),
+                                                  **arrays))
 
 
 def read_segment(path):

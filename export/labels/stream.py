@@ -34,7 +34,6 @@ written.
 import errno
 import json
 import logging
-import os
 import shutil
 import threading
 import time
@@ -43,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.durable import fsync_dir, write_durable  # noqa: F401 - re-exported
 from edge.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -62,36 +62,6 @@ FINAL_BYTES_PER_SAMPLE_EXTRA = 15 * 4 + 2 * 8
 
 def chunk_name(i):
     return f"chunk-{i:06d}.npz"
-
-
-def fsync_dir(path):
-    """Make a rename in ``path`` durable (a no-op where directories cannot be opened)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def write_durable(path, write):
-    """``write(file)`` to ``path`` through a temporary name, fsync'd and renamed into place."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # a full disk gets its space back
-        raise
-    fsync_dir(path.parent)
 
 
 def is_disk_full(exc):
