@@ -13,9 +13,11 @@ training side re-centres each training recording:
    ``D E D`` with ``D = diag(s / s') = diag(1 / std(z))`` (exactly the window's empirical
    covariance under the new z-score: windows are mean-centred, so the mean cancels), then
    OAS; the new reference is the Riemannian mean of those covariances.  From that window on
-   every window is ``OAS(D E D)`` whitened by the new reference.  The features keep z-scoring
-   with the bundle's statistics (the block sums never mix two z-scores); the re-scaling is
-   per window, O(n_channels^2).
+   every window is ``OAS(D E D)`` whitened by the new reference.  The streaming features
+   fold the new geometry into their constants at that moment
+   (:meth:`edge.features.stream.StreamingFeatures` multiplies the filters' scale and state
+   and the block sums already held by ``D``, and whitens with :attr:`tangent_invsqrt`), so
+   after the switch a window costs what it costs without adaptation.
 3. So that no model sequence mixes two geometries, the last windows' ``E`` are kept in a ring
    and their tangent vectors are recomputed at the switch (:attr:`switch_vectors`);
    :class:`edge.pipeline.Pipeline` writes them over the cached ones before it appends the
@@ -40,7 +42,10 @@ tangent vector) and ``(mean, std)`` the bundle's ``distance_stats``; a bundle wi
 gets the statistics of the adaptation window's own windows at the switch
 (:func:`session_log_stats`).  A window with any band's ``z`` above ``potato_sigma``, or with a
 channel flat in every band (window variance under ``FLAT_VARIANCE`` of the z-score's:
-shrinkage hides a flat channel from the distance), is an artifact: invalid like a NaN
+shrinkage hides a flat channel from the distance), is an artifact (:meth:`is_artifact` compares
+squared distances, the sums of the squared log eigenvalues the tangent map computed anyway,
+with ``exp(2 (mean + sigma std))``; the variances are the window's, which the block sums
+hold): invalid like a NaN
 window. While adapting only the flat check gates: the bundle's statistics are distances of training
 windows to their own session's mean, and before the switch the distances are to the bundle's
 reference, which a new session lies far from (on a session of another synthetic subject half
@@ -163,13 +168,22 @@ class Adaptation:
         self.stats_source = "bundle" if self.stats is not None else None
         # the current geometry: scale d (per band and channel), channel order, reference
         self.scale = np.ones((b, c))
-        self._scale2 = np.ones((b, c))
-        self._var = np.zeros((b, c))
         self._outer = np.ones((b, c, c))
         self.perm = None
         self.shift = 0
         self.reference = np.array(state.reference, dtype=float)
         self.invsqrt = np.array(state.reference_invsqrt, dtype=float)
+        #: ``invsqrt`` in the device's channel order (what the features whiten with: a
+        #: rotation is undone by the tangent map's output order), updated in place
+        self.tangent_invsqrt = self.invsqrt.copy()
+        # the gate's per-window buffers and limits
+        self._flat_limit = FLAT_VARIANCE * spec.window  # on window x variance
+        self._channel_max = np.zeros(c)
+        self._sq = np.zeros((b, c))
+        self._d2 = np.zeros(b)
+        self._ones_c = np.ones(c)
+        self._potato_limit2 = self._drift_limit2 = None
+        self._set_stats(self.stats)
         self.adapted = False
         self.offset = 0  # samples of the stream before its last reset
         self.samples = 0  # samples processed in all
@@ -184,8 +198,8 @@ class Adaptation:
         self._ring = np.zeros((size if self.enabled else 0, b, c, c))
         self._ring_ends = np.full(size if self.enabled else 0, -1, dtype=np.int64)
         self._ring_head = 0
-        self._bands_tmp = np.zeros((b, c, c))
-        self._z = np.zeros(b)
+        self._seg_sum = np.zeros((b, c))
+        self._seg_sq = np.zeros((b, c))
         self._rows, self._cols, w = upper_coefficients(c)
         self._inv_weights = 1.0 / w
         self._lmat = np.zeros((b, c, c))
@@ -215,6 +229,32 @@ class Adaptation:
             return "adapted"
         left = max(self.target - self.samples, 0) / self.spec.fs
         return f"adapting ({math.ceil(left)} s left)"
+
+    def _set_stats(self, stats):
+        """The gate's squared-distance limits per band from ``[mean, std]`` of the log
+        distances: ``z > sigma`` exactly when ``max(d, EIGEN_FLOOR) > exp(mean + sigma
+        std)``, so when ``d**2`` exceeds the square of that (every window where the limit
+        lies below the floor: -1)."""
+        self.stats = stats
+        if stats is None:
+            self._potato_limit2 = self._drift_limit2 = None
+            return
+
+        def limit2(sigma):
+            t = np.exp(stats[:, 0] + sigma * stats[:, 1])
+            return np.where(t >= EIGEN_FLOOR, t * t, -1.0)
+
+        self._potato_limit2 = limit2(self.potato_sigma)
+        self._drift_limit2 = limit2(DRIFT_GATE_SIGMA)
+
+    def session_scaling(self):
+        """``(inv_std, offset)`` of the session's z-score, shape ``(n_bands, n_channels)``
+        each: the features' filters scale by ``inv_std`` and the z-scored value is the
+        filter output minus ``offset`` (what :class:`edge.features.stream.StreamingFeatures`
+        folds in at the switch, and at the start of a stream handed an adapted session)."""
+        inv_std = self.scale / np.asarray(self.state.std)
+        mean = np.asarray(self.state.mean) + np.asarray(self.state.std) * self._zmean
+        return inv_std, mean * inv_std
 
     def adapted_state(self):
         """The session's state (z-score and reference) as a FeatureState, or None before the
@@ -262,8 +302,10 @@ class Adaptation:
                 mask = np.ones(keep, dtype=bool)
                 mask[rel] = False
                 seg = seg[..., mask]
-        self._zsum += seg.sum(axis=-1)
-        self._zsq += np.einsum("bct,bct->bc", seg, seg)
+        np.add.reduce(seg, axis=-1, out=self._seg_sum)
+        np.einsum("bct,bct->bc", seg, seg, out=self._seg_sq)
+        self._zsum += self._seg_sum
+        self._zsq += self._seg_sq
         self._zn += seg.shape[-1]
 
     # ------------------------------------------------------------------ per window
@@ -280,52 +322,39 @@ class Adaptation:
         self._switch(end)
         return True
 
-    def covariances(self, covs, emp):
-        """The window's covariance in the current geometry (``covs`` itself before the switch).
-
-        Parameters
-        ----------
-        covs : ndarray, shape (n_bands, n_channels, n_channels)
-            OAS of ``emp`` (the bundle's z-score).
-        emp : ndarray, same shape
-            The window's empirical covariance.
-        """
-        if not self.adapted:
-            return covs
-        np.multiply(emp, self._outer, out=self._bands_tmp)
-        shrunk = oas_shrink(self._bands_tmp, self.spec.window)
-        if self.perm is not None:
-            shrunk = shrunk[:, self.perm][:, :, self.perm]
-        return shrunk
-
-    def is_artifact(self, vector, emp):
+    def is_artifact(self, centred_diagonal, log_eigenvalues):
         """True when a channel is flat in every band, or the window's distance is beyond the
         potato's threshold in any band.
 
         Parameters
         ----------
-        vector : ndarray, shape (n_features,)
-        emp : ndarray, shape (n_bands, n_channels, n_channels)
-            The window's empirical covariance under the bundle's z-score.
+        centred_diagonal : ndarray, shape (n_bands, n_channels)
+            ``window`` times the window's variances in the current geometry
+            (:attr:`edge.core.covariance.BlockCovariance.centred_diagonal`).
+        log_eigenvalues : ndarray, same shape
+            Of the window's whitened covariances
+            (:attr:`edge.core.tangent.TangentMap.log_eigenvalues`).
         """
         if self.potato_sigma <= 0:
             return False
-        np.multiply(np.einsum("bii->bi", emp), self._scale2, out=self._var)
-        if (self._var < FLAT_VARIANCE).all(axis=0).any():
+        np.maximum.reduce(centred_diagonal, axis=0, out=self._channel_max)
+        if np.minimum.reduce(self._channel_max) < self._flat_limit:
             return True
-        if self.stats is None or self.collecting:
+        if self._potato_limit2 is None or self.collecting:
             return False
-        return self._zscores(vector).max() > self.potato_sigma
+        return self._beyond(log_eigenvalues, self._potato_limit2)
 
-    def _zscores(self, vector):
-        d = np.linalg.norm(vector.reshape(self.spec.n_bands, -1), axis=1)
-        np.log(np.maximum(d, EIGEN_FLOOR), out=self._z)
-        self._z -= self.stats[:, 0]
-        self._z /= self.stats[:, 1]
-        return self._z
+    def _beyond(self, log_eigenvalues, limit2):
+        """Whether any band's squared distance (its squared log eigenvalues summed) exceeds
+        ``limit2``; no allocation."""
+        sq, d2 = self._sq, self._d2
+        np.multiply(log_eigenvalues, log_eigenvalues, out=sq)
+        np.matmul(sq, self._ones_c, out=d2)
+        np.subtract(d2, limit2, out=d2)
+        return np.maximum.reduce(d2) > 0
 
-    def after_window(self, end, emp, covs, vector, valid):
-        """Keep the window for the switch, or follow drift after it.
+    def collect(self, end, emp, valid):
+        """Keep a window for the switch (while collecting).
 
         Parameters
         ----------
@@ -333,25 +362,30 @@ class Adaptation:
             Last sample since the reset.
         emp : ndarray, shape (n_bands, n_channels, n_channels)
             Its empirical covariance under the bundle's z-score.
-        covs : ndarray, same shape
-            Its covariance in the current geometry.
-        vector : ndarray, shape (n_features,)
         valid : bool
             False for bad, numerically failed and artifact windows.
         """
-        if self.collecting:
-            h = self._ring_head
-            self._ring[h] = emp
-            self._ring_ends[h] = end
-            self._ring_head = (h + 1) % len(self._ring)
-            if valid and (end - self.spec.window + 1) % self.spec.hop == 0 \
-                    and self.n_collected < len(self._collected):
-                self._collected[self.n_collected] = emp
-                self.n_collected += 1
-        elif self.adapted and self.rate > 0 and valid:
-            if self.potato_sigma <= 0 and self._zscores(vector).max() > DRIFT_GATE_SIGMA:
-                return
-            self._drift(vector)
+        h = self._ring_head
+        self._ring[h] = emp
+        self._ring_ends[h] = end
+        self._ring_head = (h + 1) % len(self._ring)
+        if valid and (end - self.spec.window + 1) % self.spec.hop == 0 \
+                and self.n_collected < len(self._collected):
+            self._collected[self.n_collected] = emp
+            self.n_collected += 1
+
+    @property
+    def following(self):
+        """Whether accepted windows move the reference (after the switch, ``rate`` > 0)."""
+        return self.adapted and self.rate > 0
+
+    def follow(self, vector, log_eigenvalues):
+        """Follow drift with an accepted window (when :attr:`following`); with the potato
+        off only windows within ``DRIFT_GATE_SIGMA``."""
+        if self.potato_sigma <= 0 and self._drift_limit2 is not None and \
+                self._beyond(log_eigenvalues, self._drift_limit2):
+            return
+        self._drift(vector)
 
     def _drift(self, vector):
         """``R <- R^1/2 expm(rate logm(R^-1/2 C R^-1/2)) R^1/2``: the tangent vector already
@@ -368,7 +402,15 @@ class Adaptation:
         ref = (ref + np.swapaxes(ref, -1, -2)) / 2
         self.reference = ref
         self.invsqrt = invsqrtm(ref)
+        self._device_order_invsqrt()
         self.n_drift_updates += 1
+
+    def _device_order_invsqrt(self):
+        inv = self.invsqrt
+        if self.perm is not None:
+            back = np.argsort(self.perm)
+            inv = inv[:, back][:, :, back]
+        self.tangent_invsqrt[...] = inv
 
     # ------------------------------------------------------------------ the switch
     def _switch(self, end):
@@ -396,11 +438,11 @@ class Adaptation:
         inv = invsqrtm(ref)
         if self.stats is None:
             dist = np.linalg.norm(logm(inv[None] @ covs @ inv[None]), axis=(-2, -1))
-            self.stats = session_log_stats(dist)
+            self._set_stats(session_log_stats(dist))
             self.stats_source = "session"
         self.scale, self._outer, self.perm, self.shift = scale, outer, perm, shift
-        self._scale2 = scale ** 2
         self.reference, self.invsqrt = ref, inv
+        self._device_order_invsqrt()
         self.adapted = True
         # the windows a sequence may still hold, recomputed in the new geometry
         keep = self._ring_ends >= 0

@@ -142,6 +142,7 @@ class BlockCovariance:
         self._stats_in = np.zeros((g, c * c, 2))
         self._stats_in[:, :, 1] = np.eye(c).reshape(-1)
         self._centred = self._stats_in[:, :, 0].reshape(g, c, c)
+        self._diag_centred = self._stats_in[:, :: c + 1, 0]
         self._stats = np.zeros((g, 1, 2))
         self._scale = np.zeros((g, 1, 1))
         self._shift = np.zeros((g, 1))
@@ -270,6 +271,33 @@ class BlockCovariance:
                 end = self.n_seen - 1
                 if end >= window - 1 and (end - window + 1) % step == 0:
                     on_window(end, self.window_covariance())
+
+    def rescale(self, factor):
+        """Multiply every group's signal by ``factor`` (per group and channel) in the sums
+        already held, as if the samples pushed so far had been ``factor`` times larger: the
+        next windows' covariances are then those of the re-scaled stream (to rounding).
+
+        Parameters
+        ----------
+        factor : ndarray, shape (n_groups, n_channels)
+        """
+        factor = np.asarray(factor, dtype=float)
+        if factor.shape != (self.n_groups, self.n_channels):
+            raise ValueError(f"factor must have shape {(self.n_groups, self.n_channels)}, "
+                             f"got {factor.shape}")
+        aug = np.ones((self.n_groups, self.n_channels + 1))
+        aug[:, : self.n_channels] = factor
+        outer = aug[:, :, None] * aug[:, None, :]  # [x; u] [x; u]ᵀ with x scaled
+        self._ring *= outer
+        self._cur *= outer
+        self._emp_end = None
+
+    @property
+    def centred_diagonal(self):
+        """The last window's ``window`` times its empirical variances, shape ``(n_groups,
+        n_channels)``: a view of an internal buffer, valid as :attr:`empirical` is (no
+        division, no copy: what a per-window check of flat channels needs)."""
+        return self._diag_centred
 
     @property
     def empirical(self):

@@ -202,8 +202,8 @@ class FilterBank:
         if scale.shape != (self.n_bands, self.n_channels):
             raise ValueError(f"scale must have shape {(self.n_bands, self.n_channels)}, "
                              f"got {scale.shape}")
-        self.scale = scale
-        self._scale = np.ascontiguousarray(scale[:, :, None])
+        self.scale = np.ascontiguousarray(scale)
+        self._scale = self.scale[:, :, None]  # a view: rescale() updates both
         self.last_row = float(last_row)
         # every band's chain state in the kernel's layout: (n_bands, n_channels, n_sections, 2)
         self._state = np.zeros((self.n_bands, self.n_channels, k, 2))
@@ -293,6 +293,25 @@ class FilterBank:
             block[3] = 1 - i
 
         return run, commit
+
+    def rescale(self, factor):
+        """From now on, output ``factor`` times what it would have (per band and channel), as
+        if ``scale`` had been ``scale * factor`` from the start.
+
+        The filters are linear and their state is kept in the scaled units, so the state is
+        multiplied too: the next outputs are exactly those of the re-scaled stream (to
+        rounding).  The block steps already built keep working (their buffers are updated in
+        place).
+
+        Parameters
+        ----------
+        factor : ndarray, shape (n_bands, n_channels)
+        """
+        factor = np.asarray(factor, dtype=float)
+        if factor.shape != self.scale.shape:
+            raise ValueError(f"factor must have shape {self.scale.shape}, got {factor.shape}")
+        self.scale *= factor
+        self._live *= factor[:, :, None]
 
     def gains(self, n=None):
         """Per band, the sum of the absolute impulse response of its chain (the largest

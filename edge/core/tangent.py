@@ -185,6 +185,32 @@ class TangentMap:
         self.finite = True
         self.apply = self._make_apply()
 
+    @property
+    def log_eigenvalues(self):
+        """The log eigenvalues (floored at ``EIGEN_FLOOR``) of each group's whitened matrix in
+        the last call, shape ``(n_groups, n_channels)``: an internal buffer, valid until the
+        next call. Their squares sum to the squared norm of the group's tangent vector (its
+        Riemannian distance to the reference), with no pass over the vector."""
+        return self._vals
+
+    def reorder(self, perm):
+        """Give the vectors of ``covs[:, perm][:, :, perm]`` from now on (an electrode
+        rotation undone) while the callers still pass ``covs`` (and the reference's inverse
+        square root) in their own order: the permutation is folded into the product that
+        picks the weighted upper triangle, so it costs nothing per call.
+
+        Whitening commutes with a simultaneous permutation of rows and columns, and so does
+        the logarithm: entry ``(i, j)`` of the permuted logarithm is entry
+        ``(perm[i], perm[j])`` of the unpermuted one. ``perm`` None: the identity.
+        """
+        c = self.n_channels
+        rows, cols, weights = upper_coefficients(c)
+        p = np.arange(c) if perm is None else np.asarray(perm, dtype=np.int64)
+        if sorted(p.tolist()) != list(range(c)):
+            raise ValueError(f"perm must be a permutation of range({c}), got {perm!r}")
+        self._select[...] = 0.0
+        self._select[p[rows] * c + p[cols], np.arange(len(rows))] = weights
+
     def __call__(self, covs, ref_invsqrt, out):
         """Write the tangent vectors of ``covs`` at the reference into ``out``.
 

@@ -34,10 +34,10 @@ class FusedStep:
     ``_filters`` (a :class:`~edge.core.filters.FilterBank`), ``_cov``
     (:class:`~edge.core.covariance.BlockCovariance`) and ``_tangent``
     (:class:`~edge.core.tangent.TangentMap`); the new windows' buffers ``_ends``,
-    ``_vectors``, ``_valid`` and ``_count``; ``_chunk_bad``, ``_processed``, ``_bounded``,
-    ``_y_bound``, the stash ``_pend``/``_pend_n`` and the methods ``_raw_work``,
-    ``_stash``, ``_zscored``, ``_adapted_window`` and ``_numeric_failure``.  ``_fast`` is
-    the step (or None) that ``_make_fast`` built.
+    ``_vectors``, ``_valid`` and ``_count``; ``_chunk_bad``, ``_processed``, ``_overflow``,
+    the stash ``_pend``/``_pend_n`` and the methods ``_raw_work``, ``_stash``, ``_zscored``,
+    ``_adapted_window``, ``_judge`` and ``_numeric_failure``.  ``_fast`` is the step (or None)
+    that ``_make_fast`` built.
     """
 
     def _fast_split(self, x, pend):
@@ -77,17 +77,18 @@ class FusedStep:
         if cov.block != n or not 0 < n <= bank.block_max:
             return None
         ad = self.adaptation
-        adapted_window, zscored = self._adapted_window, self._zscored
+        adapted_window, zscored, judge = self._adapted_window, self._zscored, self._judge
         filter_block, commit = bank.block_step(n)
         ends_window, push_block = cov.next_block_ends_window, cov.push_block
         window_cov = cov.window_covariance
         tangent = self._tangent.apply
         row = [None, None]  # self._vectors and its first row as (n_bands, n_tangent)
-        invsqrt = self.state.reference_invsqrt
+        # with an adaptation, its reference in the device's order (updated in place)
+        invsqrt = self.state.reference_invsqrt if ad is None else ad.tangent_invsqrt
         first_end, settle = spec.window - 1, self.settle
         skip = self.invalid == "skip"
-        check = skip and not self._bounded  # the overflow check of _contain_overflow
-        bound = self._y_bound
+        overflow = self._overflow  # (on, bound): the check of _contain_overflow, which an
+        # adaptation's switch updates in place
         sat2 = None if self.saturation is None else self.saturation ** 2
         errstate, isfinite = np.errstate, math.isfinite
         low, high = np.minimum.reduce, np.maximum.reduce
@@ -106,7 +107,8 @@ class FusedStep:
                 if not (isfinite(squares) if sat2 is None else squares < sat2):
                     return False
                 y, y_t = filter_block(x)
-                if check and not (-bound <= low(y, axis=None) and high(y, axis=None) <= bound):
+                if overflow[0] and not (-overflow[1] <= low(y, axis=None)
+                                        and high(y, axis=None) <= overflow[1]):
                     return False  # not committed: the state the chunk came with stays
                 commit()
                 self._chunk_bad = NO_BAD
@@ -117,7 +119,9 @@ class FusedStep:
                 if ad is not None:  # in the general path's order
                     if ad.collecting:
                         ad.accumulate(zscored(y), self._processed, NO_BAD)
-                    adapted_window(0, end, window_cov())  # the gate and switch included
+                        adapted_window(0, end, window_cov())  # the switch included
+                    else:  # the session folded into the constants: the plain step, gated
+                        judge(0, end, tangent(window_cov(), invsqrt, row[1]))
                     self._processed += n
                     ad.samples = ad.offset + self._processed
                     return True

@@ -104,11 +104,17 @@ class StreamingFeatures(FusedStep):
         self._grow(max(4, spec.hop // self.step + 1))
         self._pend = np.zeros((c, 2 * spec.window))
         self._raw = {}
+        self._zbuf = {}
+        self._y = None  # the filter output being windowed by the general path
+        self._gains = None
+        self._overflow = [False, 0.0]  # the fused step's overflow check: (on, bound)
         if adaptation is not None and adaptation.active and invalid != "skip":
             raise ValueError("adaptation and artifact gating need invalid='skip'")
         self.adaptation = adaptation if adaptation is not None and adaptation.active else None
         self.switch_index = None
         self._limits()
+        if self.adaptation is not None and self.adaptation.adapted:
+            self._fold_session()  # a session handed over already adapted (a reload)
         self.reset()
 
     @property
@@ -124,14 +130,21 @@ class StreamingFeatures(FusedStep):
 
     def _limits(self):
         """Decide whether the overflow check can be left out, and build the steady state."""
+        self._bounds()
+        self._fast = self._make_fast()
+
+    def _bounds(self):
+        """Whether the overflow check can be left out, under the current z-score."""
         # With a saturation limit every sample entering the filters is below it, so no output
         # can exceed saturation x the chain's gain x 1/std: when that is far inside the bound,
         # no value can be absurd and the check is left out (the filters start from zero state
         # and restart only through that check).
-        gains = self._filters.gains() if self._saturation is not None else [None]
+        if self._saturation is not None and self._gains is None:
+            self._gains = self._filters.gains()  # the chain's, whatever the scale: once
+        gains = self._gains if self._saturation is not None else [None]
         self._bounded = None not in gains and 2.0 * self._saturation * max(
             g * float(self._inv_std[b].max()) for b, g in enumerate(gains)) <= self._y_bound
-        self._fast = self._make_fast()
+        self._overflow[:] = [self.invalid == "skip" and not self._bounded, self._y_bound]
 
     def _grow(self, capacity):
         self.capacity = capacity
@@ -287,7 +300,9 @@ class StreamingFeatures(FusedStep):
         if ad is not None:
             if ad.collecting:
                 ad.accumulate(self._zscored(y), self._processed, self._chunk_bad)
+            self._y = y  # a switch inside the chunk re-scales the rest of it
             self._cov.push(y, self._on_window)
+            self._y = None
         elif skip:
             # a window whose numbers overflow is skipped, not fatal: no warnings either
             with np.errstate(all="ignore"):
@@ -302,9 +317,17 @@ class StreamingFeatures(FusedStep):
         if tail is not None:
             self._stash(tail)
         return self._count
+
     def _zscored(self, y):
-        """The z-scored bands of a filter output ``y`` (rows ``:n_channels``), a new array."""
-        return y[:, : self.spec.n_channels] - self._offset
+        """The z-scored bands of a filter output ``y`` (rows ``:n_channels``): a work array
+        reused for the next chunk of the same length."""
+        n = y.shape[-1]
+        buf = self._zbuf.get(n)
+        if buf is None:
+            if len(self._zbuf) >= self.WORK_CACHE:
+                self._zbuf.clear()
+            buf = self._zbuf[n] = np.empty((self.spec.n_bands, self.spec.n_channels, n))
+        return np.subtract(y[:, : self.spec.n_channels], self._offset, out=buf)
 
     def _contain_overflow(self, y):
         """Samples whose filtered, z-scored value is absurd (beyond ``Z_LIMIT`` standard
@@ -377,24 +400,55 @@ class StreamingFeatures(FusedStep):
         self.n_numeric_failures += 1
 
     def _adapted_window(self, i, end, covs):
-        """:meth:`_on_window` with an adaptation: the switch, the window in the current
-        geometry, the artifact gate, then the adaptation's bookkeeping (skip mode)."""
+        """:meth:`_on_window` with an adaptation: the switch, the window's tangent vector,
+        then :meth:`_judge` (skip mode)."""
         ad = self.adaptation
-        emp = self._cov.empirical
         if ad.before_window(end):
             self.switch_index = i
-        self._artifact[i] = False
+            self._fold_session(end)
+            covs = self._cov.window_covariance()  # the same window in the session's geometry
         with np.errstate(all="ignore"):
-            if _finite_sum(emp):
-                covs = ad.covariances(covs, emp)
-            ok = self._finite_tangent(i, emp, covs, ad.invsqrt)
-        v = self._vectors[i]
+            ok = self._finite_tangent(i, None, covs, ad.tangent_invsqrt)
+        self._judge(i, end, ok)
+
+    def _judge(self, i, end, ok):
+        """The adaptation's part of window ``i`` once its tangent vector is written (``ok``:
+        its numbers were finite): the artifact gate, from the window's variances and the
+        tangent map's log eigenvalues; the window kept for the switch, or drift followed."""
+        ad = self.adaptation
+        self._artifact[i] = False
         if not ok:
             self._numeric_failure(i)
-            ad.after_window(end, emp, covs, v, False)
-            return
-        if self._valid[i] and ad.is_artifact(v, emp):
+        elif self._valid[i] and ad.is_artifact(self._cov.centred_diagonal,
+                                               self._tangent.log_eigenvalues):
             self._valid[i] = False
             self._artifact[i] = True
             ad.n_artifacts += 1
-        ad.after_window(end, emp, covs, v, bool(self._valid[i]))
+        if ad.collecting:
+            ad.collect(end, self._cov.empirical, bool(self._valid[i]))
+        elif ok and self._valid[i] and ad.following:
+            ad.follow(self._vectors[i], self._tangent.log_eigenvalues)
+
+    def _fold_session(self, end=None):
+        """Fold the adaptation's session geometry into the constants, so that every window
+        from now on comes out of the filters, the block sums and the tangent map in it: the
+        filters' scale (and state) and the block sums already held are multiplied by the
+        ratio of the session's z-score to the current one, the offset becomes the session's,
+        the tangent map undoes the rotation in its output order, and the features whiten
+        with the adaptation's ``tangent_invsqrt``.  ``end``: the switch window's last sample,
+        inside the chunk the general path is windowing, whose later samples are re-scaled
+        too (so the switch does not depend on the chunking)."""
+        ad = self.adaptation
+        c = self.spec.n_channels
+        inv_std, offset = ad.session_scaling()
+        factor = inv_std / self._inv_std
+        self._filters.rescale(factor)
+        self._cov.rescale(factor)
+        if end is not None and self._y is not None:
+            rest = self._y[:, :c, end - self._processed + 1 :]
+            rest *= factor[:, :, None]
+        self._inv_std = inv_std
+        self._offset = offset[:, :, None]
+        self._y_bound = Z_LIMIT - float(np.abs(self._offset).max())
+        self._tangent.reorder(ad.perm)
+        self._bounds()  # the fused step reads them: it stays as it is

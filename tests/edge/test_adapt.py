@@ -300,3 +300,25 @@ def test_the_fused_steady_state_step_adapts_as_the_general_path(setup, step):
         np.testing.assert_array_equal(a[1], b[1])
     assert ad1.n_artifacts == ad2.n_artifacts > 0
     np.testing.assert_array_equal(ad1.reference, ad2.reference)
+
+
+def test_a_session_handed_over_adapted_is_folded_in_from_its_first_window(setup):
+    """A reload to a bundle with the same features hands the adapted session to a new
+    StreamingFeatures (Pipeline.release_session): it starts in the session's geometry,
+    its windows the batch features under the session's state."""
+    spec, state, _, session = setup
+    ad = Adaptation(spec, state, spec.hop, seconds=5.0)
+    first = StreamingFeatures(spec, state, invalid="skip", adaptation=ad)
+    first.push(session[:, :3000])
+    assert ad.adapted
+    first.reset()  # what release_session does: the stream ends here for it
+    second = StreamingFeatures(spec, state, invalid="skip", adaptation=ad)
+    rest = session[:, 3000:]
+    vecs = []
+    for i in range(0, rest.shape[1], 173):
+        second.push(rest[:, i : i + 173])
+        vecs.append(second.vectors.copy())
+    vecs = np.concatenate(vecs)
+    _, want = batch_features(spec, ad.adapted_state(), rest)
+    assert len(vecs) == len(want) > 50
+    assert np.abs(vecs - want).max() < 1e-9

@@ -160,3 +160,30 @@ def test_session_statistics_ignore_gross_outliers():
     knocked = session_log_stats(d)
     assert np.allclose(clean[:, 0], 1.0, atol=0.03) and np.allclose(clean[:, 1], 0.2, atol=0.02)
     assert np.abs(knocked - clean).max() < 0.02
+
+
+def test_the_gate_is_the_distance_z_score_of_the_vectors_it_lets_out(sessions):
+    """The gate compares squared distances (the tangent map's log eigenvalues) with a limit
+    per band: it refuses exactly the windows whose own vectors' z-score
+    ``(log ||v_b|| - mean) / std`` exceeds the threshold in some band."""
+    spec, per_subject = sessions
+    with_stats, _, clean = per_subject[1]
+    noisy = clean.copy()
+    rng = np.random.default_rng(3)
+    for k, lo in enumerate(range(20000, 60000, 8000)):  # open contacts, one channel at a time
+        noisy[k % 8, lo : lo + 800] += 8 * clean[k % 8].std() * rng.standard_normal(800)
+    ad = Adaptation(spec, with_stats, spec.hop, potato_sigma=2.5)
+    sf = StreamingFeatures(spec, with_stats, invalid="skip", adaptation=ad)
+    art, vecs = [], []
+    for i in range(0, noisy.shape[1], 250):
+        sf.push(noisy[:, i : i + 250])
+        art += sf.artifact.tolist()
+        vecs.append(sf.vectors.copy())
+    vecs, art = np.concatenate(vecs), np.array(art)
+    mean, std = with_stats.distance_stats[:, 0], with_stats.distance_stats[:, 1]
+    z = (np.log(np.linalg.norm(vecs.reshape(len(vecs), spec.n_bands, -1), axis=-1))
+         - mean) / std
+    beyond = (z > 2.5).any(axis=1)
+    assert 20 < art.sum() < 0.5 * len(art)
+    clear = np.abs(z.max(axis=1) - 2.5) > 1e-9  # not on the threshold to rounding
+    np.testing.assert_array_equal(art[clear], beyond[clear])
