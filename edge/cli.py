@@ -62,7 +62,8 @@ def cmd_run(args):
 
     overrides = {"bundle": args.bundle, "source": args.source, "hand": args.hand,
                  "rate_hz": args.rate, "telemetry": args.telemetry,
-                 "duration_s": args.duration, "int8": args.int8 or None}
+                 "duration_s": args.duration,
+                 "int8": True if args.int8 else (False if args.float else None)}
     overrides["view"] = args.view  # --view [HOST:]PORT over the config's view:
     overrides["also"] = args.also  # --also SINK (repeatable) replaces the config's also:
 
@@ -88,10 +89,12 @@ def cmd_run(args):
     bundle = load_bundle(cfg.bundle)
     # the validation `check` runs, before the model is loaded (Daemon runs it again)
     validate(cfg, bundle)
-    daemon = Daemon(cfg, bundle, Model(bundle, quantized=cfg.int8))
+    model = Model.chosen(bundle, cfg.int8)
+    daemon = Daemon(cfg, bundle, model)
     daemon.config_loader = read_config  # SIGHUP: re-read, re-validate, swap or keep the old
     daemon.install_signals()
     log.info("%s", bundle.summary())
+    log.info("model: %s", model.choice)
     population_notice(bundle, cfg)
     log.info("source %s -> hand %s at %g Hz (a prediction every %d samples)", cfg.source,
              cfg.hand, cfg.rate_hz, daemon.step)
@@ -181,7 +184,22 @@ def cmd_check(args):
         print(f"config {args.config}: ok (source {cfg.source}, hand {cfg.hand}, "
               f"{cfg.rate_hz:g} Hz)")
     print(bundle.summary())
+    print(model_choices(bundle, cfg.int8 if cfg is not None else None))
     print(f"ok: {len(bundle.manifest['files'])} files verified against the manifest")
+
+
+def model_choices(bundle, requested=None):
+    """The model `run` takes here, and on every other platform the bundle records an int8
+    difference for (``check``'s line)."""
+    from edge.model import choose_int8, runtime_platform
+
+    here = runtime_platform()
+    lines = [f"model here ({here['machine']}): {choose_int8(bundle, requested, here)[1]}"]
+    for d in bundle.int8_deltas:
+        if d.machine and d.machine != here["machine"]:
+            there = {"machine": d.machine, "isa": list(d.isa)}
+            lines.append(f"model on {d.machine}: {choose_int8(bundle, requested, there)[1]}")
+    return "\n".join(lines)
 
 
 def cmd_record_playback(args):
@@ -268,9 +286,15 @@ def build_parser():
                    "(default: none)")
     r.add_argument("--duration", type=positive_float,
                    help="stop after this many seconds (default: run until stopped)")
-    r.add_argument("--int8", action="store_true",
-                   help="run the bundle's int8 model (model.int8.onnx) instead of the float "
-                   "one (default: the config's int8, else the float model)")
+    which = r.add_mutually_exclusive_group()
+    which.add_argument("--int8", action="store_true",
+                       help="run the bundle's int8 model (model.int8.onnx) (default: the "
+                       "config's int8, else int8 where the bundle records it within one servo "
+                       "step of the float model on this platform, else float; 'check' says "
+                       "which)")
+    which.add_argument("--float", action="store_true",
+                       help="run the bundle's float model (model.onnx) whatever the config "
+                       "and the bundle say")
     r.add_argument("--summary-every", type=positive_float,
                    help="seconds between summary lines (default: the config's, else 10)")
     r.add_argument("--adapt", type=nonnegative_float, metavar="SECONDS",

@@ -129,7 +129,7 @@ class LearnConfig:
 #: The daemon's own top-level keys: ``(name, annotation, default)``.
 TOP_LEVEL = (("bundle", str | None, None), ("source", str, "synthetic"),
              ("hand", str, "none"), ("rate_hz", float, 10.0), ("telemetry", str | None, None),
-             ("duration_s", float | None, None), ("int8", bool, False),
+             ("duration_s", float | None, None), ("int8", bool | None, None),
              ("log_level", str, "info"),
              ("also", list | None, None))  # observer outputs beside the hand (docs/lsl.md)
 #: The daemon's own sections.

@@ -567,7 +567,8 @@ class Daemon:
         bundle = load_bundle(cfg.bundle)
         validate(cfg, bundle, **self._checks)  # as `check` does
         bundle.check_source(self.source.fs, self.source.n_channels)
-        model = Model(bundle, quantized=cfg.int8)
+        model = Model.chosen(bundle, cfg.int8)
+        log.info("%s: model %s", where, model.choice)
         step = step_for_rate(bundle.spec, cfg.rate_hz)
         guard = make_guard(bundle, cfg)
         telemetry = self.telemetry

@@ -72,6 +72,55 @@ def runtime_platform(cpuinfo="/proc/cpuinfo"):
             "isa": cpu_isa(cpuinfo)}
 
 
+#: The int8 model runs by default where the bundle records it at most this far from the float
+#: model on this platform (max |int8 - float| over every angle, degrees): one position step
+#: of a Dynamixel servo (360 / 4096), so no hand can move differently.
+INT8_EXACT_DEG = 360.0 / 4096
+
+
+def choose_int8(bundle, requested=None, here=None):
+    """Whether to run the bundle's int8 model, and why (for ``check`` and the daemon's log).
+
+    Parameters
+    ----------
+    bundle : edge.bundle.Bundle
+    requested : bool or None
+        The config's ``int8`` (``--int8``: True, ``--float``: False); None (the default):
+        int8 where the bundle's recorded difference for this platform (the same machine and
+        integer instruction set, :func:`runtime_platform`) is within :data:`INT8_EXACT_DEG`.
+    here : dict, optional
+        :func:`runtime_platform` (default: this process's).
+
+    Returns
+    -------
+    use : bool
+    reason : str
+        E.g. ``"int8 (auto: |int8 - float| max 0.061 deg on aarch64 (asimd asimddp), within
+        one servo step)"``.
+    """
+    if requested is not None:
+        return bool(requested), ("int8 (asked for)" if requested else "float (asked for)")
+    if bundle.int8_path is None:
+        return False, "float (the bundle has no int8 model)"
+    here = runtime_platform() if here is None else here
+    same = [d for d in bundle.int8_deltas if d.machine == here["machine"]]
+    delta = next((d for d in same if tuple(d.isa) == tuple(here["isa"])), None)
+    where = f"{here['machine']} ({' '.join(here['isa']) or 'no listed integer features'})"
+    if delta is None and same:
+        return False, (f"float (auto: the bundle's int8 difference on {here['machine']} was "
+                       f"measured with {' '.join(same[0].isa) or 'other CPU features'}, this "
+                       f"CPU has {' '.join(here['isa']) or 'none of those'}: other integer "
+                       "kernels)")
+    if delta is None:
+        return False, (f"float (auto: the bundle records no int8 difference on {where}; "
+                       "measure it there, docs/bundle.md)")
+    if delta.max_abs_diff_deg <= INT8_EXACT_DEG:
+        return True, (f"int8 (auto: {delta.describe()}, within one servo step of "
+                      f"{INT8_EXACT_DEG:.3f} deg)")
+    return False, (f"float (auto: {delta.describe()}, beyond one servo step of "
+                   f"{INT8_EXACT_DEG:.3f} deg)")
+
+
 def int8_difference(bundle, sequences, threads=1):
     """The int8 model's difference from the float model on ``sequences``, on this machine.
 
@@ -105,10 +154,20 @@ class Model:
         Use the int8 model of the bundle.
     threads : int
         Intra-op threads (1 on the device).
+
+    Attributes
+    ----------
+    kind : str
+        ``"int8"`` or ``"float"``.
+    choice : str
+        Why this model runs (:meth:`chosen`'s reason; else the kind).
     """
 
     def __init__(self, bundle, quantized=False, threads=1):
         import onnxruntime as ort
+
+        self.kind = "int8" if quantized else "float"
+        self.choice = self.kind
 
         path = bundle.model_file(quantized)
         try:
@@ -138,6 +197,15 @@ class Model:
         self._one = np.zeros((1, *want), dtype=np.float32)
         self._out = np.zeros((1, self.n_joints), dtype=np.float32)
         self._binding = self._bind(ort)
+
+    @classmethod
+    def chosen(cls, bundle, requested=None, threads=1):
+        """The model :func:`choose_int8` picks for the config's ``int8`` (``requested``), its
+        reason in :attr:`choice`."""
+        use, reason = choose_int8(bundle, requested)
+        model = cls(bundle, quantized=use, threads=threads)
+        model.choice = reason
+        return model
 
     def _bind(self, ort):
         """An I/O binding of the one-sequence buffers, or None where this ONNX Runtime has

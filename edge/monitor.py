@@ -215,6 +215,7 @@ class Monitor:
         self.stale_predictions = 0  # from signal older than the bound: not sent (pipeline)
         self.hand_state = None  # callable giving the hand's answers, when the hand has any
         self.adapt_status = None  # callable giving the adaptation's state (the pipeline's)
+        self.model_kind = None  # "int8" or "float": the model running (the pipeline's)
         # callable giving the learning's counts as text, or None when there is nothing to say
         self.learn_status = None
         self.labels_status = None  # callable giving the labels' state (the label collector's)
@@ -303,6 +304,7 @@ class Monitor:
             f"{self.stalls} | artifact windows {self.artifact_windows}"
             + (f" | stale {self.stale_predictions}" if self.stale_predictions else "")
             + ("" if self.adapt_status is None else f" | adapt {self.adapt_status()}")
+            + ("" if self.model_kind is None else f" | model {self.model_kind}")
             + self._learn_text()
             + ("" if self.labels_status is None else f" | {self.labels_status()}")
             + self._hand_text()

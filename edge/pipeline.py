@@ -147,6 +147,7 @@ class Pipeline:
         self.last_angles = None
         if monitor is not None:
             monitor.adapt_status = self.adapt_state  # the summary line says where it is
+            monitor.model_kind = getattr(model, "kind", None)  # and which model runs
 
     def adapt_state(self):
         """``off``, ``adapting (N s left)`` or ``adapted``."""

@@ -33,7 +33,10 @@ from edge.bundle import (
     OUTPUT_NAME,
     PIPELINE,
     SCHEMA_VERSION,
+    BundleError,
+    int8_deltas,
     load_bundle,
+    sha256_file,
     write_manifest,
 )
 from edge.errors import UserError
@@ -240,7 +243,60 @@ def refuse_workstation_kind(run_dir):
             "with 'trr-export evaluate')")
 
 
-def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False):
+def read_int8_platforms(paths):
+    """The ``int8.platforms`` entries measured elsewhere, from JSON files (one entry, or a
+    list of them: what the emulated aarch64 check writes, ``run/aarch64-int8.json``).
+
+    Returns
+    -------
+    list of dict
+        Each checked as the manifest's entries are (machine, ONNX Runtime, ISA, the two
+        differences); an entry may name the int8 model it was measured on
+        (``model_sha256``), which the writer then compares with its own.
+    """
+    entries = []
+    for path in paths:
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise UserError(f"--int8-platform {path} does not exist; it is the record of the "
+                            "int8 check on another platform (tests/platform/aarch64.sh writes "
+                            "run/aarch64-int8.json)") from None
+        except (OSError, ValueError) as exc:
+            raise UserError(f"--int8-platform {path} is not a JSON record: {exc}") from exc
+        for i, entry in enumerate(data if isinstance(data, list) else [data]):
+            try:
+                int8_deltas({"int8": {"platforms": [entry]}}, f"{path} entry {i}")
+            except BundleError as exc:
+                raise UserError(str(exc)) from exc
+            entries.append(entry)
+    return entries
+
+
+def others_of(entries, here, int8_model, say):
+    """The records of other platforms to add to the writer's own measurement (``here``):
+    each must name no other int8 model than ``int8_model`` (``model_sha256``: the
+    quantisation is deterministic, so the same run gives the same model); a record of the
+    writer's own platform is left out (the writer measured it just now)."""
+    out, sha = [], sha256_file(int8_model)
+    for e in entries:
+        if e.get("model_sha256") not in (None, sha):
+            raise UserError(f"the --int8-platform record of {e['machine']} was measured on "
+                            f"another int8 model (sha256 {e['model_sha256'][:12]}..., this "
+                            f"run's is {sha[:12]}...): measure this bundle's int8 model there")
+        if e["machine"] == here["machine"] and list(e.get("isa", [])) == here["isa"]:
+            say(f"int8: the record of {e['machine']} is this platform's: measured here instead")
+            continue
+        say("int8: |int8 - float| mean {:.3f}, max {:.3f} deg on {} ({}), recorded there".format(
+            e["mean_abs_diff_deg"], e["max_abs_diff_deg"], e["machine"],
+            " ".join(e.get("isa", [])) or "no ISA flags"))
+        out.append(dict(e, model_sha256=sha))
+    return out
+
+
+def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False,
+                 int8_platforms=()):
     """Write a verified bundle from a training run.
 
     Parameters
@@ -252,6 +308,11 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False
         ``overwrite`` (checked before the export starts, see :func:`check_bundle_out`).
     quantize : {None, "int8"}
     overwrite : bool
+    int8_platforms : sequence of path
+        Records of the int8 model's difference measured on other platforms
+        (:func:`read_int8_platforms`), added to the manifest after the writer's own; with
+        ``quantize="int8"`` only. The daemon runs int8 by default where such a record says
+        it is exact (``edge.model.choose_int8``).
 
     Returns
     -------
@@ -264,6 +325,10 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False
                         "'trr-export train'")
     if quantize not in (None, "int8"):
         raise UserError(f"--quantize must be int8, got {quantize!r}")
+    if int8_platforms and quantize != "int8":
+        raise UserError("--int8-platform records the int8 model's difference on another "
+                        "platform: add --int8 so the bundle has that model")
+    elsewhere = read_int8_platforms(int8_platforms)
     refuse_workstation_kind(run_dir)
     check_bundle_out(out_dir, overwrite)
     run, net, (x_val, y_val) = load_run(run_dir)
@@ -331,7 +396,7 @@ def write_bundle(run_dir, out_dir, quantize=None, progress=None, overwrite=False
                 "mean_abs_diff_deg": here["mean_abs_diff_deg"],
                 "float_mae_deg": float(np.mean(np.abs(f_out - y_val))),
                 "int8_mae_deg": float(np.mean(np.abs(q_out - y_val))),
-                "platforms": [here],
+                "platforms": [here, *others_of(elsewhere, here, tmp / MODEL_INT8, say)],
             }
             say("int8: |int8 - float| mean {mean_abs_diff_deg:.3f}, max {max_abs_diff_deg:.3f} "
                 "deg on {machine} ({isa}), validation MAE {float_mae_deg:.2f} -> "

@@ -300,7 +300,7 @@ def cmd_bundle(args):
     from export.bundle_writer import write_bundle
 
     write_bundle(args.run, args.out, quantize="int8" if args.int8 else None, progress=print,
-                 overwrite=args.force)
+                 overwrite=args.force, int8_platforms=args.int8_platform or ())
 
 
 def cmd_predict(args):

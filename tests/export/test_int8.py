@@ -17,7 +17,15 @@ from testkit import user_error
 
 from edge.bundle import BundleError, Int8Delta, int8_deltas, load_bundle
 from edge.cli import main as edge_main
-from edge.model import INT8_ISA, cpu_isa, int8_difference, runtime_platform
+from edge.errors import UserError
+from edge.model import (
+    INT8_EXACT_DEG,
+    INT8_ISA,
+    choose_int8,
+    cpu_isa,
+    int8_difference,
+    runtime_platform,
+)
 from export.bundle_writer import INT8_SCHEME, quantize_int8, write_bundle
 
 # VPMADDUBSW (x86 AVX2, AVX-512 without VNNI) adds two u8 x s8 products into int16
@@ -169,3 +177,87 @@ def test_cpu_isa_reads_x86_flags_and_arm_features(tmp_path):
     assert got == {"machine": platform.machine(), "onnxruntime": onnxruntime.__version__,
                    "isa": ["asimd", "asimddp", "i8mm"]}
     assert set(cpu_isa()) <= set(INT8_ISA)
+
+
+# --------------------------------------------------------------------------- the default model
+
+ARM = {"machine": "aarch64", "onnxruntime": "1.23.2", "isa": ["asimd", "asimddp"],
+       "n_sequences": 289, "mean_abs_diff_deg": 0.0081, "max_abs_diff_deg": 0.061}
+
+
+def with_platforms(bundle_dir, here_max, *others):
+    """The bundle's manifest with this platform's max difference set to ``here_max`` and
+    ``others`` added (the manifest itself is not hashed)."""
+    m = json.loads((bundle_dir / "manifest.json").read_text())
+    m["int8"]["platforms"][0]["max_abs_diff_deg"] = here_max
+    m["int8"]["platforms"] += list(others)
+    (bundle_dir / "manifest.json").write_text(json.dumps(m))
+    return load_bundle(bundle_dir)
+
+
+def test_int8_is_the_default_only_where_the_bundle_records_it_exact(bundle_copy, capsys):
+    bundle = with_platforms(bundle_copy, 0.5, ARM)
+    arm_here = {"machine": "aarch64", "isa": ["asimd", "asimddp"]}
+    use, why = choose_int8(bundle, None, arm_here)
+    assert use and why.startswith("int8 (auto: ") and "max 0.061 deg on aarch64" in why
+    assert INT8_EXACT_DEG == pytest.approx(0.0879, abs=1e-4)  # one step of a 4096-step servo
+    # the same machine with other integer kernels: the record does not apply
+    use, why = choose_int8(bundle, None, {"machine": "aarch64", "isa": ["asimd"]})
+    assert not use and "other integer kernels" in why
+    # this platform: recorded beyond one servo step
+    use, why = choose_int8(bundle, None)
+    assert not use and "beyond one servo step" in why
+    # no record at all
+    use, why = choose_int8(bundle, None, {"machine": "riscv64", "isa": []})
+    assert not use and "records no int8 difference on riscv64" in why
+    # asked for, either way: no question
+    assert choose_int8(bundle, True)[0] and not choose_int8(bundle, False, arm_here)[0]
+    # check says what run takes here and on every other platform recorded
+    assert edge_main(["check", "--bundle", str(bundle_copy)]) in (0, None)
+    out = capsys.readouterr().out
+    assert f"model here ({platform.machine()}): float (auto: " in out
+    assert "model on aarch64: int8 (auto: " in out
+
+
+def test_run_takes_the_int8_model_where_it_is_exact_and_says_so(bundle_copy, caplog):
+    with_platforms(bundle_copy, 0.01)  # within one servo step here
+    caplog.set_level("INFO")
+    args = ["run", "--bundle", str(bundle_copy), "--duration", "0.3", "--summary-every", "0.1"]
+    assert edge_main(args) in (0, None)
+    assert "model: int8 (auto: " in caplog.text and "| model int8" in caplog.text
+    caplog.clear()
+    assert edge_main([*args, "--float"]) in (0, None)
+    assert "model: float (asked for)" in caplog.text and "| model float" in caplog.text
+    # and the float model where the record says it is not exact
+    with_platforms(bundle_copy, 0.5)
+    caplog.clear()
+    assert edge_main(args) in (0, None)
+    assert "model: float (auto: " in caplog.text and "| model float" in caplog.text
+
+
+def test_the_writer_adds_records_of_other_platforms(int8_bundle, tiny_bundle, tmp_path,
+                                                    capsys):
+    sha = json.loads((int8_bundle[0] / "manifest.json").read_text())["files"][
+        "model.int8.onnx"]["sha256"]
+    rec = tmp_path / "aarch64-int8.json"
+    rec.write_text(json.dumps({**ARM, "model_sha256": sha}))
+    out, lines = tmp_path / "b", []
+    write_bundle(tiny_bundle / "run", out, quantize="int8", progress=lines.append,
+                 int8_platforms=[rec])
+    here, there = load_bundle(out).int8_deltas
+    assert here.machine == platform.machine()
+    assert there == Int8Delta("aarch64", "1.23.2", ("asimd", "asimddp"), 289, 0.0081, 0.061)
+    assert any("on aarch64 (asimd asimddp), recorded there" in s for s in lines)
+    assert choose_int8(load_bundle(out), None, {"machine": "aarch64",
+                                                "isa": ["asimd", "asimddp"]})[0]
+    # a record of another int8 model is refused; so are a malformed one and one without int8
+    rec.write_text(json.dumps({**ARM, "model_sha256": "0" * 64}))
+    with pytest.raises(UserError, match="another int8 model"):
+        write_bundle(tiny_bundle / "run", tmp_path / "c", quantize="int8",
+                     int8_platforms=[rec])
+    rec.write_text(json.dumps({**ARM, "isa": "asimd"}))
+    with pytest.raises(UserError, match="isa must be a list"):
+        write_bundle(tiny_bundle / "run", tmp_path / "c", quantize="int8",
+                     int8_platforms=[rec])
+    with pytest.raises(UserError, match="add --int8"):
+        write_bundle(tiny_bundle / "run", tmp_path / "c", int8_platforms=[rec])
