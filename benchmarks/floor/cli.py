@@ -16,7 +16,7 @@ import time
 
 from benchmarks.authors_loop import AuthorsLoop
 from benchmarks.floor.before import before_features, check_tree
-from benchmarks.floor.daemon import daemon_phase
+from benchmarks.floor.daemon import ADAPTATIONS, daemon_phase
 from benchmarks.floor.features import (
     SLEEP_S,
     features_phase,
@@ -98,6 +98,10 @@ def build_parser():
                    help="daemon rates in Hz, comma-separated")
     p.add_argument("--sources", type=_choices(SOURCES, "source"), default=list(SOURCES),
                    help="daemon sources, comma-separated: synthetic, playback")
+    p.add_argument("--adaptations", type=_choices(tuple(ADAPTATIONS), "adaptation"),
+                   default=list(ADAPTATIONS),
+                   help="daemon runs per source and rate, comma-separated: 'not adapted' "
+                   "(--adapt 0), 'adapted' (measured after the switch)")
     p.add_argument("--before", metavar="TREE",
                    help="a directory with an older edge/ package to time beside ours")
     p.add_argument("--no-daemon", action="store_true", help="skip the daemon runs")
@@ -152,6 +156,7 @@ def benchmark(args):
                    "inference_runs": args.inference_runs, "sleep_hops": args.sleep_hops,
                    "daemon_seconds": None if args.no_daemon else args.daemon_seconds,
                    "rates": args.rates, "sources": args.sources, "seed": args.seed,
+                   "adaptations": args.adaptations,
                    "before": str(before_tree) if before_tree else None, "hop": hop},
         "skipped": skipped, "notes": notes,
     }

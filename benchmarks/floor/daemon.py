@@ -1,16 +1,23 @@
 """The daemon runs: ``trr-edge run`` as a subprocess, the sources alone, the pipeline paced.
 
 Owns what the floor benchmark measures of the running daemon: :func:`run_daemon` (``trr-edge
-run`` on one source at one rate, from this checkout or an older tree, with a look at
-``sys.modules`` at its first prediction: CPU %, RSS, telemetry latencies, time to the first
-prediction), :func:`source_alone_cpu` and :func:`paced_pipeline_cpu` (how much of the
-daemon's CPU is the source's and how much the computation's) and :func:`daemon_phase`, which
-runs them all for every source and rate, ours alternating with the older tree's.
+run`` on one source at one rate, adapted or not, from this checkout or an older tree, with a
+look at ``sys.modules`` at its first prediction: CPU %, RSS, telemetry latencies, time to the
+first prediction), :func:`source_alone_cpu` and :func:`paced_pipeline_cpu` (how much of the
+daemon's CPU is the source's and how much the computation's, the latter per tree in a
+subprocess) and :func:`daemon_phase`, which runs them all for every source, rate and
+adaptation, ours alternating with the older tree's.
+
+The adaptation: "not adapted" is ``--adapt 0`` (the artifact gate still on, with the bundle's
+statistics), "adapted" ``--adapt ADAPT_S`` with the CPU measured from a second after the
+switch on (the steady state the default configuration reaches after its first minute; the
+switch itself is one pause, logged by the daemon).
 """
 
 import json
 import logging
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -20,18 +27,22 @@ import numpy as np
 import psutil
 
 from benchmarks.floor.before import old_module
-from benchmarks.measure import ROOT, hop_chunks, load_average, status_mb, summarize
-from edge.config import Config
-from edge.daemon import make_guard
+from benchmarks.measure import ROOT, load_average, status_mb, summarize
 from edge.errors import UserError
-from edge.model import Model
-from edge.pipeline import Pipeline, adapt_options, step_for_rate
 from edge.sources.mindrove import MindroveSource
 from edge.sources.recording_file import write_playback_file
 from edge.sources.synthetic import SyntheticSource
 from edge.synthetic import synthetic_recording
 
 log = logging.getLogger(__name__)
+
+#: Seconds of signal the "adapted" runs adapt on (the default 60 would make every run a
+#: minute longer; the steady state after the switch does not depend on it).
+ADAPT_S = 5.0
+#: The adaptations of a daemon run: name -> (extra arguments, seconds to wait before the CPU
+#: is measured, from the first prediction).
+ADAPTATIONS = {"not adapted": (("--adapt", "0"), 0.0),
+               "adapted": (("--adapt", f"{ADAPT_S:g}"), ADAPT_S + 1.0)}
 
 #: Modules the device path must not need (and those whose absence is worth saying).
 WATCHED_MODULES = ("torch", "mne", "matplotlib", "pyriemann", "sklearn", "scipy.signal",
@@ -73,20 +84,23 @@ sys.exit(code)
 """
 
 
-def run_daemon(bundle_path, source, rate, seconds, workdir, tree=None):
-    """``trr-edge run`` in a subprocess (from ``tree``, default this checkout).
+def run_daemon(bundle_path, source, rate, seconds, workdir, tree=None, extra=(), settle=0.0):
+    """``trr-edge run`` in a subprocess (from ``tree``, default this checkout), with ``extra``
+    arguments (e.g. ``--adapt 5``).
 
     Returns
     -------
     dict
-        CPU % from the first prediction on, current RSS (median VmRSS then) and peak
+        CPU % from ``settle`` seconds after the first prediction on (past an adaptation's
+        switch, for instance), current RSS (median VmRSS then) and peak
         (VmHWM), telemetry latencies, time to the first prediction, and what was imported
         at the first prediction.
     """
     tree = ROOT if tree is None else Path(tree)
     tele = Path(workdir) / f"telemetry_{os.getpid()}_{time.monotonic_ns()}.jsonl"
     argv = ["run", "--bundle", str(bundle_path), "--source", source, "--hand", "none",
-            "--rate", f"{rate:g}", "--duration", f"{seconds:g}", "--telemetry", str(tele)]
+            "--rate", f"{rate:g}", "--duration", f"{seconds:g}", "--telemetry", str(tele),
+            *extra]
     cmd = [sys.executable, "-c", DAEMON_CODE, *argv]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(tree), *filter(None, [os.environ.get("PYTHONPATH")])]))
@@ -94,7 +108,7 @@ def run_daemon(bundle_path, source, rate, seconds, workdir, tree=None):
     with tempfile.TemporaryFile() as out_f, tempfile.TemporaryFile() as err_f:
         proc = psutil.Popen(cmd, cwd=tree, env=env, stdout=out_f, stderr=err_f)
         started = proc.create_time()  # cached now: it is unknown once the process has gone
-        t_first = cpu_first = cpu_last = None
+        t_first = t_measure = cpu_first = cpu_last = None
         rss, hwm = [], None
         deadline = time.monotonic() + seconds + 120
         while proc.poll() is None:
@@ -108,8 +122,10 @@ def run_daemon(bundle_path, source, rate, seconds, workdir, tree=None):
                 times = proc.cpu_times()
                 now = time.monotonic()
                 if t_first is None and tele.exists() and tele.stat().st_size:
-                    t_first, cpu_first = now, times.user + times.system
-                if t_first is not None:
+                    t_first = now
+                if t_first is not None and cpu_first is None and now >= t_first + settle:
+                    t_measure, cpu_first = now, times.user + times.system
+                if cpu_first is not None:
                     cpu_last = (now, times.user + times.system)
                     value = status_mb(proc.pid, "VmRSS")
                     if value is not None:
@@ -131,11 +147,12 @@ def run_daemon(bundle_path, source, rate, seconds, workdir, tree=None):
         raise UserError(f"the daemon ({source}, {rate:g} Hz) made no prediction in "
                         f"{seconds:g} s: {err.strip()[-500:]}")
     steady = None
-    if cpu_last is not None and cpu_last[0] > t_first:
-        steady = 100.0 * (cpu_last[1] - cpu_first) / (cpu_last[0] - t_first)
+    if cpu_last is not None and cpu_last[0] > t_measure:
+        steady = 100.0 * (cpu_last[1] - cpu_first) / (cpu_last[0] - t_measure)
     mods = seen["modules"]
     return {
         "source": source.split(":")[0], "rate_hz": rate, "seconds": seconds,
+        "arguments": list(extra), "settle_s": settle,
         "predictions": len(rows), "cpu_percent": steady,
         "rss_mb": float(np.median(rss)) if rss else None, "peak_rss_mb": hwm,
         "total_ms": summarize([r["total_ms"] for r in rows]),
@@ -166,48 +183,89 @@ def source_alone_cpu(make, seconds=3.0, read=True):
         src.stop()
 
 
-def paced_pipeline_cpu(bundle, model, rate, seconds, emg):
+#: The pipeline alone, paced, in a subprocess whose ``edge`` is a given tree's: argv is
+#: BUNDLE RATE SECONDS ADAPT_S SEED, the result one JSON line.
+PACED_CODE = """
+import json, sys, time
+from benchmarks.measure import hop_chunks
+from edge.bundle import load_bundle
+from edge.config import Config
+from edge.daemon import make_guard
+from edge.model import Model
+from edge.pipeline import Pipeline, adapt_options, step_for_rate
+from edge.synthetic import synthetic_recording
+
+bundle_path, rate, seconds, adapt_s, seed = sys.argv[1:6]
+rate, seconds, adapt_s = float(rate), float(seconds), float(adapt_s)
+bundle = load_bundle(bundle_path)
+cfg = Config()
+cfg.adapt.seconds = adapt_s
+step = step_for_rate(bundle.spec, rate)
+pipe = Pipeline(bundle, Model(bundle), step, make_guard(bundle, cfg),
+                saturation=cfg.stream.saturation_uv, settle=cfg.stream.settle_samples,
+                **adapt_options(cfg))
+emg = synthetic_recording(seed=int(seed), minutes=max(0.5, (adapt_s + 5) / 60))[0]
+chunks = hop_chunks(emg, step)
+# past the first window sequence, and past the switch when adapting
+warm = bundle.spec.context + (int((adapt_s + 0.5) * bundle.spec.fs) if adapt_s else 0)
+for _ in range(warm // step + 1):
+    pipe.push(next(chunks))
+status = pipe.adapt_state()
+made, due = 0, time.monotonic()
+t0, c0 = time.monotonic(), time.process_time()
+while time.monotonic() - t0 < seconds:
+    due += step / bundle.spec.fs
+    wait = due - time.monotonic()
+    if wait > 0:
+        time.sleep(wait)
+    made += pipe.push(next(chunks))
+cpu = time.process_time() - c0
+print(json.dumps({"rate_hz": rate, "cpu_percent": 100.0 * cpu / (time.monotonic() - t0),
+                  "predictions": made, "ms_per_prediction": 1000.0 * cpu / max(made, 1),
+                  "adapt": status}))
+"""
+
+
+def paced_pipeline_cpu(bundle_path, rate, seconds, adapt_s=0.0, seed=0, tree=None):
     """CPU % of the pipeline alone (features, model, guard; the daemon's default stream and
-    adaptation options, no source, sink or telemetry) paced as the daemon is: sleep until
-    the next step's samples are due, push them. The part of the daemon's CPU that this
-    machine's cold wake-ups leave to the computation itself."""
-    cfg = Config()
-    step = step_for_rate(bundle.spec, rate)
-    pipe = Pipeline(bundle, model, step, make_guard(bundle, cfg),
-                    saturation=cfg.stream.saturation_uv, settle=cfg.stream.settle_samples,
-                    **adapt_options(cfg))
-    chunks = hop_chunks(emg, step)
-    for _ in range(bundle.spec.context // step):  # past the first window sequence
-        pipe.push(next(chunks))
-    made, due = 0, time.monotonic()
-    t0, c0 = time.monotonic(), time.process_time()
-    while time.monotonic() - t0 < seconds:
-        due += step / bundle.spec.fs
-        wait = due - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
-        made += pipe.push(next(chunks))
-    cpu = time.process_time() - c0
-    return {"rate_hz": rate, "cpu_percent": 100.0 * cpu / (time.monotonic() - t0),
-            "predictions": made, "ms_per_prediction": 1000.0 * cpu / max(made, 1)}
+    gate options, adapted on ``adapt_s`` seconds of signal or not at all; no source, sink or
+    telemetry) paced as the daemon is: sleep until the next step's samples are due, push
+    them. The part of the daemon's CPU that this machine's cold wake-ups leave to the
+    computation itself; from ``tree``'s ``edge`` (default this checkout), in a subprocess."""
+    tree = ROOT if tree is None else Path(tree)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(tree), str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    cmd = [sys.executable, "-c", PACED_CODE, str(bundle_path), f"{rate:g}", f"{seconds:g}",
+           f"{adapt_s:g}", str(seed)]
+    done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True,
+                          timeout=seconds + 300)
+    if done.returncode != 0 or not done.stdout.strip():
+        raise UserError(f"the paced pipeline ({tree}, {rate:g} Hz) failed: "
+                        f"{done.stderr.strip()[-500:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def daemon_phase(bundle, bundle_path, args, work, before_tree):
-    """Every (source, rate) for our tree and, alternating, the older one."""
-    playback = write_playback(Path(work) / "playback.csv", args.daemon_seconds, args.seed)
+    """Every (source, rate, adaptation) for our tree and, alternating, the older one; the
+    sources alone; the pipeline alone, paced, adapted and not, per tree."""
+    playback = write_playback(Path(work) / "playback.csv", args.daemon_seconds + ADAPT_S + 1,
+                              args.seed)
     specs = {"synthetic": "synthetic", "playback": f"playback:{playback}"}
     runs = []
     trees = [("ours", None)] + ([("before", before_tree)] if before_tree else [])
     for source in args.sources:
         for rate in args.rates:
-            for label, tree in trees:
-                log.info("daemon: %s, %s, %g Hz, %g s", label, source, rate,
-                         args.daemon_seconds)
-                r = run_daemon(bundle_path, specs[source], rate, args.daemon_seconds, work, tree)
-                r["code"] = label
-                r["first_prediction_overhead_s"] = \
-                    r["first_prediction_s"] - bundle.spec.context / bundle.spec.fs
-                runs.append(r)
+            for adaptation in args.adaptations:
+                extra, settle = ADAPTATIONS[adaptation]
+                for label, tree in trees:
+                    log.info("daemon: %s, %s, %g Hz, %s, %g s", label, source, rate,
+                             adaptation, args.daemon_seconds)
+                    r = run_daemon(bundle_path, specs[source], rate,
+                                   args.daemon_seconds + settle, work, tree, extra, settle)
+                    r["code"], r["adaptation"] = label, adaptation
+                    r["first_prediction_overhead_s"] = \
+                        r["first_prediction_s"] - bundle.spec.context / bundle.spec.fs
+                    runs.append(r)
     alone = {}
     if "synthetic" in args.sources:
         alone["synthetic, ours"] = source_alone_cpu(SyntheticSource)
@@ -222,10 +280,15 @@ def daemon_phase(bundle, bundle_path, args, work, before_tree):
         alone["playback board, never read (the SDK's thread)"] = source_alone_cpu(board,
                                                                                   read=False)
         alone["playback, ours"] = source_alone_cpu(board)
-    emg = synthetic_recording(seed=args.seed, minutes=0.5)[0]
     log.info("the pipeline alone, paced, at %s Hz", ", ".join(f"{r:g}" for r in args.rates))
-    paced = [paced_pipeline_cpu(bundle, Model(bundle), rate, min(10.0, args.daemon_seconds),
-                                emg) for rate in args.rates]
+    paced = []
+    for rate in args.rates:
+        for adaptation in args.adaptations:
+            for label, tree in trees:
+                r = paced_pipeline_cpu(bundle_path, rate, min(10.0, args.daemon_seconds),
+                                       ADAPT_S if adaptation == "adapted" else 0.0,
+                                       args.seed, tree)
+                r["code"], r["adaptation"] = label, adaptation
+                paced.append(r)
     return {"runs": runs, "source_alone_cpu_percent": alone, "paced_pipeline": paced,
-            "context_s": bundle.spec.context / bundle.spec.fs}
-
+            "context_s": bundle.spec.context / bundle.spec.fs, "adapt_s": ADAPT_S}

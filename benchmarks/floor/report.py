@@ -120,41 +120,49 @@ def _daemon(res, d):
     lines = [
         "## The daemon",
         "",
-        "`trr-edge run --hand none --telemetry FILE` (the default config: adaptation on) "
-        "as a subprocess. CPU % from the first prediction on; RSS: median VmRSS then, "
+        "`trr-edge run --hand none --telemetry FILE` as a subprocess, not adapted "
+        "(`--adapt 0`: the artifact gate on, with the bundle's statistics) or adapted "
+        f"(`--adapt {d.get('adapt_s', 5):g}`, measured from a second after the switch: the "
+        "steady state of the default configuration). CPU % from the first prediction on "
+        "(adapted: from then on); RSS: median VmRSS then, "
         "and the peak (VmHWM); latency: telemetry `total_ms`, from the read that "
         "completes a hop to the sink write; first prediction: from the process start, and "
         f"what it takes beyond the {d['context_s']:.1f} s of signal the first sequence "
         "needs.",
         "",
-        "| source | rate | code | CPU | RSS | peak RSS | latency p50 | p99 | features p50 | "
-        "inference p50 | first prediction | overhead | load |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| source | rate | adaptation | code | CPU | RSS | peak RSS | latency p50 | p99 | "
+        "features p50 | inference p50 | first prediction | overhead | load |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in d["runs"]:
         lines.append(
-            f"| {r['source']} | {r['rate_hz']:g} Hz | {r['code']} | {_pct(r['cpu_percent'])} "
+            f"| {r['source']} | {r['rate_hz']:g} Hz | {r.get('adaptation', '-')} | "
+            f"{r['code']} | {_pct(r['cpu_percent'])} "
             f"| {_mb(r['rss_mb'])} | {_mb(r['peak_rss_mb'])} | {_ms(r['total_ms'])} | "
             f"{_ms(r['total_ms'], 'p99')} | {_ms(r['features_ms'])} | "
             f"{_ms(r['inference_ms'])} | {r['first_prediction_s']:.2f} s | "
             f"{r['first_prediction_overhead_s']:.2f} s | {_loads(r['load_average'])} |")
     if d.get("paced_pipeline"):
         lines += ["", "The pipeline alone, paced as the daemon is (sleep until the next "
-                  "step is due, push it; features, model and guard with the default "
-                  "options, no source, sink or telemetry): " + ", ".join(
-                      f"{p['rate_hz']:g} Hz {p['cpu_percent']:.1f} % "
-                      f"({p['ms_per_prediction']:.2f} ms of CPU per prediction)"
-                      for p in d["paced_pipeline"]) + "."]
+                  "step is due, push it: every prediction after a sleep; features, model "
+                  "and guard with the default stream and gate options, no source, sink or "
+                  "telemetry), in a subprocess per tree:", "",
+                  "| rate | adaptation | code | CPU | CPU per prediction |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {p['rate_hz']:g} Hz | {p.get('adaptation', '-')} | "
+                  f"{p.get('code', 'ours')} | {p['cpu_percent']:.1f} % | "
+                  f"{p['ms_per_prediction']:.3f} ms |" for p in d["paced_pipeline"]]
     if d.get("source_alone_cpu_percent"):
         lines += ["", "The sources alone, read in real time: " + ", ".join(
             f"{k} {v:.1f} %" for k, v in d["source_alone_cpu_percent"].items()) + "."]
     lines += ["", "Imported at the first prediction (of the heavy or workstation modules: "
               f"{', '.join(WATCHED_MODULES)}):", "",
-              "| source | rate | code | modules | RSS then | of those, imported |",
-              "|---|---|---|---|---|---|"]
+              "| source | rate | adaptation | code | modules | RSS then | of those, imported |",
+              "|---|---|---|---|---|---|---|"]
     for r in d["runs"]:
         v = r["at_first_prediction"]
-        lines.append(f"| {r['source']} | {r['rate_hz']:g} Hz | {r['code']} | {v['modules']} "
+        lines.append(f"| {r['source']} | {r['rate_hz']:g} Hz | {r.get('adaptation', '-')} | "
+                     f"{r['code']} | {v['modules']} "
                      f"| {_mb(v['rss_mb'])} | {', '.join(v['watched_present']) or 'none'} |")
     lines.append("")
     return lines

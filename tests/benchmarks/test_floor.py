@@ -38,7 +38,8 @@ def run(tiny_bundle, tmp_path_factory):
         [sys.executable, "-m", "benchmarks.floor", "--bundle", str(tiny_bundle / "bundle"),
          "--out", str(out), "--hops", "3", "--rounds", "1", "--inference-runs", "2",
          "--sleep-hops", "1", "--daemon-seconds", "2.5", "--rates", "50",
-         "--sources", "playback"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+         "--sources", "playback", "--adaptations", "adapted"], cwd=ROOT,
+        capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     return out, json.loads((out / "results.json").read_text())
 
@@ -58,6 +59,9 @@ def test_runs_end_to_end_and_writes_its_files(run):
     assert inf["int8"]["sequences"] > 0 and inf["int8"]["max_abs_deg"] >= 0
     (d,) = res["daemon"]["runs"]
     assert d["source"] == "playback" and d["rate_hz"] == 50 and d["predictions"] > 0
+    # the adapted steady state: measured from a second after the switch
+    assert d["adaptation"] == "adapted" and d["arguments"] == ["--adapt", "5"]
+    assert d["settle_s"] == 6.0 and d["predictions"] > 50 * 6.0
     assert d["first_prediction_s"] > d["first_prediction_overhead_s"] > 0
     assert "scipy.signal" not in d["at_first_prediction"]["watched_present"]
     # what the SDK's playback board costs by itself, apart from the daemon
@@ -65,6 +69,7 @@ def test_runs_end_to_end_and_writes_its_files(run):
         "playback board, never read (the SDK's thread)", "playback, ours"}
     (paced,) = res["daemon"]["paced_pipeline"]
     assert paced["rate_hz"] == 50 and paced["predictions"] > 0 and paced["cpu_percent"] > 0
+    assert paced["adaptation"] == "adapted" and paced["adapt"] == "adapted"
     e = res["floor"]["estimate"]
     assert e["floor_ms"] == pytest.approx(e["features_floor_ms"] + e["inference_floor_ms"])
     report = (out / "report.md").read_text()
