@@ -202,6 +202,46 @@ def model_choices(bundle, requested=None):
     return "\n".join(lines)
 
 
+def cmd_measure_int8(args):
+    """The bundle's int8 model against its float model on a recording, on this machine: the
+    record ``trr-export bundle --int8-platform`` adds to the bundle."""
+    # heavy (numpy, onnxruntime): only the commands that run a model import them
+    import json
+
+    import numpy as np
+
+    from edge.bundle import MODEL_INT8
+    from edge.features import StreamingFeatures, make_sequences
+    from edge.model import int8_difference
+    from edge.sources.replay import read_emg
+
+    out = output_file(args.out, args.force, suffix=".json")
+    input_file(args.input)
+    bundle, _ = _load(args.bundle)
+    bundle.model_file(quantized=True)  # a bundle without int8: the message says how
+    emg, fs = read_emg(args.input)
+    bundle.check_source(fs, emg.shape[0])
+    feats = StreamingFeatures(bundle.spec, bundle.state)  # the device's features, hop apart
+    ends, vectors = [], []
+    for i in range(0, emg.shape[1], 5000):
+        feats.push(emg[:, i : i + 5000])
+        ends.append(feats.ends.copy())
+        vectors.append(feats.vectors.copy())
+    _, seqs = make_sequences(bundle.spec, np.concatenate(ends), np.concatenate(vectors))
+    if not len(seqs):
+        raise UserError(f"{args.input} is too short for one sequence of windows "
+                        f"({bundle.spec.context / fs:.2f} s); use a recording of a minute or more")
+    record = int8_difference(bundle, seqs.astype(np.float32))
+    record["model_sha256"] = bundle.manifest["files"][MODEL_INT8]["sha256"]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1) + "\n")
+    isa = " ".join(record["isa"]) or "no listed integer features"
+    print(f"|int8 - float| mean {record['mean_abs_diff_deg']:.3f} max "
+          f"{record['max_abs_diff_deg']:.3f} deg on {record['machine']} ({isa}), "
+          f"{len(seqs)} sequences; record written to {out}: add it to the bundle with "
+          f"'trr-export bundle --run RUN --out DIR --int8 --int8-platform {out.name}'")
+
+
 def cmd_record_playback(args):
     # heavy (numpy; mne for a .fif): only this command writes playback files
     from edge.sources.recording_file import write_playback_file
@@ -344,6 +384,19 @@ def build_parser():
                     "log distance (the daemon's potato.threshold_sigma, 2.5-3); 0: off")
     add_force(rp, "an existing --out")
     rp.set_defaults(func=cmd_replay)
+
+    mi = add_command(sub, "measure-int8", help="measure the int8 model here",
+                     description="Compute a recording's feature sequences as the device does "
+                     "and run the bundle's float and int8 models on them; writes the "
+                     "difference on this machine (mean and max |int8 - float|, degrees, with "
+                     "the machine, ONNX Runtime and CPU features) as a JSON record, which "
+                     "'trr-export bundle --int8-platform' adds to the bundle so that the "
+                     "daemon here runs int8 by default when it is within one servo step.")
+    mi.add_argument("--bundle", required=True, help="bundle directory (with model.int8.onnx)")
+    mi.add_argument("--input", required=True, help="recording: .fif (needs mne) or SDK .csv")
+    mi.add_argument("--out", required=True, help="the record to write, must end in .json")
+    add_force(mi, "an existing --out")
+    mi.set_defaults(func=cmd_measure_int8)
 
     c = add_command(sub, "check", help="verify a bundle and/or a config",
                     description="Verify a bundle (hashes, schema, model) and a config; "

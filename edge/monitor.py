@@ -303,8 +303,8 @@ class Monitor:
             f"{self.dropped_samples} | skipped windows {self.skipped_windows} | stalls "
             f"{self.stalls} | artifact windows {self.artifact_windows}"
             + (f" | stale {self.stale_predictions}" if self.stale_predictions else "")
-            + ("" if self.adapt_status is None else f" | adapt {self.adapt_status()}")
             + ("" if self.model_kind is None else f" | model {self.model_kind}")
+            + ("" if self.adapt_status is None else f" | adapt {self.adapt_status()}")
             + self._learn_text()
             + ("" if self.labels_status is None else f" | {self.labels_status()}")
             + self._hand_text()

@@ -19,8 +19,9 @@ rate_hz: 10
 # Append one JSON line per prediction (angles and per-stage times) to this file.
 telemetry: null
 
-# Run the bundle's int8 model instead of the float one (if the bundle has one).
-int8: false
+# The bundle's int8 model (true) or its float one (false); null: int8 where the bundle records
+# it within one servo step of the float model on this platform (trr-edge check says which).
+int8: null
 
 log_level: info
 

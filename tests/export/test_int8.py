@@ -261,3 +261,29 @@ def test_the_writer_adds_records_of_other_platforms(int8_bundle, tiny_bundle, tm
                      int8_platforms=[rec])
     with pytest.raises(UserError, match="add --int8"):
         write_bundle(tiny_bundle / "run", tmp_path / "c", int8_platforms=[rec])
+
+
+def test_measure_int8_writes_the_record_the_writer_adds(int8_bundle, tiny_bundle, tmp_path,
+                                                      capsys):
+    rec = tmp_path / "here.json"
+    args = ["measure-int8", "--bundle", str(int8_bundle[0]), "--input",
+            str(tiny_bundle / "data" / "Subject_01.fif"), "--out", str(rec)]
+    assert edge_main(args) in (0, None)
+    assert "record written to" in capsys.readouterr().out
+    got = json.loads(rec.read_text())
+    assert got["machine"] == platform.machine() and got["isa"] == cpu_isa()
+    assert got["n_sequences"] > 0 and 0 <= got["mean_abs_diff_deg"] <= got["max_abs_diff_deg"]
+    manifest = json.loads((int8_bundle[0] / "manifest.json").read_text())
+    assert got["model_sha256"] == manifest["files"]["model.int8.onnx"]["sha256"]
+    # the record names the model: the writer takes it for the same run (here it is this
+    # platform's own record, which the writer measures itself and leaves out)
+    lines = []
+    write_bundle(tiny_bundle / "run", tmp_path / "b", quantize="int8", progress=lines.append,
+                 int8_platforms=[rec])
+    assert any("this platform's: measured here instead" in s for s in lines)
+    assert len(load_bundle(tmp_path / "b").int8_deltas) == 1
+    # user errors: an existing --out, a bundle without int8
+    user_error(edge_main, capsys, args, "exists; pass --force")
+    user_error(edge_main, capsys, ["measure-int8", "--bundle", str(tiny_bundle / "bundle"),
+                                   "--input", str(tiny_bundle / "data" / "Subject_01.fif"),
+                                   "--out", str(tmp_path / "x.json")], "no quantised model")

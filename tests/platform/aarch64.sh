@@ -27,9 +27,11 @@
 #   - the aarch64 replays against the x86 ones; the int8 replays against the float ones on
 #     each platform and against each other (the aarch64 difference is printed as an entry of
 #     the manifest's int8.platforms, run/aarch64-int8.json);
-#   - the demo run re-written as a bundle with that record (trr-export bundle
-#     --int8-platform), and 'trr-edge check' in the emulated Python: it must choose the int8
-#     model on aarch64 by default (within one servo step of the float model there);
+#   - 'trr-edge measure-int8' of the FIF in the emulated Python (the record of the aarch64
+#     difference a user makes on the Pi), the demo run re-written as a bundle with it
+#     (trr-export bundle --int8-platform), and 'trr-edge check' in the emulated Python: it
+#     must take the model that record decides (int8 within one servo step of the float
+#     model there, 0.088 deg, else float; never "no record");
 #   - with TRR_AARCH64_LEARN=1 (bookworm's default): the learn extra's aarch64 wheels (torch
 #     pinned to TRR_AARCH64_TORCH, a CPU-only aarch64 wheel, and onnx), a tiny keep directory made on
 #     the host from the demo bundle (which holds network.npz) and the recording, and one
@@ -438,22 +440,35 @@ compare_int8() {
         "$RUN/aarch64-fif-int8.npz"
 }
 
+guest_measure_int8() {
+    guest "$PROJECT/bin/trr-edge" measure-int8 --bundle "$BUNDLE" --input "$FIF" \
+        --out "$RUN/aarch64-measured.json" --force | tee "$RUN/measure.out"
+    sed 's/; record written to .*//' "$RUN/measure.out" >"$NOTE"
+}
+
 host_bundle_recorded() {
-    # the same run re-written with the aarch64 record: the device's default model there
+    # the same run re-written with the record measured there: the device's default model
     "$HOST_BIN/trr-export" bundle --run "$RUN/demo/run" --out "$BUNDLE_ARM" --int8 --force \
-        --int8-platform "$RUN/aarch64-int8.json" | tee "$RUN/bundle-arm.out"
+        --int8-platform "$RUN/aarch64-measured.json" | tee "$RUN/bundle-arm.out"
     grep 'recorded there' "$RUN/bundle-arm.out" | sed 's/^int8: //' >"$NOTE"
 }
 
 guest_int8_default() {
+    # the record measured there decides: int8 within one servo step, float beyond it (and
+    # never "no record" or "other integer kernels": the guest must find and apply it)
     guest "$PROJECT/bin/trr-edge" check --bundle "$BUNDLE_ARM" | tee "$RUN/check-arm.out"
-    if ! grep -q '^model here (aarch64): int8 (auto' "$RUN/check-arm.out"; then
-        echo "check does not choose the int8 model on aarch64 although the bundle records it"
-        echo "within one servo step there:"
+    local want
+    want=$("$HOST_PY" -c 'import json, sys
+from edge.model import INT8_EXACT_DEG
+r = json.load(open(sys.argv[1]))
+print("int8" if r["max_abs_diff_deg"] <= INT8_EXACT_DEG else "float")' \
+        "$RUN/aarch64-measured.json")
+    if ! grep -q "^model here (aarch64): $want (auto: .* on aarch64 " "$RUN/check-arm.out"; then
+        echo "check does not take the model the bundle's aarch64 record decides ($want):"
         grep '^model ' "$RUN/check-arm.out" || true
         return 1
     fi
-    grep '^model here' "$RUN/check-arm.out" | sed 's/ (auto:.*//' >"$NOTE"
+    grep '^model here' "$RUN/check-arm.out" | sed 's/(auto: |int8 - float| /(/' >"$NOTE"
 }
 
 # --- the run ---------------------------------------------------------------------------------
@@ -502,9 +517,9 @@ step "aarch64 replays = x86 replays" "the device computes other angles on aarch6
     compare_replays
 step "aarch64 int8 = float within $INT8_BOUND_DEG deg, = x86 int8" \
     "the int8 model computes other angles on aarch64" compare_int8
+step "aarch64: trr-edge measure-int8 of the FIF" "" guest_measure_int8
 step "x86: the bundle re-written with the aarch64 int8 record (--int8-platform)" "" \
     host_bundle_recorded
-step "aarch64: trr-edge check runs int8 by default there" \
-    "the device does not take the int8 model the bundle records as exact on aarch64" \
-    guest_int8_default
+step "aarch64: trr-edge check takes the model the aarch64 record decides" \
+    "the device does not apply the bundle's aarch64 int8 record" guest_int8_default
 echo "aarch64: OK in $((($(now_us) - T_START) / 1000000)) s (max |diff| $(<"$RUN/max-diff") deg)"
