@@ -7,6 +7,7 @@ quantised graph is read back with ``onnx``, the models run in ONNX Runtime.
 import json
 import platform
 import shutil
+import signal
 
 import numpy as np
 import onnx
@@ -219,7 +220,17 @@ def test_int8_is_the_default_only_where_the_bundle_records_it_exact(bundle_copy,
     assert "model on aarch64: int8 (auto: " in out
 
 
-def test_run_takes_the_int8_model_where_it_is_exact_and_says_so(bundle_copy, caplog):
+@pytest.fixture
+def own_signals():
+    """The daemon run in-process installs its signal handlers: put the test's back."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+    yield
+    for s, handler in saved.items():
+        signal.signal(s, handler)
+
+
+def test_run_takes_the_int8_model_where_it_is_exact_and_says_so(bundle_copy, caplog,
+                                                                 own_signals):
     with_platforms(bundle_copy, 0.01)  # within one servo step here
     caplog.set_level("INFO")
     args = ["run", "--bundle", str(bundle_copy), "--duration", "0.3", "--summary-every", "0.1"]
