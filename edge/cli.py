@@ -191,6 +191,7 @@ def cmd_check(args):
 def model_choices(bundle, requested=None):
     """The model `run` takes here, and on every other platform the bundle records an int8
     difference for (``check``'s line)."""
+    # heavy (onnxruntime): only check, which has loaded the model already, comes here
     from edge.model import choose_int8, runtime_platform
 
     here = runtime_platform()

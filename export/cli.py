@@ -195,8 +195,9 @@ def build_parser():
     b.add_argument("--int8-platform", action="append", metavar="FILE",
                    help="with --int8: add the int8 model's difference measured on another "
                    "platform (a JSON record, e.g. the emulated aarch64 check's "
-                   "run/aarch64-int8.json) to the manifest, repeatable; the daemon there runs "
-                   "int8 by default when it is within one servo step (docs/bundle.md)")
+                   "run/aarch64-int8.json, or 'trr-edge measure-int8') to the manifest, "
+                   "repeatable; the daemon there then chooses int8 when it is within one "
+                   "servo step (docs/bundle.md)")
     add_old_flag(b, "--quantize", "--int8", choices=["int8"])
     add_force(b, "an existing bundle in --out")
     b.set_defaults(func=cmd_bundle)

@@ -55,7 +55,7 @@ def test_both_tools_have_version(capsys):
 
 def test_every_subcommand_takes_verbose_and_writers_take_force():
     writers = {"replay", "record-playback", "synth", "train", "bundle", "predict", "evaluate",
-               "demo", "label-video", "sync", "record", "session", "recover"}
+               "demo", "label-video", "sync", "record", "session", "recover", "measure-int8"}
     for build in (edge_parser, export_parser):
         for name, sub in subparsers(build()):
             flags = {s for a in sub._actions for s in a.option_strings}

@@ -361,14 +361,11 @@ def recorded_int8(manifest_path):
 
 
 def int8_model_sha(manifest_path):
-    """The sha256 of the int8 model a bundle's manifest lists."""
+    """The sha256 of the int8 model a bundle's manifest lists, or None."""
     from edge.bundle import MODEL_INT8
 
     files = json.loads(Path(manifest_path).read_text()).get("files", {})
-    if MODEL_INT8 not in files:
-        raise CheckFailed(f"{manifest_path} lists no {MODEL_INT8}: write the bundle with "
-                          "'trr-export bundle --run RUN --int8'")
-    return files[MODEL_INT8]["sha256"]
+    return files.get(MODEL_INT8, {}).get("sha256")
 
 
 def count_predictions(path):
@@ -535,8 +532,9 @@ def _int8(args):
     if args.record:
         entry = {**arm, "n_sequences": a["n"], "mean_abs_diff_deg": a["mean"],
                  "max_abs_diff_deg": a["max"]}
-        if args.bundle:  # the model it was measured on: the bundle writer compares it
-            entry["model_sha256"] = int8_model_sha(Path(args.bundle) / "manifest.json")
+        sha = int8_model_sha(Path(args.bundle) / "manifest.json") if args.bundle else None
+        if sha:  # the model it was measured on: the bundle writer compares it
+            entry["model_sha256"] = sha
         Path(args.record).write_text(json.dumps(entry, indent=1) + "\n")
     if args.note:
         Path(args.note).write_text(
