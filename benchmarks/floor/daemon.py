@@ -50,8 +50,11 @@ WATCHED_MODULES = ("torch", "mne", "matplotlib", "pyriemann", "sklearn", "scipy.
 
 
 def write_playback(path, seconds, seed):
-    """A playback file of synthetic EMG, long enough for ``seconds`` of streaming."""
-    emg, _, _ = synthetic_recording(seed=seed, subject=2, minutes=(seconds + 15.0) / 60.0)
+    """A playback file of synthetic EMG, long enough for ``seconds`` of streaming: of the
+    person the synthetic source streams and the demo bundle is trained on (subject 1; of
+    another person an un-adapted daemon's artifact gate refuses nearly every window, and a
+    daemon that makes 0.2 predictions a second measures nothing)."""
+    emg, _, _ = synthetic_recording(seed=seed, subject=1, minutes=(seconds + 15.0) / 60.0)
     write_playback_file(emg, path)
     return path
 

@@ -130,14 +130,15 @@ def _daemon(res, d):
         f"what it takes beyond the {d['context_s']:.1f} s of signal the first sequence "
         "needs.",
         "",
-        "| source | rate | adaptation | code | CPU | RSS | peak RSS | latency p50 | p99 | "
-        "features p50 | inference p50 | first prediction | overhead | load |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| source | rate | adaptation | code | predictions/s | CPU | RSS | peak RSS | "
+        "latency p50 | p99 | features p50 | inference p50 | first prediction | overhead | "
+        "load |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in d["runs"]:
         lines.append(
             f"| {r['source']} | {r['rate_hz']:g} Hz | {r.get('adaptation', '-')} | "
-            f"{r['code']} | {_pct(r['cpu_percent'])} "
+            f"{r['code']} | {r['predictions'] / r['seconds']:.1f} | {_pct(r['cpu_percent'])} "
             f"| {_mb(r['rss_mb'])} | {_mb(r['peak_rss_mb'])} | {_ms(r['total_ms'])} | "
             f"{_ms(r['total_ms'], 'p99')} | {_ms(r['features_ms'])} | "
             f"{_ms(r['inference_ms'])} | {r['first_prediction_s']:.2f} s | "
