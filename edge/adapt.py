@@ -168,7 +168,6 @@ class Adaptation:
         self.stats_source = "bundle" if self.stats is not None else None
         # the current geometry: scale d (per band and channel), channel order, reference
         self.scale = np.ones((b, c))
-        self._outer = np.ones((b, c, c))
         self.perm = None
         self.shift = 0
         self.reference = np.array(state.reference, dtype=float)
@@ -252,9 +251,9 @@ class Adaptation:
         each: the features' filters scale by ``inv_std`` and the z-scored value is the
         filter output minus ``offset`` (what :class:`edge.features.stream.StreamingFeatures`
         folds in at the switch, and at the start of a stream handed an adapted session)."""
-        inv_std = self.scale / np.asarray(self.state.std)
-        mean = np.asarray(self.state.mean) + np.asarray(self.state.std) * self._zmean
-        return inv_std, mean * inv_std
+        session = self.adapted_state()
+        inv_std = 1.0 / session.std
+        return inv_std, session.mean * inv_std
 
     def adapted_state(self):
         """The session's state (z-score and reference) as a FeatureState, or None before the
@@ -263,11 +262,8 @@ class Adaptation:
             return None
         mean = np.asarray(self.state.mean) + np.asarray(self.state.std) * self._zmean
         std = np.asarray(self.state.std) / self.scale
-        ref, inv = self.reference, self.invsqrt
-        if self.perm is not None:
-            back = np.argsort(self.perm)
-            ref, inv = ref[:, back][:, :, back], inv[:, back][:, :, back]
-        return FeatureState(mean, std, ref, inv)
+        return FeatureState(mean, std, self._device_order(self.reference),
+                            self.tangent_invsqrt.copy())
 
     def stream_reset(self, processed):
         """The stream restarts (gap, stall, reconnect): keep what was collected, forget the
@@ -405,12 +401,16 @@ class Adaptation:
         self._device_order_invsqrt()
         self.n_drift_updates += 1
 
+    def _device_order(self, mats):
+        """Per-band matrices of the current channel order in the device's (the rotation
+        undone)."""
+        if self.perm is None:
+            return mats
+        back = np.argsort(self.perm)
+        return mats[:, back][:, :, back]
+
     def _device_order_invsqrt(self):
-        inv = self.invsqrt
-        if self.perm is not None:
-            back = np.argsort(self.perm)
-            inv = inv[:, back][:, :, back]
-        self.tangent_invsqrt[...] = inv
+        self.tangent_invsqrt[...] = self._device_order(self.invsqrt)
 
     # ------------------------------------------------------------------ the switch
     def _switch(self, end):
@@ -440,7 +440,7 @@ class Adaptation:
             dist = np.linalg.norm(logm(inv[None] @ covs @ inv[None]), axis=(-2, -1))
             self._set_stats(session_log_stats(dist))
             self.stats_source = "session"
-        self.scale, self._outer, self.perm, self.shift = scale, outer, perm, shift
+        self.scale, self.perm, self.shift = scale, perm, shift
         self.reference, self.invsqrt = ref, inv
         self._device_order_invsqrt()
         self.adapted = True

@@ -19,14 +19,6 @@ from edge.errors import InvalidSignalError
 from edge.features.fused import FusedStep
 from edge.features.spec import NO_BAD, check_finite
 
-
-def _finite_sum(a):
-    """True when the entries of ``a`` sum to a finite number: here, when they are all finite
-    (the streaming covariances of skip mode are bounded by ``Z_LIMIT``, so their sum cannot
-    overflow; NaN and inf propagate)."""
-    return math.isfinite(np.add.reduce(a, axis=None))
-
-
 #: Filtered, z-scored values beyond this many standard deviations are not EMG (the daemon's
 #: "skip" mode treats them as bad samples); real signals stay orders of magnitude below.
 Z_LIMIT = 1e12
@@ -98,8 +90,6 @@ class StreamingFeatures(FusedStep):
                                    last_row=self._cov.unit)
         self._tangent = TangentMap(spec.n_bands, c)
         self._offset = (state.mean * inv_std)[:, :, None]  # z = output - offset
-        # every output within +-this is within Z_LIMIT standard deviations
-        self._y_bound = Z_LIMIT - float(np.abs(self._offset).max())
         self._inv_std = inv_std
         self._grow(max(4, spec.hop // self.step + 1))
         self._pend = np.zeros((c, 2 * spec.window))
@@ -135,6 +125,8 @@ class StreamingFeatures(FusedStep):
 
     def _bounds(self):
         """Whether the overflow check can be left out, under the current z-score."""
+        # every output within +-this is within Z_LIMIT standard deviations
+        self._y_bound = Z_LIMIT - float(np.abs(self._offset).max())
         # With a saturation limit every sample entering the filters is below it, so no output
         # can exceed saturation x the chain's gain x 1/std: when that is far inside the bound,
         # no value can be absurd and the check is left out (the filters start from zero state
@@ -371,7 +363,7 @@ class StreamingFeatures(FusedStep):
         elif self.invalid == "skip":
             # a huge but finite window (a spike with the saturation check off) overflows
             # the covariance or its eigendecomposition: that window is skipped, not fatal
-            if not self._finite_tangent(i, None, covs, self.state.reference_invsqrt):
+            if not self._finite_tangent(i, covs, self.state.reference_invsqrt):
                 self._numeric_failure(i)
         else:
             with np.errstate(invalid="ignore"):
@@ -379,16 +371,11 @@ class StreamingFeatures(FusedStep):
             if not ok:  # numpy's eigh raises this where the kernel gives NaN
                 raise np.linalg.LinAlgError("Eigenvalues did not converge")
 
-    def _finite_tangent(self, i, check, covs, invsqrt):
-        """Write window ``i``'s tangent vector; False when its numbers overflowed (``check``,
-        the covariance it came from, not finite, the eigendecomposition failing, or a
-        non-finite vector). The caller has silenced floating-point warnings.
-
-        ``check`` None: ``covs`` is checked through the vector alone (a non-finite entry
+    def _finite_tangent(self, i, covs, invsqrt):
+        """Write window ``i``'s tangent vector; False when its numbers overflowed (the
+        eigendecomposition failing, or a non-finite vector: a non-finite entry of ``covs``
         propagates through the whitening into the decomposition, which then gives NaN or
-        raises)."""
-        if check is not None and not _finite_sum(check):
-            return False
+        raises). The caller has silenced floating-point warnings."""
         try:
             return self._tangent.apply(covs, invsqrt, self._vectors[i])
         except np.linalg.LinAlgError:
@@ -408,7 +395,7 @@ class StreamingFeatures(FusedStep):
             self._fold_session(end)
             covs = self._cov.window_covariance()  # the same window in the session's geometry
         with np.errstate(all="ignore"):
-            ok = self._finite_tangent(i, None, covs, ad.tangent_invsqrt)
+            ok = self._finite_tangent(i, covs, ad.tangent_invsqrt)
         self._judge(i, end, ok)
 
     def _judge(self, i, end, ok):
@@ -449,6 +436,5 @@ class StreamingFeatures(FusedStep):
             rest *= factor[:, :, None]
         self._inv_std = inv_std
         self._offset = offset[:, :, None]
-        self._y_bound = Z_LIMIT - float(np.abs(self._offset).max())
         self._tangent.reorder(ad.perm)
         self._bounds()  # the fused step reads them: it stays as it is
