@@ -87,6 +87,13 @@ sys.exit(code)
 """
 
 
+def tree_env(tree):
+    """The environment of a subprocess whose ``edge`` is ``tree``'s (this checkout's
+    ``benchmarks`` behind it)."""
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(tree), str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+
+
 def run_daemon(bundle_path, source, rate, seconds, workdir, tree=None, extra=(), settle=0.0):
     """``trr-edge run`` in a subprocess (from ``tree``, default this checkout), with ``extra``
     arguments (e.g. ``--adapt 5``).
@@ -105,8 +112,7 @@ def run_daemon(bundle_path, source, rate, seconds, workdir, tree=None, extra=(),
             "--rate", f"{rate:g}", "--duration", f"{seconds:g}", "--telemetry", str(tele),
             *extra]
     cmd = [sys.executable, "-c", DAEMON_CODE, *argv]
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [str(tree), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    env = tree_env(tree)
     load0 = load_average()
     with tempfile.TemporaryFile() as out_f, tempfile.TemporaryFile() as err_f:
         proc = psutil.Popen(cmd, cwd=tree, env=env, stdout=out_f, stderr=err_f)
@@ -236,8 +242,7 @@ def paced_pipeline_cpu(bundle_path, rate, seconds, adapt_s=0.0, seed=0, tree=Non
     them. The part of the daemon's CPU that this machine's cold wake-ups leave to the
     computation itself; from ``tree``'s ``edge`` (default this checkout), in a subprocess."""
     tree = ROOT if tree is None else Path(tree)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [str(tree), str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    env = tree_env(tree)
     cmd = [sys.executable, "-c", PACED_CODE, str(bundle_path), f"{rate:g}", f"{seconds:g}",
            f"{adapt_s:g}", str(seed)]
     done = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True,
