@@ -283,7 +283,7 @@ def others_of(entries, here, int8_model, say):
     for e in entries:
         if e.get("model_sha256") not in (None, sha):
             raise UserError(f"the --int8-platform record of {e['machine']} was measured on "
-                            f"another int8 model (sha256 {e['model_sha256'][:12]}..., this "
+                            f"another int8 model (sha256 {str(e['model_sha256'])[:12]}..., this "
                             f"run's is {sha[:12]}...): measure this bundle's int8 model there")
         if e["machine"] == here["machine"] and list(e.get("isa", [])) == here["isa"]:
             say(f"int8: the record of {e['machine']} is this platform's: measured here instead")
